@@ -1,0 +1,365 @@
+//! The `delayrl-env` tool: list, roll out, benchmark and report the tasks.
+//!
+//! The interface is a contract other checks rely on (see the README):
+//!
+//! - `delayrl-env list` — one line per task: `id obs=N act=M`.
+//! - `delayrl-env rollout --env ID [--seed N] [--init-state FILE] --actions FILE [--steps N]`
+//!   — JSON lines on stdout (see [`crate::rollout`]).
+//! - `delayrl-env bench --env ID [--steps N] [--gymnasium] [--python PATH]` — env
+//!   steps/s of a bare mujoco-rs `mj_step` loop and of the task's `step`, side by
+//!   side with their ratio, and optionally of Gymnasium's own step in the same run.
+//! - `delayrl-env report [--episodes N] [--seed N]` — every task under a uniform
+//!   random policy: mean return, episode length and env steps/s.
+//!
+//! Bad input ends in one `error: …` line on stderr and exit code 1 (usage errors:
+//! clap's message and exit code 2); never a panic trace.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use clap::{Parser, Subcommand};
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+
+use crate::env::{self, Env, EnvError, mujoco};
+use crate::rollout::{self, RolloutError, RolloutSpec};
+
+/// The log filter when `RUST_LOG` is unset. MuJoCo's own messages start at `error`:
+/// every load of Gymnasium's HalfCheetah/Ant/Humanoid XML warns that
+/// `settotalmass` is deprecated, which no user can act on. `RUST_LOG=warn` shows
+/// them (and MuJoCo's instability warnings) again.
+pub const DEFAULT_LOG_FILTER: &str = "warn,mujoco=error";
+
+/// `delayrl-env`: the Gymnasium-parity MuJoCo tasks of delayrl.
+#[derive(Debug, Parser)]
+#[command(name = "delayrl-env", version, about)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Cmd,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Cmd {
+    /// One line per task: id, observation and action dimension.
+    List,
+    /// Roll a task out with scripted actions, as JSON lines on stdout.
+    Rollout {
+        /// Task id, e.g. HalfCheetah-v4.
+        #[arg(long)]
+        env: String,
+        /// Seed of the reset.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// JSON file {"qpos": [...], "qvel": [...]} replacing the reset noise.
+        #[arg(long)]
+        init_state: Option<PathBuf>,
+        /// CSV file, one action per line.
+        #[arg(long)]
+        actions: PathBuf,
+        /// Steps to take at most (the actions repeat); default: one per action.
+        #[arg(long)]
+        steps: Option<usize>,
+    },
+    /// Env steps/s: bare mj_step loop vs the task's step (vs Gymnasium).
+    Bench {
+        /// Task id.
+        #[arg(long)]
+        env: String,
+        /// Steps per measurement.
+        #[arg(long, default_value_t = 20_000)]
+        steps: usize,
+        /// Measurement rounds; each reports its best round.
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        /// Also measure Gymnasium's own step rate, in the same run.
+        #[arg(long)]
+        gymnasium: bool,
+        /// Python with gymnasium installed (default: $DELAYRL_PYTHON, the project's .venv).
+        #[arg(long)]
+        python: Option<PathBuf>,
+    },
+    /// Every task under a uniform random policy: returns and env steps/s.
+    Report {
+        /// Episodes per task.
+        #[arg(long, default_value_t = 5)]
+        episodes: usize,
+        /// Base seed (episode k of a task resets with seed + k).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+/// Errors of the tool.
+#[derive(Debug, thiserror::Error)]
+pub enum CliError {
+    /// An environment error.
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// A rollout input or output error.
+    #[error(transparent)]
+    Rollout(#[from] RolloutError),
+    /// Writing to stdout failed.
+    #[error("cannot write output: {0}")]
+    Write(#[from] std::io::Error),
+    /// The Gymnasium measurement failed.
+    #[error("gymnasium benchmark failed: {0}")]
+    Gymnasium(String),
+}
+
+/// Runs the tool, writing results to `out`.
+pub fn run(cli: Cli, out: &mut dyn Write) -> Result<(), CliError> {
+    match cli.command {
+        Cmd::List => {
+            for task in env::TASKS {
+                writeln!(out, "{task}")?;
+            }
+            Ok(())
+        }
+        Cmd::Rollout {
+            env,
+            seed,
+            init_state,
+            actions,
+            steps,
+        } => {
+            let mut task = env::make(&env)?;
+            let spec = RolloutSpec {
+                seed,
+                init_state: init_state
+                    .as_deref()
+                    .map(rollout::read_init_state)
+                    .transpose()?,
+                actions: rollout::read_actions(&actions)?,
+                steps,
+                actions_path: actions,
+            };
+            rollout::rollout(&mut task, &spec, |line| {
+                serde_json::to_writer(&mut *out, line)?;
+                out.write_all(b"\n")
+            })?;
+            out.flush()?;
+            Ok(())
+        }
+        Cmd::Bench {
+            env,
+            steps,
+            rounds,
+            gymnasium,
+            python,
+        } => bench(
+            &env,
+            steps,
+            rounds.max(1),
+            gymnasium,
+            python.as_deref(),
+            out,
+        ),
+        Cmd::Report { episodes, seed } => report(episodes.max(1), seed, out),
+    }
+}
+
+/// A fixed table of uniform random actions, so every loop pays the same for them.
+fn action_table(space: &env::BoxSpace, seed: u64) -> Vec<Vec<f64>> {
+    let mut rng = Pcg64::seed_from_u64(seed);
+    (0..1000).map(|_| space.sample(&mut rng)).collect()
+}
+
+/// The episode starts of a task run: before step `i`, the physics state reset to.
+type Schedule = Vec<(usize, env::PhysicsState)>;
+
+/// Runs the task once, untimed, to record where its episodes start and from which
+/// state, so the bare loop can replay exactly the same physics.
+fn episode_schedule(id: &str, actions: &[Vec<f64>], steps: usize) -> Result<Schedule, EnvError> {
+    let mut env = env::make(id)?;
+    env.reset(Some(0))?;
+    let state = |env: &env::TimeLimit<Box<dyn Env>>| {
+        env.physics_state()
+            .expect("invariant: MuJoCo tasks expose their state")
+    };
+    let mut schedule = vec![(0, state(&env))];
+    for i in 0..steps {
+        let step = env.step(&actions[i % actions.len()])?;
+        if step.terminated || step.truncated {
+            env.reset(None)?;
+            schedule.push((i + 1, state(&env)));
+        }
+    }
+    Ok(schedule)
+}
+
+/// Steps/s of the bare loop: `ctrl = action`, `frame_skip` × `mj_step`, nothing
+/// else, except that it resets to the same states at the same steps as the task
+/// run did (`mj_resetData`, `qpos`/`qvel`, `mj_forward`), so both loops simulate the
+/// very same trajectory and the ratio is the task wrapper's own cost.
+fn bare_rate(
+    task: &env::TaskInfo,
+    actions: &[Vec<f64>],
+    steps: usize,
+    schedule: &Schedule,
+) -> Result<f64, EnvError> {
+    let model = mujoco::load_model(task.xml)?;
+    let mut data = mujoco_rs::prelude::MjData::new(model);
+    let mut resets = schedule.iter().peekable();
+    let start = Instant::now();
+    for i in 0..steps {
+        if let Some((_, state)) = resets.next_if(|(at, _)| *at == i) {
+            data.reset();
+            data.qpos_mut().copy_from_slice(&state.qpos);
+            data.qvel_mut().copy_from_slice(&state.qvel);
+            data.forward();
+        }
+        data.ctrl_mut().copy_from_slice(&actions[i % actions.len()]);
+        for _ in 0..task.frame_skip {
+            data.step();
+        }
+    }
+    Ok(steps as f64 / start.elapsed().as_secs_f64())
+}
+
+/// Steps/s of the task's `step` (with its time limit), resetting at episode ends.
+fn task_rate(id: &str, actions: &[Vec<f64>], steps: usize) -> Result<f64, EnvError> {
+    let mut env = env::make(id)?;
+    env.reset(Some(0))?;
+    let start = Instant::now();
+    for i in 0..steps {
+        let step = env.step(&actions[i % actions.len()])?;
+        if step.terminated || step.truncated {
+            env.reset(None)?;
+        }
+    }
+    Ok(steps as f64 / start.elapsed().as_secs_f64())
+}
+
+/// The project's Python: `--python`, else `$DELAYRL_PYTHON`, else the one the
+/// build saw, else `python3`.
+pub fn python_path(explicit: Option<&Path>) -> PathBuf {
+    explicit
+        .map(Path::to_path_buf)
+        .or_else(|| std::env::var_os("DELAYRL_PYTHON").map(PathBuf::from))
+        .or_else(|| option_env!("DELAYRL_PYTHON").map(PathBuf::from))
+        .unwrap_or_else(|| PathBuf::from("python3"))
+}
+
+/// The Gymnasium oracle script (`tests/gym_oracle.py`), embedded.
+pub const GYM_ORACLE: &str = include_str!("../../tests/gym_oracle.py");
+
+fn gymnasium_rate(python: &Path, id: &str, steps: usize) -> Result<f64, CliError> {
+    let output = Command::new(python)
+        .args(["-c", GYM_ORACLE, "bench", "--env", id, "--steps"])
+        .arg(steps.to_string())
+        .output()
+        .map_err(|e| CliError::Gymnasium(format!("cannot run {}: {e}", python.display())))?;
+    if !output.status.success() {
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        let last = stderr.lines().last().unwrap_or("no message");
+        return Err(CliError::Gymnasium(format!(
+            "{} exited with {}: {last}",
+            python.display(),
+            output.status
+        )));
+    }
+    let value: serde_json::Value = serde_json::from_slice(&output.stdout)
+        .map_err(|e| CliError::Gymnasium(format!("unreadable output: {e}")))?;
+    value["steps_per_s"]
+        .as_f64()
+        .ok_or_else(|| CliError::Gymnasium("output has no steps_per_s".into()))
+}
+
+fn bench(
+    id: &str,
+    steps: usize,
+    rounds: usize,
+    gymnasium: bool,
+    python: Option<&Path>,
+    out: &mut dyn Write,
+) -> Result<(), CliError> {
+    let task = env::task(id)?;
+    let actions = action_table(env::make(id)?.action_space(), 1);
+    let schedule = episode_schedule(id, &actions, steps)?;
+    // Warm up caches and the CPU clock, then alternate the loops round by round so
+    // drift on a noisy machine hits both alike; report each loop's best round.
+    bare_rate(task, &actions, steps / 10 + 1, &schedule)?;
+    task_rate(id, &actions, steps / 10 + 1)?;
+    let (mut bare, mut stepped) = (0.0f64, 0.0f64);
+    for _ in 0..rounds {
+        bare = bare.max(bare_rate(task, &actions, steps, &schedule)?);
+        stepped = stepped.max(task_rate(id, &actions, steps)?);
+    }
+    writeln!(
+        out,
+        "{id}: {steps} steps x {rounds} rounds (best), frame_skip {}, {} episode starts",
+        task.frame_skip,
+        schedule.len()
+    )?;
+    writeln!(out, "  bare mj_step loop     {bare:>10.0} steps/s")?;
+    writeln!(
+        out,
+        "  delayrl task step     {stepped:>10.0} steps/s   {:.3}x bare",
+        stepped / bare
+    )?;
+    if gymnasium {
+        let python = python_path(python);
+        let mut gym = 0.0f64;
+        for _ in 0..rounds {
+            gym = gym.max(gymnasium_rate(&python, id, steps)?);
+        }
+        writeln!(
+            out,
+            "  gymnasium (python)    {gym:>10.0} steps/s   task step is {:.2}x gymnasium",
+            stepped / gym
+        )?;
+    }
+    Ok(())
+}
+
+fn report(episodes: usize, seed: u64, out: &mut dyn Write) -> Result<(), CliError> {
+    writeln!(
+        out,
+        "delayrl-env report: {episodes} episodes per task, uniform random actions, seed {seed}"
+    )?;
+    writeln!(
+        out,
+        "{:<20} {:>4} {:>4} {:>12} {:>10} {:>8} {:>12}",
+        "task", "obs", "act", "return", "std", "length", "steps/s"
+    )?;
+    for task in env::TASKS {
+        let mut env = env::make(task.id)?;
+        let actions = action_table(env.action_space(), seed);
+        let mut returns = Vec::with_capacity(episodes);
+        let mut total_steps = 0usize;
+        let start = Instant::now();
+        for k in 0..episodes {
+            env.reset(Some(seed + k as u64))?;
+            let mut ret = 0.0;
+            for i in 0.. {
+                let step = env.step(&actions[(i + 37 * k) % actions.len()])?;
+                ret += step.reward;
+                total_steps += 1;
+                if step.terminated || step.truncated {
+                    break;
+                }
+            }
+            returns.push(ret);
+        }
+        let rate = total_steps as f64 / start.elapsed().as_secs_f64();
+        let n = returns.len() as f64;
+        let mean = returns.iter().sum::<f64>() / n;
+        let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
+        writeln!(
+            out,
+            "{:<20} {:>4} {:>4} {:>12.2} {:>10.2} {:>8.1} {:>12.0}",
+            task.id,
+            task.obs_dim,
+            task.action_dim,
+            mean,
+            std,
+            total_steps as f64 / n,
+            rate
+        )?;
+    }
+    Ok(())
+}

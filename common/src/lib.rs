@@ -1,0 +1,15 @@
+//! Code shared by the delayrl actor and learner.
+//!
+//! - [`env`]: the [`env::Env`] trait in Gymnasium's shape, the `TimeLimit` wrapper,
+//!   the task registry ([`env::make`]) and the MuJoCo `v4` tasks reimplemented on
+//!   mujoco-rs with step-by-step parity to Gymnasium, plus an env checker.
+//! - [`rollout`]: scripted rollouts as JSON lines (the `delayrl-env rollout` contract)
+//!   and the action / initial-state file formats they read.
+//! - [`cli`]: the `delayrl-env` tool (`list`, `rollout`, `bench`, `report`).
+//!
+//! Later issues add the delay and noise wrappers, vectorised envs, the transport
+//! traits and the wire conversions here.
+
+pub mod cli;
+pub mod env;
+pub mod rollout;

@@ -1,0 +1,309 @@
+//! The `delayrl-env` contract, run as a real process: outputs, and one clear error
+//! line (never a panic trace) for every kind of bad input.
+
+use std::fs;
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+use delayrl_common::env;
+use serde_json::Value;
+
+fn scratch(name: &str, contents: &str) -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("cli");
+    fs::create_dir_all(&dir).expect("scratch dir");
+    let path = dir.join(name);
+    fs::write(&path, contents).expect("write scratch file");
+    path
+}
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_delayrl-env"))
+        .args(args)
+        .output()
+        .expect("delayrl-env starts")
+}
+
+fn stdout_lines(out: &Output) -> Vec<Value> {
+    assert!(
+        out.status.success(),
+        "delayrl-env failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout.clone())
+        .expect("utf-8")
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("each line is JSON"))
+        .collect()
+}
+
+/// Asserts a failure with exactly one `error: …` line that contains `needle`.
+fn assert_clean_error(out: &Output, needle: &str) {
+    assert_eq!(out.status.code(), Some(1), "exit code");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "one error line, got: {stderr}");
+    assert!(lines[0].starts_with("error: "), "{stderr}");
+    assert!(
+        lines[0].contains(needle),
+        "expected '{needle}' in: {stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(out.stdout.is_empty(), "nothing on stdout on error");
+}
+
+#[test]
+fn list_prints_every_task() {
+    let out = run(&["list"]);
+    assert!(out.status.success());
+    let text = String::from_utf8(out.stdout).expect("utf-8");
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), env::TASKS.len());
+    for (line, task) in lines.iter().zip(env::TASKS) {
+        assert_eq!(
+            *line,
+            format!("{} obs={} act={}", task.id, task.obs_dim, task.action_dim)
+        );
+    }
+    assert!(text.contains("Ant-v4 obs=27 act=8"));
+    assert!(text.contains("Humanoid-v4 obs=376 act=17"));
+}
+
+#[test]
+fn rollout_lines_follow_the_contract() {
+    let actions = scratch("cheetah.csv", "0.1,0.2,0.3,-0.1,-0.2,-0.3\n1,1,1,1,1,1\n");
+    let out = run(&[
+        "rollout",
+        "--env",
+        "HalfCheetah-v4",
+        "--seed",
+        "4",
+        "--actions",
+        actions.to_str().expect("utf-8 path"),
+        "--steps",
+        "5",
+    ]);
+    let lines = stdout_lines(&out);
+    assert_eq!(lines.len(), 6, "reset line + 5 steps");
+    assert_eq!(lines[0]["t"], 0);
+    assert_eq!(lines[0]["reward"], 0.0);
+    assert!(lines[0].get("info").is_none(), "the reset line has no info");
+    for (t, line) in lines.iter().enumerate() {
+        assert_eq!(line["t"], t as u64);
+        assert_eq!(line["obs"].as_array().expect("obs").len(), 17);
+        assert_eq!(line["terminated"], false);
+        assert_eq!(line["truncated"], false);
+    }
+    let info = lines[1]["info"].as_object().expect("info");
+    let keys: Vec<&str> = info.keys().map(String::as_str).collect();
+    assert_eq!(
+        keys,
+        ["x_position", "x_velocity", "reward_run", "reward_ctrl"]
+    );
+    let ctrl = 0.1 * (0.01f64 + 0.04 + 0.09 + 0.01 + 0.04 + 0.09);
+    assert!((info["reward_ctrl"].as_f64().expect("number") + ctrl).abs() < 1e-12);
+
+    // The two actions repeat: step 3 applies action 1 again, step 4 action 2.
+    let expanded = scratch(
+        "cheetah-expanded.csv",
+        "0.1,0.2,0.3,-0.1,-0.2,-0.3\n1,1,1,1,1,1\n0.1,0.2,0.3,-0.1,-0.2,-0.3\n1,1,1,1,1,1\n0.1,0.2,0.3,-0.1,-0.2,-0.3\n",
+    );
+    let out = run(&[
+        "rollout",
+        "--env",
+        "HalfCheetah-v4",
+        "--seed",
+        "4",
+        "--actions",
+        expanded.to_str().expect("utf-8 path"),
+    ]);
+    assert_eq!(
+        stdout_lines(&out),
+        lines,
+        "repeating == writing the actions out"
+    );
+}
+
+#[test]
+fn rollout_stops_at_termination() {
+    let actions = scratch("hopper.csv", "1,-1,1\n-1,1,-1\n");
+    let out = run(&[
+        "rollout",
+        "--env",
+        "Hopper-v4",
+        "--actions",
+        actions.to_str().expect("utf-8 path"),
+        "--steps",
+        "1000",
+    ]);
+    let lines = stdout_lines(&out);
+    let last = lines.last().expect("lines");
+    assert_eq!(last["terminated"], true);
+    assert!(lines.len() < 1001, "stopped early, at t={}", last["t"]);
+    assert!(
+        lines[..lines.len() - 1]
+            .iter()
+            .all(|l| l["terminated"] == false)
+    );
+}
+
+#[test]
+fn init_state_replaces_the_reset_noise() {
+    let state = scratch(
+        "pendulum-state.json",
+        r#"{"qpos": [0.05, -0.01], "qvel": [0.125, 0.5]}"#,
+    );
+    let actions = scratch("pendulum.csv", "0.0\n");
+    let out = run(&[
+        "rollout",
+        "--env",
+        "InvertedPendulum-v4",
+        "--init-state",
+        state.to_str().expect("utf-8 path"),
+        "--actions",
+        actions.to_str().expect("utf-8 path"),
+    ]);
+    let lines = stdout_lines(&out);
+    assert_eq!(lines.len(), 2);
+    let obs: Vec<f64> = lines[0]["obs"]
+        .as_array()
+        .expect("obs")
+        .iter()
+        .map(|v| v.as_f64().expect("number"))
+        .collect();
+    assert_eq!(
+        obs,
+        [0.05, -0.01, 0.125, 0.5],
+        "obs = qpos ++ qvel, exactly"
+    );
+}
+
+#[test]
+fn bad_input_gives_one_clear_error() {
+    let good = scratch("good.csv", "0.0\n");
+    let good = good.to_str().expect("utf-8 path");
+    let wide = scratch("wide.csv", "0.0,0.5\n");
+    let text = scratch("text.csv", "0.0\nabc\n");
+    let nan = scratch("nan.csv", "0.0\nNaN\n");
+    let empty = scratch("empty.csv", "\n# nothing\n");
+    let bad_json = scratch("bad.json", r#"{"qpos": [0.0, 0.0], "qvel": "#);
+    let bad_width = scratch("width.json", r#"{"qpos": [0.0], "qvel": [0.0, 0.0]}"#);
+    let extra_key = scratch(
+        "extra.json",
+        r#"{"qpos": [0, 0], "qvel": [0, 0], "act": []}"#,
+    );
+    let p = |path: &PathBuf| path.to_str().expect("utf-8 path").to_owned();
+    let pendulum = |extra: &[&str]| {
+        let mut args = vec!["rollout", "--env", "InvertedPendulum-v4"];
+        args.extend_from_slice(extra);
+        run(&args)
+    };
+
+    assert_clean_error(
+        &run(&["rollout", "--env", "Pendulum-v9", "--actions", good]),
+        "unknown environment 'Pendulum-v9' (known: InvertedPendulum-v4, HalfCheetah-v4",
+    );
+    assert_clean_error(
+        &run(&["bench", "--env", "Nope-v0"]),
+        "unknown environment 'Nope-v0'",
+    );
+    assert_clean_error(
+        &pendulum(&["--actions", &p(&wide)]),
+        "wide.csv:1: 2 values, InvertedPendulum-v4 takes actions of 1",
+    );
+    assert_clean_error(
+        &pendulum(&["--actions", &p(&text)]),
+        "text.csv:2: value 1 ('abc') is not a number",
+    );
+    assert_clean_error(
+        &pendulum(&["--actions", &p(&nan)]),
+        "nan.csv:2: value 1 is NaN; actions must be finite",
+    );
+    assert_clean_error(&pendulum(&["--actions", &p(&empty)]), "no actions");
+    assert_clean_error(
+        &pendulum(&["--actions", "/nonexistent/actions.csv"]),
+        "cannot read /nonexistent/actions.csv",
+    );
+    assert_clean_error(
+        &pendulum(&["--actions", good, "--init-state", &p(&bad_json)]),
+        "bad.json: not an initial state",
+    );
+    assert_clean_error(
+        &pendulum(&["--actions", good, "--init-state", &p(&extra_key)]),
+        "unknown field `act`",
+    );
+    assert_clean_error(
+        &pendulum(&["--actions", good, "--init-state", &p(&bad_width)]),
+        "invalid qpos for InvertedPendulum-v4: 1 values, the model has 2",
+    );
+
+    // Usage errors are clap's: exit code 2, no panic.
+    let out = run(&["rollout", "--env", "InvertedPendulum-v4"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--actions"));
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("panicked"));
+}
+
+#[test]
+fn bench_prints_both_rates_and_their_ratio() {
+    let out = run(&[
+        "bench",
+        "--env",
+        "InvertedPendulum-v4",
+        "--steps",
+        "2000",
+        "--rounds",
+        "1",
+        "--gymnasium",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).expect("utf-8");
+    assert!(text.contains("bare mj_step loop"), "{text}");
+    assert!(text.contains("x bare"), "{text}");
+    assert!(text.contains("x gymnasium"), "{text}");
+}
+
+#[test]
+fn bench_reports_a_missing_python_cleanly() {
+    let out = run(&[
+        "bench",
+        "--env",
+        "InvertedPendulum-v4",
+        "--steps",
+        "100",
+        "--rounds",
+        "1",
+        "--gymnasium",
+        "--python",
+        "/nonexistent/python",
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("error: gymnasium benchmark failed: cannot run /nonexistent/python"));
+}
+
+#[test]
+fn report_covers_every_task() {
+    let out = run(&["report", "--episodes", "1"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).expect("utf-8");
+    for task in env::TASKS {
+        let row = text
+            .lines()
+            .find(|l| l.starts_with(task.id))
+            .unwrap_or_else(|| panic!("no row for {}: {text}", task.id));
+        let cols: Vec<&str> = row.split_whitespace().collect();
+        assert_eq!(cols.len(), 7, "{row}");
+        let ret: f64 = cols[3].parse().expect("return is a number");
+        let len: f64 = cols[5].parse().expect("length is a number");
+        assert!(ret.is_finite());
+        assert!((1.0..=1000.0).contains(&len), "{row}");
+    }
+}

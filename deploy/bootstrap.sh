@@ -1,0 +1,92 @@
+#!/usr/bin/env bash
+# delayrl bootstrap: everything a fresh machine needs before any `cargo` command.
+#
+#   deploy/bootstrap.sh          # lean CPU libtorch (default)
+#   deploy/bootstrap.sh --cuda   # full CUDA torch wheel set, for GPU hosts
+#
+# It creates the project-local Python environment `.venv/` (pinned torch, mujoco and
+# gymnasium wheels from PyPI), and `.deps/` with three stable links that
+# `.cargo/config.toml` points every cargo command at:
+#   .deps/libtorch   -> the torch package (LIBTORCH for tch)
+#   .deps/mujoco     -> a folder holding libmujoco.so (MUJOCO_DYNAMIC_LINK_DIR)
+#   .deps/gym-assets -> gymnasium/envs/mujoco/assets (the MJCF models, never copied)
+# Idempotent: when everything is in place it returns in well under a second.
+set -euo pipefail
+
+TORCH_VERSION=2.13.0
+CUDA_RUNTIME=13.0.96
+CUDA_CUPTI=13.0.85
+MUJOCO_VERSION=3.17.0
+GYMNASIUM_VERSION=1.4.0
+
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+venv="$root/.venv"
+deps="$root/.deps"
+flavour=cpu
+for arg in "$@"; do
+  case "$arg" in
+    --cuda) flavour=cuda ;;
+    -h|--help) sed -n '2,14p' "${BASH_SOURCE[0]}"; exit 0 ;;
+    *) echo "bootstrap: unknown option '$arg' (known: --cuda)" >&2; exit 2 ;;
+  esac
+done
+
+stamp="$deps/.bootstrap-$flavour-torch$TORCH_VERSION-mujoco$MUJOCO_VERSION-gym$GYMNASIUM_VERSION"
+if [ -f "$stamp" ] && [ -e "$deps/libtorch/lib/libtorch_cpu.so" ] \
+   && [ -e "$deps/mujoco/libmujoco.so" ] && [ -e "$deps/gym-assets/half_cheetah.xml" ]; then
+  exit 0
+fi
+
+log() { echo "bootstrap: $*" >&2; }
+
+# System packages: a C/C++ toolchain (torch-sys's shim, mujoco-rs) and Python with venv.
+need_apt=()
+command -v cc >/dev/null 2>&1 || need_apt+=(gcc)
+command -v c++ >/dev/null 2>&1 || need_apt+=(g++)
+command -v python3 >/dev/null 2>&1 || need_apt+=(python3 python3-venv python3-pip)
+if command -v python3 >/dev/null 2>&1 && ! python3 -c 'import venv, ensurepip' >/dev/null 2>&1; then
+  need_apt+=(python3-venv)
+fi
+if [ ${#need_apt[@]} -gt 0 ]; then
+  log "installing system packages: ${need_apt[*]}"
+  if [ "$(id -u)" -eq 0 ]; then sudo=""; else sudo="sudo"; fi
+  $sudo apt-get update -q
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -q "${need_apt[@]}"
+fi
+
+if [ ! -x "$venv/bin/python" ]; then
+  log "creating $venv"
+  python3 -m venv "$venv"
+fi
+py="$venv/bin/python"
+pip=("$py" -m pip install --disable-pip-version-check -q)
+
+# gymnasium and mujoco first: torch goes in last with --no-deps (lean flavour), so
+# pip has no reason to complain about the CUDA wheels the lean set leaves out.
+log "installing mujoco==$MUJOCO_VERSION gymnasium[mujoco]==$GYMNASIUM_VERSION"
+"${pip[@]}" "mujoco==$MUJOCO_VERSION" "gymnasium[mujoco]==$GYMNASIUM_VERSION"
+if [ "$flavour" = cuda ]; then
+  log "installing torch==$TORCH_VERSION with its CUDA dependencies"
+  "${pip[@]}" "torch==$TORCH_VERSION"
+else
+  log "installing lean CPU torch==$TORCH_VERSION (libtorch for tch, no CUDA libraries)"
+  "${pip[@]}" --no-deps "torch==$TORCH_VERSION" \
+    "nvidia-cuda-runtime==$CUDA_RUNTIME" "nvidia-cuda-cupti==$CUDA_CUPTI"
+fi
+
+site="$("$py" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
+[ -e "$site/torch/lib/libtorch_cpu.so" ] || { log "torch wheel has no lib/libtorch_cpu.so under $site/torch"; exit 1; }
+[ -e "$site/mujoco/libmujoco.so.$MUJOCO_VERSION" ] || { log "mujoco wheel has no libmujoco.so.$MUJOCO_VERSION"; exit 1; }
+assets="$site/gymnasium/envs/mujoco/assets"
+[ -e "$assets/half_cheetah.xml" ] || { log "gymnasium has no MuJoCo assets at $assets"; exit 1; }
+
+# mujoco-rs wants an unversioned libmujoco.so in MUJOCO_DYNAMIC_LINK_DIR.
+ln -sf "libmujoco.so.$MUJOCO_VERSION" "$site/mujoco/libmujoco.so"
+
+mkdir -p "$deps"
+ln -sfn "$site/torch" "$deps/libtorch"
+ln -sfn "$site/mujoco" "$deps/mujoco"
+ln -sfn "$assets" "$deps/gym-assets"
+rm -f "$deps"/.bootstrap-*
+touch "$stamp"
+log "ready: LIBTORCH=$deps/libtorch MUJOCO_DYNAMIC_LINK_DIR=$deps/mujoco assets=$deps/gym-assets"

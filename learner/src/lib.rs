@@ -1,0 +1,47 @@
+//! The delayrl learner.
+//!
+//! This crate will own the learner process: ingest of actor records, time
+//! reconciliation (joining every action with the true state it acted on, rebuilt
+//! from packets by `origin_step`), the replay buffer, the asymmetric actor-critic
+//! trainers on tch/libtorch (SAC, TD3, DDPG and every method row of the design),
+//! the versioned policy store and its broadcast, and the gRPC services.
+//!
+//! Today it holds only the libtorch link check that proves the build set-up
+//! (`LIBTORCH`, rpath) works; training arrives with the learner-core issue.
+
+/// What the linked libtorch offers: the version tch was built for, whether CUDA is
+/// usable, and the number of intra-op threads.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TorchInfo {
+    /// `cuda` when at least one CUDA device is usable, `cpu` otherwise.
+    pub device: &'static str,
+    /// libtorch's intra-op thread count.
+    pub threads: i32,
+}
+
+/// Probes the linked libtorch.
+pub fn torch_info() -> TorchInfo {
+    let device = if tch::Cuda::is_available() {
+        "cuda"
+    } else {
+        "cpu"
+    };
+    TorchInfo {
+        device,
+        threads: tch::get_num_threads(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use tch::{Kind, Tensor};
+
+    #[test]
+    fn libtorch_links_and_computes() {
+        let a = Tensor::from_slice(&[1.0f64, 2.0, 3.0]);
+        let b = Tensor::from_slice(&[4.0f64, 5.0, 6.0]);
+        let dot = a.dot(&b).to_kind(Kind::Double).double_value(&[]);
+        assert_eq!(dot, 32.0);
+        assert!(super::torch_info().threads >= 1);
+    }
+}
