@@ -3,11 +3,16 @@
 //! The interface is a contract other checks rely on (see the README):
 //!
 //! - `delayrl-env list` — one line per task: `id obs=N act=M`.
-//! - `delayrl-env rollout --env ID [--seed N] [--init-state FILE] --actions FILE [--steps N]`
-//!   — JSON lines on stdout (see [`crate::rollout`]).
-//! - `delayrl-env bench --env ID [--steps N] [--gymnasium] [--python PATH]` — env
-//!   steps/s of a bare mujoco-rs `mj_step` loop and of the task's `step`, side by
-//!   side with their ratio, and optionally of Gymnasium's own step in the same run.
+//! - `delayrl-env rollout --env ID [--seed N] [--init-state FILE] --actions FILE [--steps N]
+//!   [WRAPPERS]` — JSON lines on stdout (see [`crate::rollout`]).
+//! - `delayrl-env bench --env ID [--steps N] [--gymnasium] [--python PATH] [WRAPPERS]` —
+//!   env steps/s of a bare mujoco-rs `mj_step` loop and of the task's `step`, side by
+//!   side with their ratio; with wrapper options, of the whole delayed stack too; and
+//!   optionally of Gymnasium's own step, all in the same run.
+//!
+//! `WRAPPERS`: `--delay fixed:T|unfixed:T`, `--action-delay K`, `--start
+//! repeat-first|zeros`, `--obs-noise S`, `--noisy-action S`, `--sticky-action P`,
+//! `--wrapper-seed N` (see [`crate::spec`]).
 //! - `delayrl-env report [--episodes N] [--seed N]` — every task under a uniform
 //!   random policy: mean return, episode length and env steps/s.
 //!
@@ -23,8 +28,10 @@ use clap::{Parser, Subcommand};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
+use crate::delay::StartPolicy;
 use crate::env::{self, Env, EnvError, mujoco};
 use crate::rollout::{self, RolloutError, RolloutSpec};
+use crate::spec::{DelaySpec, EnvSpec, SpecError};
 
 /// The log filter when `RUST_LOG` is unset. MuJoCo's own messages start at `error`:
 /// every load of Gymnasium's HalfCheetah/Ant/Humanoid XML warns that
@@ -63,6 +70,9 @@ pub enum Cmd {
         /// Steps to take at most (the actions repeat); default: one per action.
         #[arg(long)]
         steps: Option<usize>,
+        /// Delay and noise wrappers.
+        #[command(flatten)]
+        wrappers: WrapperArgs,
     },
     /// Env steps/s: bare mj_step loop vs the task's step (vs Gymnasium).
     Bench {
@@ -81,6 +91,9 @@ pub enum Cmd {
         /// Python with gymnasium installed (default: $DELAYRL_PYTHON, the project's .venv).
         #[arg(long)]
         python: Option<PathBuf>,
+        /// Delay and noise wrappers: when any is set, the delayed stack is measured too.
+        #[command(flatten)]
+        wrappers: WrapperArgs,
     },
     /// Every task under a uniform random policy: returns and env steps/s.
     Report {
@@ -91,6 +104,83 @@ pub enum Cmd {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+}
+
+/// The delay and noise wrapper options, shared by `rollout` and `bench`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct WrapperArgs {
+    /// Observation delay: fixed:T or unfixed:T.
+    #[arg(long, default_value = "fixed:0")]
+    pub delay: String,
+    /// Action delay in steps.
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
+    pub action_delay: i64,
+    /// What the agent sees before the first packet: repeat-first or zeros.
+    #[arg(long, default_value = "repeat-first")]
+    pub start: String,
+    /// σ of Gaussian observation noise.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub obs_noise: f64,
+    /// σ of action noise, relative to the action half-range.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub noisy_action: f64,
+    /// Probability of applying the previous action again.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub sticky_action: f64,
+    /// Seed of the wrappers' random streams (delay walk, noise, stickiness).
+    #[arg(long, default_value_t = 0)]
+    pub wrapper_seed: u64,
+}
+
+impl WrapperArgs {
+    /// Whether any wrapper is active.
+    pub fn any(&self) -> bool {
+        self.delay != "fixed:0"
+            || self.action_delay != 0
+            || self.obs_noise != 0.0
+            || self.noisy_action != 0.0
+            || self.sticky_action != 0.0
+    }
+
+    /// The validated spec of task `id` with these wrappers; errors name the flag.
+    pub fn spec(&self, id: &str) -> Result<EnvSpec, CliError> {
+        let flag = |e: SpecError| {
+            let flag = match e.field.as_str() {
+                "id" => "--env",
+                "delay" | "delay.max" => "--delay",
+                "action_delay" => "--action-delay",
+                "obs_noise" => "--obs-noise",
+                "noisy_action" => "--noisy-action",
+                "sticky_action" => "--sticky-action",
+                _ => "options",
+            };
+            CliError::Flag {
+                flag,
+                reason: e.reason,
+            }
+        };
+        let delay: DelaySpec = self.delay.parse().map_err(flag)?;
+        let start: StartPolicy = self.start.parse().map_err(|reason| CliError::Flag {
+            flag: "--start",
+            reason,
+        })?;
+        let action_delay = u32::try_from(self.action_delay).map_err(|_| CliError::Flag {
+            flag: "--action-delay",
+            reason: format!("must be ≥ 0, got {}", self.action_delay),
+        })?;
+        EnvSpec {
+            id: id.to_owned(),
+            delay,
+            action_delay,
+            obs_noise: self.obs_noise,
+            noisy_action: self.noisy_action,
+            sticky_action: self.sticky_action,
+            start,
+            default_action: None,
+        }
+        .validated()
+        .map_err(flag)
+    }
 }
 
 /// Errors of the tool.
@@ -108,6 +198,14 @@ pub enum CliError {
     /// The Gymnasium measurement failed.
     #[error("gymnasium benchmark failed: {0}")]
     Gymnasium(String),
+    /// A command-line option has a bad value.
+    #[error("{flag}: {reason}")]
+    Flag {
+        /// The option.
+        flag: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
 }
 
 /// Runs the tool, writing results to `out`.
@@ -125,8 +223,11 @@ pub fn run(cli: Cli, out: &mut dyn Write) -> Result<(), CliError> {
             init_state,
             actions,
             steps,
+            wrappers,
         } => {
-            let mut task = env::make(&env)?;
+            // The id first: an unknown task is the error to report, whatever else is wrong.
+            env::task(&env)?;
+            let mut task = wrappers.spec(&env)?.build(wrappers.wrapper_seed)?;
             let spec = RolloutSpec {
                 seed,
                 init_state: init_state
@@ -150,14 +251,23 @@ pub fn run(cli: Cli, out: &mut dyn Write) -> Result<(), CliError> {
             rounds,
             gymnasium,
             python,
-        } => bench(
-            &env,
-            steps,
-            rounds.max(1),
-            gymnasium,
-            python.as_deref(),
-            out,
-        ),
+            wrappers,
+        } => {
+            env::task(&env)?;
+            let stack = if wrappers.any() {
+                Some((wrappers.spec(&env)?, wrappers.wrapper_seed))
+            } else {
+                None
+            };
+            let opts = BenchOptions {
+                steps,
+                rounds: rounds.max(1),
+                gymnasium,
+                python,
+                stack,
+            };
+            bench(&env, &opts, out)
+        }
         Cmd::Report { episodes, seed } => report(episodes.max(1), seed, out),
     }
 }
@@ -220,6 +330,19 @@ fn bare_rate(
     Ok(steps as f64 / start.elapsed().as_secs_f64())
 }
 
+/// A one-line description of a spec's wrappers.
+fn describe(spec: &EnvSpec) -> String {
+    format!(
+        "delay {}, action delay {}, obs noise {}, noisy action {}, sticky {}, start {}",
+        spec.delay,
+        spec.action_delay,
+        spec.obs_noise,
+        spec.noisy_action,
+        spec.sticky_action,
+        spec.start
+    )
+}
+
 /// Steps/s of the task's `step` (with its time limit), resetting at episode ends.
 fn task_rate(id: &str, actions: &[Vec<f64>], steps: usize) -> Result<f64, EnvError> {
     let mut env = env::make(id)?;
@@ -269,14 +392,38 @@ fn gymnasium_rate(python: &Path, id: &str, steps: usize) -> Result<f64, CliError
         .ok_or_else(|| CliError::Gymnasium("output has no steps_per_s".into()))
 }
 
-fn bench(
-    id: &str,
+/// Steps/s of the whole delayed stack of `spec`, resetting at episode ends.
+fn stack_rate(
+    spec: &EnvSpec,
+    seed: u64,
+    actions: &[Vec<f64>],
+    steps: usize,
+) -> Result<f64, EnvError> {
+    let mut env = spec.build(seed)?;
+    env.reset(Some(0))?;
+    let start = Instant::now();
+    for i in 0..steps {
+        let step = env.step(&actions[i % actions.len()])?;
+        if step.done() {
+            env.reset(None)?;
+        }
+    }
+    Ok(steps as f64 / start.elapsed().as_secs_f64())
+}
+
+/// What `bench` measures.
+#[derive(Debug)]
+struct BenchOptions {
     steps: usize,
     rounds: usize,
     gymnasium: bool,
-    python: Option<&Path>,
-    out: &mut dyn Write,
-) -> Result<(), CliError> {
+    python: Option<PathBuf>,
+    /// The delayed stack to measure as well, with its wrapper seed.
+    stack: Option<(EnvSpec, u64)>,
+}
+
+fn bench(id: &str, opts: &BenchOptions, out: &mut dyn Write) -> Result<(), CliError> {
+    let &BenchOptions { steps, rounds, .. } = opts;
     let task = env::task(id)?;
     let actions = action_table(env::make(id)?.action_space(), 1);
     let schedule = episode_schedule(id, &actions, steps)?;
@@ -284,10 +431,13 @@ fn bench(
     // drift on a noisy machine hits both alike; report each loop's best round.
     bare_rate(task, &actions, steps / 10 + 1, &schedule)?;
     task_rate(id, &actions, steps / 10 + 1)?;
-    let (mut bare, mut stepped) = (0.0f64, 0.0f64);
+    let (mut bare, mut stepped, mut stacked) = (0.0f64, 0.0f64, 0.0f64);
     for _ in 0..rounds {
         bare = bare.max(bare_rate(task, &actions, steps, &schedule)?);
         stepped = stepped.max(task_rate(id, &actions, steps)?);
+        if let Some((spec, seed)) = &opts.stack {
+            stacked = stacked.max(stack_rate(spec, *seed, &actions, steps)?);
+        }
     }
     writeln!(
         out,
@@ -301,8 +451,16 @@ fn bench(
         "  delayrl task step     {stepped:>10.0} steps/s   {:.3}x bare",
         stepped / bare
     )?;
-    if gymnasium {
-        let python = python_path(python);
+    if let Some((spec, _)) = &opts.stack {
+        writeln!(
+            out,
+            "  delayed stack         {stacked:>10.0} steps/s   {:.3}x task step ({})",
+            stacked / stepped,
+            describe(spec)
+        )?;
+    }
+    if opts.gymnasium {
+        let python = python_path(opts.python.as_deref());
         let mut gym = 0.0f64;
         for _ in 0..rounds {
             gym = gym.max(gymnasium_rate(&python, id, steps)?);

@@ -19,6 +19,7 @@ pub mod inverted_pendulum;
 pub mod mujoco;
 pub mod space;
 pub mod walker2d;
+pub mod wrappers;
 
 use std::fmt;
 
@@ -66,8 +67,8 @@ pub enum EnvError {
     /// An action of the wrong width.
     #[error("action has {got} values, {id} takes {expected}")]
     ActionWidth {
-        /// The task id.
-        id: &'static str,
+        /// The env id.
+        id: String,
         /// The action-space dimension.
         expected: usize,
         /// The width given.

@@ -11,5 +11,8 @@
 //! traits and the wire conversions here.
 
 pub mod cli;
+pub mod delay;
 pub mod env;
 pub mod rollout;
+pub mod spec;
+pub mod vec_env;

@@ -6,9 +6,16 @@
 //! Output: one [`RolloutLine`] per reset and per step, as JSON lines:
 //!
 //! ```text
-//! {"t":0,"obs":[...],"reward":0.0,"terminated":false,"truncated":false}
-//! {"t":1,"obs":[...],"reward":...,"terminated":...,"truncated":...,"info":{...}}
+//! {"t":0,"obs":[...],"reward":0.0,"terminated":false,"truncated":false,"delay":0,"true_obs":[...],"packets":[...]}
+//! {"t":1,"obs":[...],"reward":...,"terminated":...,"truncated":...,"info":{...},"delay":...,"true_obs":[...],"packets":[...]}
 //! ```
+//!
+//! The env is the whole delayed stack of an [`EnvSpec`](crate::spec::EnvSpec): `obs` is
+//! what the agent sees (`õ_t`), `delay` is `δ_t`, `true_obs` the true state
+//! (diagnostic), `packets` the packets that arrived at that step as
+//! `{"origin_step": k, "obs": [...]}`; the final line (the episode's end, or the last
+//! step asked for) carries every packet still in flight. `reward` and `info` are the env's for the step. With no delay and no noise
+//! the lines are exactly the bare task's, with `true_obs == obs` and one packet each.
 //!
 //! Numbers are written in the shortest form that reads back to the same `f64`
 //! (so no precision is lost); a non-finite number is written as `null`. The rollout
@@ -19,6 +26,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
+use crate::delay::{Delayed, DelayedStep};
 use crate::env::{Env, EnvError, Info, PhysicsState};
 
 /// Errors of reading rollout inputs and running a rollout.
@@ -177,6 +185,45 @@ pub struct RolloutLine {
     /// The step's info; absent on the reset line.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub info: Option<Info>,
+    /// `δ_t`.
+    pub delay: u32,
+    /// The true state `s_t` (diagnostic).
+    pub true_obs: Vec<f64>,
+    /// Packets that arrived at this step.
+    pub packets: Vec<PacketLine>,
+}
+
+/// A packet as a rollout line shows it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PacketLine {
+    /// The step whose state it carries.
+    pub origin_step: u64,
+    /// The observation.
+    pub obs: Vec<f64>,
+}
+
+impl RolloutLine {
+    fn new(t: u64, step: DelayedStep, info: Option<Info>) -> Self {
+        let diagnostic = step.diagnostic().clone();
+        Self {
+            t,
+            obs: step.obs,
+            reward: diagnostic.reward,
+            terminated: step.terminated,
+            truncated: step.truncated,
+            info,
+            delay: step.delay,
+            true_obs: diagnostic.true_obs,
+            packets: step
+                .packets
+                .into_iter()
+                .map(|p| PacketLine {
+                    origin_step: p.origin_step,
+                    obs: p.obs,
+                })
+                .collect(),
+        }
+    }
 }
 
 /// What to roll out.
@@ -195,8 +242,8 @@ pub struct RolloutSpec {
 }
 
 /// Runs a rollout, handing each line to `emit` as soon as it exists.
-pub fn rollout(
-    env: &mut dyn Env,
+pub fn rollout<E: Env>(
+    env: &mut Delayed<E>,
     spec: &RolloutSpec,
     mut emit: impl FnMut(&RolloutLine) -> std::io::Result<()>,
 ) -> Result<(), RolloutError> {
@@ -215,33 +262,24 @@ pub fn rollout(
             path: spec.actions_path.clone(),
         });
     }
-    let (obs, _) = env.reset(Some(spec.seed))?;
-    let obs = match &spec.init_state {
-        Some(state) => env.reset_to(state)?.0,
-        None => obs,
-    };
-    emit(&RolloutLine {
-        t: 0,
-        obs,
-        reward: 0.0,
-        terminated: false,
-        truncated: false,
-        info: None,
-    })
-    .map_err(RolloutError::Write)?;
+    let mut start = env.reset(Some(spec.seed))?;
+    if let Some(state) = &spec.init_state {
+        start = env.reset_to(state)?;
+    }
     let steps = spec.steps.unwrap_or(spec.actions.len());
+    if steps == 0 {
+        start.packets.extend(env.flush());
+    }
+    emit(&RolloutLine::new(0, start, None)).map_err(RolloutError::Write)?;
     for (t, action) in (1..=steps as u64).zip(spec.actions.iter().cycle()) {
-        let step = env.step(&action.values)?;
-        let done = step.terminated || step.truncated;
-        emit(&RolloutLine {
-            t,
-            obs: step.obs,
-            reward: step.reward,
-            terminated: step.terminated,
-            truncated: step.truncated,
-            info: Some(step.info),
-        })
-        .map_err(RolloutError::Write)?;
+        let mut step = env.step(&action.values)?;
+        let done = step.done();
+        if t == steps as u64 && !done {
+            // The last line asked for: what is still in flight is delivered with it.
+            step.packets.extend(env.flush());
+        }
+        let info = step.diagnostic().info.clone();
+        emit(&RolloutLine::new(t, step, Some(info))).map_err(RolloutError::Write)?;
         if done {
             break;
         }
@@ -297,11 +335,17 @@ mod tests {
             terminated: false,
             truncated: false,
             info: None,
+            delay: 2,
+            true_obs: vec![0.5],
+            packets: vec![PacketLine {
+                origin_step: 0,
+                obs: vec![0.25],
+            }],
         };
         let text = serde_json::to_string(&line).expect("serialises");
         assert_eq!(
             text,
-            r#"{"t":0,"obs":[0.1,0.3333333333333333,null],"reward":0.0,"terminated":false,"truncated":false}"#
+            r#"{"t":0,"obs":[0.1,0.3333333333333333,null],"reward":0.0,"terminated":false,"truncated":false,"delay":2,"true_obs":[0.5],"packets":[{"origin_step":0,"obs":[0.25]}]}"#
         );
     }
 }

@@ -307,3 +307,179 @@ fn report_covers_every_task() {
         assert!((1.0..=1000.0).contains(&len), "{row}");
     }
 }
+
+fn floats(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .expect("array")
+        .iter()
+        .map(|x| x.as_f64().expect("number"))
+        .collect()
+}
+
+/// Every packet of a rollout, in the order delivered: (origin_step, obs).
+fn delivered(lines: &[Value]) -> Vec<(u64, Vec<f64>)> {
+    lines
+        .iter()
+        .flat_map(|l| l["packets"].as_array().expect("packets").clone())
+        .map(|p| {
+            (
+                p["origin_step"].as_u64().expect("origin"),
+                floats(&p["obs"]),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn delayed_rollout_lines() {
+    let actions = scratch("cheetah-delay.csv", "0.3,-0.2,0.1,0.5,-0.5,0.0\n");
+    let a = actions.to_str().expect("utf-8 path");
+    let base = [
+        "rollout",
+        "--env",
+        "HalfCheetah-v4",
+        "--actions",
+        a,
+        "--steps",
+        "10",
+    ];
+    let fixed = stdout_lines(&run(&[&base[..], &["--delay", "fixed:3"]].concat()));
+    assert_eq!(fixed.len(), 11);
+    let truth: Vec<Vec<f64>> = fixed.iter().map(|l| floats(&l["true_obs"])).collect();
+    for (t, line) in fixed.iter().enumerate() {
+        assert_eq!(line["delay"], 3);
+        let expected = if t >= 3 { &truth[t - 3] } else { &truth[0] };
+        assert_eq!(
+            &floats(&line["obs"]),
+            expected,
+            "t={t}: õ_t = s_(t-3), s_0 before"
+        );
+    }
+    // Every sensed state exactly once, in order; the last line flushes the rest.
+    let packets = delivered(&fixed);
+    assert_eq!(
+        packets.iter().map(|p| p.0).collect::<Vec<_>>(),
+        (0..=10).collect::<Vec<_>>()
+    );
+    for (origin, obs) in &packets {
+        assert_eq!(obs, &truth[*origin as usize]);
+    }
+    assert_eq!(
+        fixed[10]["packets"].as_array().expect("packets").len(),
+        4,
+        "s_7..s_10"
+    );
+
+    // The true states do not depend on the delay; the zeros start shows zeros.
+    let zeros = stdout_lines(&run(&[
+        &base[..],
+        &["--delay", "fixed:3", "--start", "zeros"],
+    ]
+    .concat()));
+    for (t, line) in zeros.iter().enumerate() {
+        assert_eq!(floats(&line["true_obs"]), truth[t]);
+        if t < 3 {
+            assert!(floats(&line["obs"]).iter().all(|v| *v == 0.0), "t={t}");
+        }
+    }
+
+    let unfixed = stdout_lines(&run(&[
+        &base[..],
+        &["--delay", "unfixed:4", "--wrapper-seed", "9"],
+    ]
+    .concat()));
+    let delays: Vec<u64> = unfixed
+        .iter()
+        .map(|l| l["delay"].as_u64().expect("delay"))
+        .collect();
+    assert_eq!(delays[0], 4);
+    assert!(delays.iter().all(|d| *d <= 4));
+    assert!(
+        delays.windows(2).all(|w| w[0].abs_diff(w[1]) <= 1),
+        "{delays:?}"
+    );
+    let origins: Vec<u64> = delivered(&unfixed).iter().map(|p| p.0).collect();
+    assert_eq!(origins, (0..=10).collect::<Vec<_>>());
+
+    // No options: exactly the undelayed lines.
+    let plain = stdout_lines(&run(&base));
+    for (t, line) in plain.iter().enumerate() {
+        assert_eq!(line["delay"], 0);
+        assert_eq!(line["obs"], line["true_obs"]);
+        assert_eq!(floats(&line["obs"]), truth[t]);
+    }
+}
+
+#[test]
+fn bad_wrapper_options_give_one_clear_error() {
+    let actions = scratch("pendulum-opts.csv", "0.0\n");
+    let a = actions.to_str().expect("utf-8 path");
+    let cases: [(&[&str], &str); 8] = [
+        (
+            &["--delay", "fixed:-1"],
+            "--delay: must be between 0 and 1000 steps, got -1",
+        ),
+        (
+            &["--delay", "slow:2"],
+            "--delay: 'slow:2' is not fixed:T or unfixed:T",
+        ),
+        (
+            &["--action-delay", "-2"],
+            "--action-delay: must be ≥ 0, got -2",
+        ),
+        (
+            &["--sticky-action", "1.5"],
+            "--sticky-action: is a probability, must be in [0, 1], got 1.5",
+        ),
+        (
+            &["--obs-noise", "-1"],
+            "--obs-noise: must be a finite number ≥ 0, got -1",
+        ),
+        (
+            &["--noisy-action", "nan"],
+            "--noisy-action: must be a finite number ≥ 0, got NaN",
+        ),
+        (
+            &["--start", "late"],
+            "--start: 'late' is not repeat-first or zeros",
+        ),
+        (
+            &["--delay", "unfixed:2000"],
+            "--delay: must be between 0 and 1000 steps, got 2000",
+        ),
+    ];
+    for (extra, message) in cases {
+        let args = [
+            &["rollout", "--env", "InvertedPendulum-v4", "--actions", a][..],
+            extra,
+        ]
+        .concat();
+        assert_clean_error(&run(&args), message);
+    }
+}
+
+#[test]
+fn bench_measures_the_delayed_stack() {
+    let out = run(&[
+        "bench",
+        "--env",
+        "InvertedPendulum-v4",
+        "--steps",
+        "2000",
+        "--rounds",
+        "1",
+        "--delay",
+        "fixed:8",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).expect("utf-8");
+    let line = text
+        .lines()
+        .find(|l| l.contains("delayed stack"))
+        .unwrap_or_else(|| panic!("no stack line: {text}"));
+    assert!(line.contains("x task step (delay fixed:8"), "{line}");
+}

@@ -1,4 +1,5 @@
 //! delayrl's integration tests: one binary, one module per area.
 
+mod delay;
 mod env_check;
 mod parity;

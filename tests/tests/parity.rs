@@ -10,8 +10,9 @@
 use std::fs;
 use std::path::PathBuf;
 
-use delayrl_common::env::{self, Env, PhysicsState};
+use delayrl_common::env::{self, PhysicsState};
 use delayrl_common::rollout::{self, ActionLine, RolloutSpec};
+use delayrl_common::spec::EnvSpec;
 use delayrl_tests::oracle;
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
@@ -159,7 +160,11 @@ fn scratch_dir() -> PathBuf {
 
 fn run_case(case: &Case) -> (usize, Worst) {
     let name = format!("{}-{}", case.id, case.seed);
-    let mut ours = env::make(case.id).expect("task builds");
+    // The whole delayed stack with no delay and no noise: it must be the bare task.
+    let mut ours = EnvSpec::plain(case.id)
+        .expect("valid id")
+        .build(0)
+        .expect("task builds");
 
     // The initial state: delayrl's own seeded reset, optionally kicked.
     ours.reset(Some(case.seed)).expect("reset");
@@ -223,6 +228,13 @@ fn run_case(case: &Case) -> (usize, Worst) {
     for (ours, gym) in lines.iter().zip(&gym) {
         let at = format!("{name} t={}", ours["t"]);
         worst.merge(compare(ours, gym, &at));
+        // Undelayed: the agent sees the true state, which arrives as this step's packet.
+        assert_eq!(ours["delay"], 0, "{at}");
+        assert_eq!(ours["true_obs"], ours["obs"], "{at}");
+        let packets = ours["packets"].as_array().expect("packets");
+        assert_eq!(packets.len(), 1, "{at}");
+        assert_eq!(packets[0]["origin_step"], ours["t"], "{at}");
+        assert_eq!(packets[0]["obs"], ours["obs"], "{at}");
     }
     let last = lines.last().expect("at least the reset line");
     let ended = match case.ending {

@@ -324,7 +324,7 @@ impl<T: Task> Env for MujocoEnv<T> {
         }
         if action.len() != T::ACTION_DIM {
             return Err(EnvError::ActionWidth {
-                id: T::ID,
+                id: T::ID.to_owned(),
                 expected: T::ACTION_DIM,
                 got: action.len(),
             });
