@@ -13,6 +13,7 @@
 pub mod cli;
 pub mod delay;
 pub mod env;
+pub mod record;
 pub mod rollout;
 pub mod spec;
 pub mod vec_env;

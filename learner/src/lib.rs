@@ -1,13 +1,10 @@
 //! The delayrl learner.
 //!
-//! This crate will own the learner process: ingest of actor records, time
-//! reconciliation (joining every action with the true state it acted on, rebuilt
-//! from packets by `origin_step`), the replay buffer, the asymmetric actor-critic
-//! trainers on tch/libtorch (SAC, TD3, DDPG and every method row of the design),
-//! the versioned policy store and its broadcast, and the gRPC services.
+//! - [`reconcile`]: time reconciliation of actor records into true-state steps (pure).
 //!
-//! Today it holds only the libtorch link check that proves the build set-up
-//! (`LIBTORCH`, rpath) works; training arrives with the learner-core issue.
+//! Later modules: replay, networks, trainers, the training run, policy serving.
+
+pub mod reconcile;
 
 /// What the linked libtorch offers: the version tch was built for, whether CUDA is
 /// usable, and the number of intra-op threads.
@@ -21,11 +18,7 @@ pub struct TorchInfo {
 
 /// Probes the linked libtorch.
 pub fn torch_info() -> TorchInfo {
-    let device = if tch::Cuda::is_available() {
-        "cuda"
-    } else {
-        "cpu"
-    };
+    let device = if tch::Cuda::is_available() { "cuda" } else { "cpu" };
     TorchInfo {
         device,
         threads: tch::get_num_threads(),

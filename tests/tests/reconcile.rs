@@ -1,0 +1,155 @@
+//! Reconciler property tests against real actors on real tasks: the true state comes
+//! only from packets, yet equals the env's (checked through the diagnostic channel
+//! only here), every step of a complete episode comes out exactly once, and the
+//! interleaving of records across envs changes nothing.
+
+use std::collections::{BTreeMap, HashMap};
+
+use delayrl_actor::Actor;
+use delayrl_common::delay::{DelayKind, StartPolicy};
+use delayrl_common::record::{EpisodeKey, StepRecord};
+use delayrl_common::spec::{DelaySpec, EnvSpec};
+use delayrl_learner::reconcile::{ReconciledStep, Reconciler};
+use proptest::prelude::*;
+use rand::seq::IndexedRandom;
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+
+type Truth = HashMap<(EpisodeKey, u64), Vec<f64>>;
+
+struct Run {
+    records: Vec<StepRecord>,
+    truth: Truth,
+    /// Final step of every finished episode.
+    ends: BTreeMap<EpisodeKey, u64>,
+    /// Per (episode, step): the reward of the step that led there (diagnostic).
+    rewards: HashMap<(EpisodeKey, u64), f64>,
+}
+
+fn run_actor(spec: &EnvSpec, num_envs: usize, steps: usize, seed: u64) -> Run {
+    let mut actor = Actor::new(0, spec, num_envs, seed, 2).expect("actor");
+    let mut truth: Truth = actor
+        .record_truth(true)
+        .into_iter()
+        .map(|(k, t, s)| ((k, t), s))
+        .collect();
+    let mut rng = Pcg64::seed_from_u64(seed);
+    let mut records = Vec::new();
+    let mut ends = BTreeMap::new();
+    let mut rewards = HashMap::new();
+    let dim = actor.action_dim() * num_envs;
+    for _ in 0..steps {
+        let actions: Vec<f64> = (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let out = actor.step(&actions, 1).expect("step");
+        for r in &out.records {
+            for p in &r.packets {
+                rewards.insert((r.key, p.origin_step), p.reward);
+            }
+        }
+        records.extend(out.records);
+        truth.extend(out.truth.into_iter().map(|(k, t, s)| ((k, t), s)));
+        ends.extend(out.finished.iter().map(|e| (e.key, e.length)));
+    }
+    Run {
+        records,
+        truth,
+        ends,
+        rewards,
+    }
+}
+
+/// Reorders records across envs at random, keeping each env's own order.
+fn interleave(records: &[StepRecord], seed: u64) -> Vec<StepRecord> {
+    let mut queues: BTreeMap<u32, std::collections::VecDeque<StepRecord>> = BTreeMap::new();
+    for r in records {
+        queues.entry(r.key.env_id).or_default().push_back(r.clone());
+    }
+    let mut rng = Pcg64::seed_from_u64(seed);
+    let mut out = Vec::with_capacity(records.len());
+    while !queues.is_empty() {
+        let envs: Vec<u32> = queues.keys().copied().collect();
+        let env = *envs.choose(&mut rng).expect("non-empty");
+        let q = queues.get_mut(&env).expect("exists");
+        out.push(q.pop_front().expect("non-empty"));
+        if q.is_empty() {
+            queues.remove(&env);
+        }
+    }
+    out
+}
+
+fn reconcile(records: Vec<StepRecord>, obs_dim: usize, act_dim: usize, max: u32, num_envs: usize) -> Vec<ReconciledStep> {
+    let mut r = Reconciler::new(obs_dim, act_dim, max);
+    let mut out = Vec::new();
+    for record in records {
+        r.push(record, &mut out);
+        // Memory per env is bounded by T.
+        assert!(r.buffered() <= num_envs * (2 * max as usize + 4), "buffered {}", r.buffered());
+    }
+    let s = r.stats();
+    assert_eq!((s.duplicates, s.gaps, s.malformed), (0, 0, 0), "{s:?}");
+    out
+}
+
+fn task() -> impl Strategy<Value = &'static str> {
+    prop::sample::select(vec!["InvertedPendulum-v4", "Hopper-v4", "HalfCheetah-v4", "Walker2d-v4"])
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 24, ..ProptestConfig::default() })]
+
+    #[test]
+    fn reconciled_states_are_the_true_states(
+        id in task(), unfixed in any::<bool>(), max in 0u32..=6, action_delay in 0u32..=2,
+        num_envs in 1usize..=3, steps in 30usize..=300, seed in any::<u64>(), order_seed in any::<u64>(),
+    ) {
+        let kind = if unfixed { DelayKind::Unfixed } else { DelayKind::Fixed };
+        let spec = EnvSpec {
+            delay: DelaySpec { kind, max },
+            action_delay,
+            start: StartPolicy::RepeatFirst,
+            ..EnvSpec::plain(id).expect("id")
+        }
+        .validated()
+        .expect("spec");
+        let run = run_actor(&spec, num_envs, steps, seed);
+        let obs_dim = run.truth.values().next().expect("a state").len();
+        let act_dim = run.records.iter().find_map(|r| r.action.as_ref()).expect("an action").len();
+
+        let ordered = reconcile(run.records.clone(), obs_dim, act_dim, max, num_envs);
+        let shuffled = reconcile(interleave(&run.records, order_seed), obs_dim, act_dim, max, num_envs);
+
+        // Nothing twice; each step's state is the env's true state.
+        let mut seen = std::collections::HashSet::new();
+        for s in &ordered {
+            prop_assert!(seen.insert((s.key, s.step)), "{:?} step {} emitted twice", s.key, s.step);
+            prop_assert_eq!(&s.state, &run.truth[&(s.key, s.step)]);
+            if !s.is_final() {
+                prop_assert_eq!(s.reward, run.rewards[&(s.key, s.step + 1)]);
+            }
+        }
+        // Every step of every complete episode exactly once, the final one last.
+        for (key, end) in &run.ends {
+            let steps: Vec<u64> = ordered.iter().filter(|s| s.key == *key).map(|s| s.step).collect();
+            prop_assert_eq!(steps, (0..=*end).collect::<Vec<_>>());
+            let last = ordered.iter().rfind(|s| s.key == *key).expect("final step");
+            prop_assert!(last.is_final());
+            let before = ordered.iter().find(|s| s.key == *key && s.step + 1 == *end).expect("step");
+            prop_assert!(before.terminated || before.truncated, "end flags ride on the step before");
+        }
+        // Arrival order across envs does not change the result.
+        let by_key = |v: &[ReconciledStep]| {
+            let mut m: BTreeMap<(EpisodeKey, u64), ReconciledStep> = BTreeMap::new();
+            for s in v {
+                m.insert((s.key, s.step), s.clone());
+            }
+            m
+        };
+        prop_assert_eq!(by_key(&ordered), by_key(&shuffled));
+        // Per episode, steps come out in order.
+        for key in run.ends.keys() {
+            let steps: Vec<u64> = shuffled.iter().filter(|s| s.key == *key).map(|s| s.step).collect();
+            prop_assert!(steps.windows(2).all(|w| w[1] == w[0] + 1));
+        }
+    }
+}
