@@ -248,13 +248,15 @@ impl Actor {
             }
             view.t += 1;
             if self.record_truth {
-                out.truth.push((key, view.t, result.result.diagnostic().true_obs.clone()));
+                out.truth
+                    .push((key, view.t, result.result.diagnostic().true_obs.clone()));
                 if let Some(next) = &result.reset {
                     let next_key = EpisodeKey {
                         episode_id: key.episode_id + 1,
                         ..key
                     };
-                    out.truth.push((next_key, 0, next.diagnostic().true_obs.clone()));
+                    out.truth
+                        .push((next_key, 0, next.diagnostic().true_obs.clone()));
                 }
             }
             let ended = result.result.done();
@@ -328,7 +330,11 @@ mod tests {
             assert_eq!(origins, (0..=ep.length).collect::<Vec<_>>());
             let last = mine.last().expect("records");
             assert!(last.is_final() && last.action.is_none());
-            assert!(mine[..mine.len() - 1].iter().all(|r| r.action.is_some() && !r.is_final()));
+            assert!(
+                mine[..mine.len() - 1]
+                    .iter()
+                    .all(|r| r.action.is_some() && !r.is_final())
+            );
             assert!(mine.iter().all(|r| r.delay == 2 && r.key.actor_id == 7));
             // InvertedPendulum pays 1 per step.
             assert_eq!(ep.ret, ep.length as f64);

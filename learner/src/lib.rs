@@ -5,6 +5,7 @@
 //! Later modules: replay, networks, trainers, the training run, policy serving.
 
 pub mod reconcile;
+pub mod replay;
 
 /// What the linked libtorch offers: the version tch was built for, whether CUDA is
 /// usable, and the number of intra-op threads.
@@ -18,7 +19,11 @@ pub struct TorchInfo {
 
 /// Probes the linked libtorch.
 pub fn torch_info() -> TorchInfo {
-    let device = if tch::Cuda::is_available() { "cuda" } else { "cpu" };
+    let device = if tch::Cuda::is_available() {
+        "cuda"
+    } else {
+        "cpu"
+    };
     TorchInfo {
         device,
         threads: tch::get_num_threads(),

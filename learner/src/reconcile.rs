@@ -176,7 +176,13 @@ impl Reconciler {
         if episode.broken {
             return;
         }
-        let fault = Self::accept(episode, record, self.obs_dim, self.action_dim, self.max_delay);
+        let fault = Self::accept(
+            episode,
+            record,
+            self.obs_dim,
+            self.action_dim,
+            self.max_delay,
+        );
         if let Some(fault) = fault {
             match fault {
                 Fault::Duplicate => self.stats.duplicates += 1,
@@ -278,7 +284,8 @@ impl Reconciler {
             debug_assert_eq!(head.step, episode.emit);
             let final_step = head.action.is_none();
             let needed_packets = if final_step { 1 } else { 2 };
-            if episode.packets.len() < needed_packets || (!final_step && episode.records.len() < 2) {
+            if episode.packets.len() < needed_packets || (!final_step && episode.records.len() < 2)
+            {
                 return;
             }
             let head = episode
@@ -358,7 +365,10 @@ mod tests {
         assert!(out.is_empty(), "s_1 not in yet");
         r.push(record(2, 1..2, false), &mut out);
         assert_eq!(out.len(), 1);
-        assert_eq!((out[0].step, out[0].state.clone(), out[0].reward), (0, vec![0.0], 10.0));
+        assert_eq!(
+            (out[0].step, out[0].state.clone(), out[0].reward),
+            (0, vec![0.0], 10.0)
+        );
         r.push(record(3, 2..4, true), &mut out);
         let steps: Vec<u64> = out.iter().map(|s| s.step).collect();
         assert_eq!(steps, [0, 1, 2, 3]);
@@ -418,6 +428,10 @@ mod tests {
         let mut old = record(1, 1..2, false);
         old.key = key(0);
         r.push(old, &mut out);
-        assert_eq!(r.stats().duplicates, 1, "records of an abandoned episode are refused");
+        assert_eq!(
+            r.stats().duplicates,
+            1,
+            "records of an abandoned episode are refused"
+        );
     }
 }

@@ -10,6 +10,7 @@ use delayrl_common::delay::{DelayKind, StartPolicy};
 use delayrl_common::record::{EpisodeKey, StepRecord};
 use delayrl_common::spec::{DelaySpec, EnvSpec};
 use delayrl_learner::reconcile::{ReconciledStep, Reconciler};
+use delayrl_learner::replay::{Replay, ReplayConfig};
 use proptest::prelude::*;
 use rand::seq::IndexedRandom;
 use rand::{Rng, SeedableRng};
@@ -78,13 +79,23 @@ fn interleave(records: &[StepRecord], seed: u64) -> Vec<StepRecord> {
     out
 }
 
-fn reconcile(records: Vec<StepRecord>, obs_dim: usize, act_dim: usize, max: u32, num_envs: usize) -> Vec<ReconciledStep> {
+fn reconcile(
+    records: Vec<StepRecord>,
+    obs_dim: usize,
+    act_dim: usize,
+    max: u32,
+    num_envs: usize,
+) -> Vec<ReconciledStep> {
     let mut r = Reconciler::new(obs_dim, act_dim, max);
     let mut out = Vec::new();
     for record in records {
         r.push(record, &mut out);
         // Memory per env is bounded by T.
-        assert!(r.buffered() <= num_envs * (2 * max as usize + 4), "buffered {}", r.buffered());
+        assert!(
+            r.buffered() <= num_envs * (2 * max as usize + 4),
+            "buffered {}",
+            r.buffered()
+        );
     }
     let s = r.stats();
     assert_eq!((s.duplicates, s.gaps, s.malformed), (0, 0, 0), "{s:?}");
@@ -92,7 +103,12 @@ fn reconcile(records: Vec<StepRecord>, obs_dim: usize, act_dim: usize, max: u32,
 }
 
 fn task() -> impl Strategy<Value = &'static str> {
-    prop::sample::select(vec!["InvertedPendulum-v4", "Hopper-v4", "HalfCheetah-v4", "Walker2d-v4"])
+    prop::sample::select(vec![
+        "InvertedPendulum-v4",
+        "Hopper-v4",
+        "HalfCheetah-v4",
+        "Walker2d-v4",
+    ])
 }
 
 proptest! {
@@ -151,5 +167,74 @@ proptest! {
             let steps: Vec<u64> = shuffled.iter().filter(|s| s.key == *key).map(|s| s.step).collect();
             prop_assert!(steps.windows(2).all(|w| w[1] == w[0] + 1));
         }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 16, ..ProptestConfig::default() })]
+
+    /// Replay rows rebuild, from stored steps only, exactly what the actor saw and did:
+    /// `õ_i` is the true state `δ_i` steps old (or `s_0`), the history is the actions
+    /// issued, and the critic's state is the one `a_i` acted on.
+    #[test]
+    fn replay_rows_are_what_the_actor_saw(
+        id in task(), max in 0u32..=4, action_delay in 0u32..=2, history in 0usize..=5,
+        steps in 30usize..=200, seed in any::<u64>(),
+    ) {
+        let spec = EnvSpec {
+            delay: DelaySpec { kind: DelayKind::Unfixed, max },
+            action_delay,
+            ..EnvSpec::plain(id).expect("id")
+        }
+        .validated()
+        .expect("spec");
+        let run = run_actor(&spec, 2, steps, seed);
+        let obs_dim = run.truth.values().next().expect("a state").len();
+        let act_dim = run.records.iter().find_map(|r| r.action.as_ref()).expect("action").len();
+        let issued: HashMap<(EpisodeKey, u64), Vec<f64>> = run
+            .records
+            .iter()
+            .filter_map(|r| r.action.clone().map(|a| ((r.key, r.step), a)))
+            .collect();
+        let steps = reconcile(run.records.clone(), obs_dim, act_dim, max, 2);
+        let mut replay = Replay::new(ReplayConfig {
+            capacity: steps.len() + 1,
+            obs_dim,
+            action_dim: act_dim,
+            history,
+            action_delay: action_delay as usize,
+            start: StartPolicy::RepeatFirst,
+        });
+        for s in &steps {
+            replay.insert(s);
+        }
+        let f32s = |v: &[f64]| v.iter().map(|x| *x as f32).collect::<Vec<f32>>();
+        let ta = u64::from(action_delay);
+        let mut rows = 0;
+        for (seq, s) in steps.iter().enumerate() {
+            let Some(row) = replay.row(seq as u64) else {
+                // Only decisions whose acted-on state or its successor is missing.
+                let end = run.ends.get(&s.key).copied();
+                prop_assert!(s.is_final() || end.is_none_or(|e| s.step + ta + 1 > e));
+                continue;
+            };
+            rows += 1;
+            let truth = |step: u64| f32s(&run.truth[&(s.key, step)]);
+            prop_assert_eq!(&row.state, &truth(s.step + ta));
+            prop_assert_eq!(&row.next_state, &truth(s.step + ta + 1));
+            let seen = truth(s.step.saturating_sub(u64::from(s.delay)));
+            let seen = if s.step >= u64::from(s.delay) { seen } else { truth(0) };
+            prop_assert_eq!(&row.seen, &seen);
+            prop_assert_eq!(&row.action, &f32s(&issued[&(s.key, s.step)]));
+            let mut expected = Vec::new();
+            for k in (1..=history as u64).rev() {
+                match s.step.checked_sub(k) {
+                    Some(j) => expected.extend(f32s(&issued[&(s.key, j)])),
+                    None => expected.extend(std::iter::repeat_n(0.0f32, act_dim)),
+                }
+            }
+            prop_assert_eq!(&row.history, &expected);
+        }
+        prop_assert!(rows > 0);
     }
 }

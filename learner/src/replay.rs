@@ -1,0 +1,529 @@
+//! The replay buffer: preallocated ring storage of reconciled steps. Pure code.
+//!
+//! Each slot holds one [`ReconciledStep`]: the true state `s_j` (as `f32`), the
+//! action `a_j`, the reward `r_j`, the delay `δ_j`, the end flags of `s_{j+1}`, and the
+//! links of its episode's chain (`prev`, `next`, `first`, as global insertion
+//! sequence numbers, so a link into an overwritten slot is recognised as dead).
+//! Augmented inputs are never stored; they are rebuilt at sampling time:
+//!
+//! - `õ_j` = the state of the slot `δ_j` links back (`s_{j−δ_j}`), or the start
+//!   policy's view (`s_0` or zeros) when `j < δ_j`;
+//! - the history `a_{j−H..j−1}`: the actions `1..=H` links back, zeros before the
+//!   episode's start;
+//! - under an action delay `T_a`, the action `a_i` is applied at env step `i + T_a`, so
+//!   the critic's transition for decision `i` is `(s_{i+T_a}, a_i, r_{i+T_a},
+//!   s_{i+T_a+1})` and the actor's inputs are `s̄_i` and `s̄_{i+1}`.
+//!
+//! A decision is sampleable once the chain `T_a + 1` steps ahead is stored and every
+//! slot its inputs need is alive; sampling is uniform over those (by rejection over the
+//! live window, which almost never rejects).
+
+use std::collections::HashMap;
+
+use delayrl_common::delay::StartPolicy;
+use delayrl_common::record::EpisodeKey;
+use rand::Rng;
+
+use crate::reconcile::ReconciledStep;
+
+const NONE: u64 = u64::MAX;
+const HAS_ACTION: u8 = 1;
+const TERMINATED: u8 = 2;
+const TRUNCATED: u8 = 4;
+
+/// What the buffer stores and how it rebuilds inputs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReplayConfig {
+    /// Slots (steps) held.
+    pub capacity: usize,
+    /// State dimension.
+    pub obs_dim: usize,
+    /// Action dimension.
+    pub action_dim: usize,
+    /// `H`, actions of history per input.
+    pub history: usize,
+    /// `T_a`, the env's action delay.
+    pub action_delay: usize,
+    /// What the actor saw before its first packet.
+    pub start: StartPolicy,
+}
+
+/// A sampled batch, row-major, `f32`. Rows are decisions `i`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Batch {
+    /// Rows.
+    pub size: usize,
+    /// `s_{i+T_a}`: the true state `a_i` acts on.
+    pub state: Vec<f32>,
+    /// `s_{i+T_a+1}`.
+    pub next_state: Vec<f32>,
+    /// `õ_i`.
+    pub seen: Vec<f32>,
+    /// `õ_{i+1}`.
+    pub next_seen: Vec<f32>,
+    /// `a_{i−H..i−1}`, oldest first (`size × H × action_dim`).
+    pub history: Vec<f32>,
+    /// `a_{i+1−H..i}`.
+    pub next_history: Vec<f32>,
+    /// `δ_i`.
+    pub delay: Vec<f32>,
+    /// `δ_{i+1}`.
+    pub next_delay: Vec<f32>,
+    /// `a_i`.
+    pub action: Vec<f32>,
+    /// `r_{i+T_a}`.
+    pub reward: Vec<f32>,
+    /// 1 when `s_{i+T_a+1}` is terminal (no bootstrap), else 0.
+    pub terminated: Vec<f32>,
+}
+
+/// The ring buffer.
+#[derive(Debug)]
+pub struct Replay {
+    cfg: ReplayConfig,
+    obs: Vec<f32>,
+    action: Vec<f32>,
+    reward: Vec<f32>,
+    delay: Vec<u16>,
+    flags: Vec<u8>,
+    seq: Vec<u64>,
+    prev: Vec<u64>,
+    next: Vec<u64>,
+    first: Vec<u64>,
+    inserted: u64,
+    /// Sequence number of the newest slot of every open episode.
+    tails: HashMap<EpisodeKey, u64>,
+}
+
+impl Replay {
+    /// Allocates the whole buffer up front.
+    pub fn new(cfg: ReplayConfig) -> Self {
+        let n = cfg.capacity;
+        Self {
+            obs: vec![0.0; n * cfg.obs_dim],
+            action: vec![0.0; n * cfg.action_dim],
+            reward: vec![0.0; n],
+            delay: vec![0; n],
+            flags: vec![0; n],
+            seq: vec![NONE; n],
+            prev: vec![NONE; n],
+            next: vec![NONE; n],
+            first: vec![NONE; n],
+            inserted: 0,
+            tails: HashMap::new(),
+            cfg,
+        }
+    }
+
+    /// Bytes of storage per slot.
+    pub fn bytes_per_step(obs_dim: usize, action_dim: usize) -> usize {
+        4 * obs_dim + 4 * action_dim + 4 + 2 + 1 + 4 * 8
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ReplayConfig {
+        &self.cfg
+    }
+
+    /// Steps stored (at most the capacity).
+    pub fn len(&self) -> usize {
+        self.inserted.min(self.cfg.capacity as u64) as usize
+    }
+
+    /// Whether nothing is stored.
+    pub fn is_empty(&self) -> bool {
+        self.inserted == 0
+    }
+
+    /// Steps inserted ever.
+    pub fn inserted(&self) -> u64 {
+        self.inserted
+    }
+
+    fn slot(&self, seq: u64) -> usize {
+        (seq % self.cfg.capacity as u64) as usize
+    }
+
+    fn alive(&self, seq: u64) -> bool {
+        seq != NONE
+            && seq < self.inserted
+            && seq + self.cfg.capacity as u64 >= self.inserted
+            && self.seq[self.slot(seq)] == seq
+    }
+
+    /// Stores one step; steps of an episode must come in order (as the reconciler
+    /// emits them).
+    pub fn insert(&mut self, step: &ReconciledStep) {
+        debug_assert_eq!(step.state.len(), self.cfg.obs_dim);
+        let seq = self.inserted;
+        let slot = self.slot(seq);
+        let prev = match self.tails.remove(&step.key) {
+            Some(p) if step.step > 0 && self.alive(p) => p,
+            _ => NONE,
+        };
+        let first = if step.step == 0 {
+            seq
+        } else if prev != NONE {
+            self.first[self.slot(prev)]
+        } else {
+            NONE
+        };
+        if prev != NONE {
+            let p = self.slot(prev);
+            self.next[p] = seq;
+        }
+        let d = self.cfg.obs_dim;
+        for (dst, src) in self.obs[slot * d..(slot + 1) * d]
+            .iter_mut()
+            .zip(&step.state)
+        {
+            *dst = *src as f32;
+        }
+        let a = self.cfg.action_dim;
+        let mut flags = 0;
+        match &step.action {
+            Some(action) => {
+                flags |= HAS_ACTION;
+                for (dst, src) in self.action[slot * a..(slot + 1) * a].iter_mut().zip(action) {
+                    *dst = *src as f32;
+                }
+            }
+            None => self.action[slot * a..(slot + 1) * a].fill(0.0),
+        }
+        if step.terminated {
+            flags |= TERMINATED;
+        }
+        if step.truncated {
+            flags |= TRUNCATED;
+        }
+        self.reward[slot] = step.reward as f32;
+        self.delay[slot] = step.delay.min(u32::from(u16::MAX)) as u16;
+        self.flags[slot] = flags;
+        self.seq[slot] = seq;
+        self.prev[slot] = prev;
+        self.next[slot] = NONE;
+        self.first[slot] = first;
+        self.inserted += 1;
+        if !step.is_final() {
+            self.tails.insert(step.key, seq);
+        }
+    }
+
+    /// Follows `prev` links `n` times; `None` when the chain leaves the live window,
+    /// `Some(NONE)` when it runs past the episode's start.
+    fn back(&self, mut seq: u64, n: usize) -> Option<u64> {
+        for _ in 0..n {
+            let p = self.prev[self.slot(seq)];
+            if p == NONE {
+                // The episode's start, or a broken chain.
+                return if self.first[self.slot(seq)] == seq {
+                    Some(NONE)
+                } else {
+                    None
+                };
+            }
+            if !self.alive(p) {
+                return None;
+            }
+            seq = p;
+        }
+        Some(seq)
+    }
+
+    fn forward(&self, mut seq: u64, n: usize) -> Option<u64> {
+        for _ in 0..n {
+            let nx = self.next[self.slot(seq)];
+            if !self.alive(nx) {
+                return None;
+            }
+            seq = nx;
+        }
+        Some(seq)
+    }
+
+    /// Appends `õ` of decision `seq` to `out`; `None` when a slot it needs is dead.
+    fn push_seen(&self, seq: u64, out: &mut Vec<f32>) -> Option<()> {
+        let d = self.cfg.obs_dim;
+        let delay = self.delay[self.slot(seq)] as usize;
+        let source = match self.back(seq, delay)? {
+            NONE => match self.cfg.start {
+                StartPolicy::Zeros => {
+                    out.extend(std::iter::repeat_n(0.0, d));
+                    return Some(());
+                }
+                StartPolicy::RepeatFirst => {
+                    let first = self.first[self.slot(seq)];
+                    if !self.alive(first) {
+                        return None;
+                    }
+                    first
+                }
+            },
+            s => s,
+        };
+        let slot = self.slot(source);
+        out.extend_from_slice(&self.obs[slot * d..(slot + 1) * d]);
+        Some(())
+    }
+
+    /// Appends the `H` actions before decision `seq`, oldest first.
+    fn push_history(&self, seq: u64, out: &mut Vec<f32>) -> Option<()> {
+        let (h, a) = (self.cfg.history, self.cfg.action_dim);
+        let start = out.len();
+        out.resize(start + h * a, 0.0);
+        let mut cur = seq;
+        for k in (0..h).rev() {
+            match self.back(cur, 1)? {
+                NONE => break, // zeros before the episode start
+                p => {
+                    let slot = self.slot(p);
+                    out[start + k * a..start + (k + 1) * a]
+                        .copy_from_slice(&self.action[slot * a..(slot + 1) * a]);
+                    cur = p;
+                }
+            }
+        }
+        Some(())
+    }
+
+    /// Appends row `seq` to `batch` if every slot it needs is alive.
+    fn push_row(&self, seq: u64, batch: &mut Batch) -> bool {
+        if !self.alive(seq) || self.flags[self.slot(seq)] & HAS_ACTION == 0 {
+            return false;
+        }
+        let ta = self.cfg.action_delay;
+        let Some(acting) = self.forward(seq, ta) else {
+            return false;
+        };
+        let Some(after) = self.forward(acting, 1) else {
+            return false;
+        };
+        let Some(next_decision) = self.forward(seq, 1) else {
+            return false;
+        };
+        let mark = batch.clone_lengths();
+        let ok = self.push_seen(seq, &mut batch.seen).is_some()
+            && self
+                .push_seen(next_decision, &mut batch.next_seen)
+                .is_some()
+            && self.push_history(seq, &mut batch.history).is_some()
+            && self
+                .push_history(next_decision, &mut batch.next_history)
+                .is_some();
+        if !ok {
+            batch.truncate_to(mark);
+            return false;
+        }
+        let (d, a) = (self.cfg.obs_dim, self.cfg.action_dim);
+        let (i, s, n) = (self.slot(seq), self.slot(acting), self.slot(after));
+        batch.state.extend_from_slice(&self.obs[s * d..(s + 1) * d]);
+        batch
+            .next_state
+            .extend_from_slice(&self.obs[n * d..(n + 1) * d]);
+        batch
+            .action
+            .extend_from_slice(&self.action[i * a..(i + 1) * a]);
+        batch.reward.push(self.reward[s]);
+        batch.terminated.push(if self.flags[s] & TERMINATED != 0 {
+            1.0
+        } else {
+            0.0
+        });
+        batch.delay.push(f32::from(self.delay[i]));
+        batch
+            .next_delay
+            .push(f32::from(self.delay[self.slot(next_decision)]));
+        batch.size += 1;
+        true
+    }
+
+    /// Samples `size` decisions uniformly among the sampleable ones; `None` when
+    /// fewer than one is sampleable after many tries (the buffer is nearly empty).
+    pub fn sample<R: Rng + ?Sized>(&self, size: usize, rng: &mut R) -> Option<Batch> {
+        if self.inserted == 0 {
+            return None;
+        }
+        let lo = self.inserted.saturating_sub(self.cfg.capacity as u64);
+        let mut batch = Batch::default();
+        let mut misses = 0usize;
+        while batch.size < size {
+            let seq = rng.random_range(lo..self.inserted);
+            if !self.push_row(seq, &mut batch) {
+                misses += 1;
+                if misses > 100 * size + 1000 {
+                    return None;
+                }
+            }
+        }
+        Some(batch)
+    }
+
+    /// Row `seq` alone (for tests and inspection); `None` if not sampleable.
+    pub fn row(&self, seq: u64) -> Option<Batch> {
+        let mut batch = Batch::default();
+        self.push_row(seq, &mut batch).then_some(batch)
+    }
+}
+
+/// Lengths of a batch's vectors, to roll back a half-built row.
+#[derive(Debug, Clone, Copy)]
+struct Lengths([usize; 4]);
+
+impl Batch {
+    fn clone_lengths(&self) -> Lengths {
+        Lengths([
+            self.seen.len(),
+            self.next_seen.len(),
+            self.history.len(),
+            self.next_history.len(),
+        ])
+    }
+
+    fn truncate_to(&mut self, mark: Lengths) {
+        self.seen.truncate(mark.0[0]);
+        self.next_seen.truncate(mark.0[1]);
+        self.history.truncate(mark.0[2]);
+        self.next_history.truncate(mark.0[3]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn key(episode_id: u64) -> EpisodeKey {
+        EpisodeKey {
+            actor_id: 0,
+            env_id: 0,
+            episode_id,
+        }
+    }
+
+    /// Episode `e` of `len` steps: state `[100e + j]`, action `[j + 0.5]`, reward `j`.
+    fn episode(e: u64, len: u64, delay: u32) -> Vec<ReconciledStep> {
+        (0..=len)
+            .map(|j| ReconciledStep {
+                key: key(e),
+                step: j,
+                state: vec![(100 * e + j) as f64],
+                delay: delay.min(j as u32 + 1),
+                action: (j < len).then(|| vec![j as f64 + 0.5]),
+                reward: j as f64,
+                terminated: j + 1 == len,
+                truncated: false,
+                policy_version: 0,
+            })
+            .collect()
+    }
+
+    fn cfg(
+        capacity: usize,
+        history: usize,
+        action_delay: usize,
+        start: StartPolicy,
+    ) -> ReplayConfig {
+        ReplayConfig {
+            capacity,
+            obs_dim: 1,
+            action_dim: 1,
+            history,
+            action_delay,
+            start,
+        }
+    }
+
+    #[test]
+    fn rows_rebuild_the_augmented_inputs() {
+        let mut r = Replay::new(cfg(100, 2, 0, StartPolicy::RepeatFirst));
+        for s in episode(0, 5, 2) {
+            r.insert(&s);
+        }
+        // Decision 3: õ_3 = s_1, history (a_1, a_2), next õ_4 = s_2, next history (a_2, a_3).
+        let b = r.row(3).expect("sampleable");
+        assert_eq!(b.state, [3.0]);
+        assert_eq!(b.next_state, [4.0]);
+        assert_eq!(b.seen, [1.0]);
+        assert_eq!(b.next_seen, [2.0]);
+        assert_eq!(b.history, [1.5, 2.5]);
+        assert_eq!(b.next_history, [2.5, 3.5]);
+        assert_eq!((b.action[0], b.reward[0], b.terminated[0]), (3.5, 3.0, 0.0));
+        // Decision 0: δ_0 = 1 > 0, the start policy (s_0) and zero history.
+        let b = r.row(0).expect("sampleable");
+        assert_eq!(
+            (b.seen[0], b.history.as_slice()),
+            (0.0, [0.0, 0.0].as_slice())
+        );
+        // Decision 4 leads to the terminal s_5; the final step itself is no decision.
+        assert_eq!(r.row(4).expect("sampleable").terminated, [1.0]);
+        assert!(r.row(5).is_none());
+    }
+
+    #[test]
+    fn action_delay_pairs_the_action_with_the_state_it_acts_on() {
+        let mut r = Replay::new(cfg(100, 1, 2, StartPolicy::Zeros));
+        for s in episode(0, 6, 0) {
+            r.insert(&s);
+        }
+        let b = r.row(1).expect("sampleable");
+        assert_eq!(
+            (b.action[0], b.state[0], b.next_state[0], b.reward[0]),
+            (1.5, 3.0, 4.0, 3.0)
+        );
+        assert!(
+            r.row(4).is_none(),
+            "a_4 would act at s_6, the end: never applied"
+        );
+        assert!(r.row(3).is_some());
+    }
+
+    #[test]
+    fn samples_never_cross_episodes_or_dead_slots() {
+        let mut r = Replay::new(cfg(25, 3, 0, StartPolicy::Zeros));
+        // Interleave two envs' episodes and wrap the ring several times.
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(1);
+        let mut checked = 0;
+        for e in 0..20u64 {
+            let mut a = episode(2 * e, 4 + e % 5, 1);
+            let mut b = episode(2 * e + 1, 3 + e % 3, 2);
+            for s in &mut b {
+                s.key.env_id = 1;
+            }
+            while !a.is_empty() || !b.is_empty() {
+                let pick_a = !a.is_empty() && (b.is_empty() || rng.random_bool(0.5));
+                let s = if pick_a { a.remove(0) } else { b.remove(0) };
+                r.insert(&s);
+            }
+            if let Some(batch) = r.sample(64, &mut rng) {
+                checked += batch.size;
+                for i in 0..batch.size {
+                    // States encode 100·episode + step: the next state is one step on,
+                    // the seen state of the same episode, never newer than the state.
+                    let (s, n, o) = (batch.state[i], batch.next_state[i], batch.seen[i]);
+                    assert_eq!(n, s + 1.0);
+                    assert!(o == 0.0 || ((o / 100.0).floor() == (s / 100.0).floor() && o <= s));
+                    // History actions are j + 0.5 for earlier steps of the same episode.
+                    let hist = &batch.history[i * 3..(i + 1) * 3];
+                    let step = s % 100.0;
+                    for (k, h) in hist.iter().enumerate() {
+                        let j = step - 3.0 + k as f32;
+                        let expected = if j >= 0.0 { j + 0.5 } else { 0.0 };
+                        assert_eq!(*h, expected, "history {hist:?} at step {step}");
+                    }
+                }
+            }
+        }
+        assert_eq!(r.len(), 25);
+        assert!(checked >= 64 * 15, "sampled {checked} rows");
+    }
+
+    #[test]
+    fn bytes_per_step_for_humanoid() {
+        let bytes = Replay::bytes_per_step(376, 17);
+        assert_eq!(bytes, 1504 + 68 + 39);
+        assert!(
+            bytes * 1_000_000 < 2 * 1024 * 1024 * 1024,
+            "1M Humanoid steps fit in 2 GiB"
+        );
+    }
+}
