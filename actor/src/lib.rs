@@ -14,7 +14,7 @@
 
 use std::collections::VecDeque;
 
-use delayrl_common::delay::{DelayedStep, Packet};
+use delayrl_common::delay::{DelayedStep, Packet, StartPolicy};
 use delayrl_common::env::EnvError;
 use delayrl_common::record::{EpisodeKey, StepRecord};
 use delayrl_common::spec::EnvSpec;
@@ -34,6 +34,12 @@ pub struct PolicyInputs {
     /// The last `H` actions of every env, oldest first, zeros before the episode
     /// started: `num_envs × H × action_dim`.
     pub history: Vec<f64>,
+    /// The last `W` delayed observations `õ_{t−W+1..t}` of every env, padded before the
+    /// episode's start with the start policy's view: `num_envs × W × obs_dim`.
+    pub window_seen: Vec<f64>,
+    /// The action before each of them, `a_{t−W..t−1}` (zeros before the start):
+    /// `num_envs × W × action_dim`.
+    pub window_actions: Vec<f64>,
 }
 
 /// Something that maps policy inputs to actions.
@@ -77,34 +83,62 @@ struct View {
     delay: u32,
     /// Arrived at `t`, not yet reported.
     packets: Vec<Packet>,
+    /// The last `max(H, W)` actions, oldest first.
     history: VecDeque<Vec<f64>>,
+    /// The last `W` delayed observations, oldest first.
+    seen_window: VecDeque<Vec<f64>>,
     ret: f64,
     /// `s_0` of the episode (diagnostic, for [`Actor::record_truth`]).
     start_truth: Vec<f64>,
 }
 
 impl View {
-    fn start(step: DelayedStep, episode_id: u64, history_len: usize, action_dim: usize) -> Self {
+    fn start(step: DelayedStep, episode_id: u64, lens: Lens, action_dim: usize) -> Self {
+        // Before the start the agent "saw" its start view: õ_0 is it (zeros, or s_0
+        // under repeat-first, which õ_0 always equals).
+        let pad = match lens.start {
+            StartPolicy::Zeros => vec![0.0; step.obs.len()],
+            StartPolicy::RepeatFirst => step.obs.clone(),
+        };
         let mut view = View {
             episode_id,
             t: 0,
             obs: Vec::new(),
             delay: 0,
             packets: Vec::new(),
-            history: std::iter::repeat_n(vec![0.0; action_dim], history_len).collect(),
+            history: std::iter::repeat_n(vec![0.0; action_dim], lens.history.max(lens.window))
+                .collect(),
+            seen_window: std::iter::repeat_n(pad, lens.window.saturating_sub(1)).collect(),
             ret: 0.0,
             start_truth: step.diagnostic().true_obs.clone(),
         };
-        view.absorb(step);
+        view.absorb(step, lens.window);
         view
     }
 
-    fn absorb(&mut self, step: DelayedStep) {
+    fn absorb(&mut self, step: DelayedStep, window: usize) {
         self.ret += step.packets.iter().map(|p| p.reward).sum::<f64>();
+        if window > 0 {
+            if self.seen_window.len() == window {
+                self.seen_window.pop_front();
+            }
+            self.seen_window.push_back(step.obs.clone());
+        }
         self.obs = step.obs;
         self.delay = step.delay;
         self.packets = step.packets;
     }
+}
+
+/// How much of the past an actor's inputs hold.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Lens {
+    /// `H`: actions in the augmented input.
+    pub history: usize,
+    /// `W`: steps of the `(õ_i, a_{i−1})` window (0: no window).
+    pub window: usize,
+    /// The env's start policy (what pads the window).
+    pub start: StartPolicy,
 }
 
 /// An actor component: M delayed envs and their agents' state.
@@ -112,32 +146,38 @@ impl View {
 pub struct Actor {
     actor_id: u32,
     envs: VecEnv,
-    history_len: usize,
+    lens: Lens,
     views: Vec<View>,
     record_truth: bool,
 }
 
 impl Actor {
     /// Builds and resets `num_envs` envs of `spec` (seeds `seed + env_id`), keeping
-    /// `history_len` (`H`) actions per env.
+    /// `history` (`H`) actions and a `window` of `W` steps per env.
     pub fn new(
         actor_id: u32,
         spec: &EnvSpec,
         num_envs: usize,
         seed: u64,
-        history_len: usize,
+        history: usize,
+        window: usize,
     ) -> Result<Self, EnvError> {
         let mut envs = VecEnv::new(spec, num_envs, seed)?;
         let action_dim = envs.action_dim();
+        let lens = Lens {
+            history,
+            window,
+            start: spec.start,
+        };
         let views = envs
             .reset()?
             .into_iter()
-            .map(|step| View::start(step, 0, history_len, action_dim))
+            .map(|step| View::start(step, 0, lens, action_dim))
             .collect();
         Ok(Self {
             actor_id,
             envs,
-            history_len,
+            lens,
             views,
             record_truth: false,
         })
@@ -149,7 +189,7 @@ impl Actor {
         let action_dim = self.envs.action_dim();
         let starts = self.envs.reset()?;
         for (view, step) in self.views.iter_mut().zip(starts) {
-            *view = View::start(step, view.episode_id + 1, self.history_len, action_dim);
+            *view = View::start(step, view.episode_id + 1, self.lens, action_dim);
         }
         Ok(())
     }
@@ -195,17 +235,27 @@ impl Actor {
 
     /// The current inputs of every env's policy.
     pub fn inputs(&self) -> PolicyInputs {
+        let (m, h, w) = (self.views.len(), self.lens.history, self.lens.window);
         let mut inputs = PolicyInputs {
-            num_envs: self.views.len(),
-            obs: Vec::with_capacity(self.views.len() * self.obs_dim()),
-            delay: Vec::with_capacity(self.views.len()),
-            history: Vec::with_capacity(self.views.len() * self.history_len * self.action_dim()),
+            num_envs: m,
+            obs: Vec::with_capacity(m * self.obs_dim()),
+            delay: Vec::with_capacity(m),
+            history: Vec::with_capacity(m * h * self.action_dim()),
+            window_seen: Vec::with_capacity(m * w * self.obs_dim()),
+            window_actions: Vec::with_capacity(m * w * self.action_dim()),
         };
         for view in &self.views {
             inputs.obs.extend_from_slice(&view.obs);
             inputs.delay.push(view.delay);
-            for action in &view.history {
+            let n = view.history.len();
+            for action in view.history.range(n - h..) {
                 inputs.history.extend_from_slice(action);
+            }
+            for action in view.history.range(n - w..) {
+                inputs.window_actions.extend_from_slice(action);
+            }
+            for seen in &view.seen_window {
+                inputs.window_seen.extend_from_slice(seen);
             }
         }
         inputs
@@ -238,11 +288,7 @@ impl Actor {
                 truncated: false,
                 policy_version,
             });
-            if self.history_len > 0 {
-                let mut slot = view
-                    .history
-                    .pop_front()
-                    .expect("invariant: history holds H actions");
+            if let Some(mut slot) = view.history.pop_front() {
                 slot.copy_from_slice(action);
                 view.history.push_back(slot);
             }
@@ -261,7 +307,7 @@ impl Actor {
             }
             let ended = result.result.done();
             let (terminated, truncated) = (result.result.terminated, result.result.truncated);
-            view.absorb(result.result);
+            view.absorb(result.result, self.lens.window);
             if ended {
                 out.records.push(StepRecord {
                     key,
@@ -281,7 +327,7 @@ impl Actor {
                 let next = result
                     .reset
                     .expect("invariant: VecEnv resets an env whose episode ended");
-                *view = View::start(next, view.episode_id + 1, self.history_len, action_dim);
+                *view = View::start(next, view.episode_id + 1, self.lens, action_dim);
             }
         }
         Ok(out)
@@ -307,7 +353,7 @@ mod tests {
 
     #[test]
     fn records_cover_every_step_and_every_packet_once() {
-        let mut actor = Actor::new(7, &spec(2), 2, 0, 3).expect("actor");
+        let mut actor = Actor::new(7, &spec(2), 2, 0, 3, 0).expect("actor");
         let mut records = Vec::new();
         let mut finished = Vec::new();
         for i in 0..300 {
@@ -343,13 +389,22 @@ mod tests {
 
     #[test]
     fn history_holds_the_last_h_actions_oldest_first() {
-        let mut actor = Actor::new(0, &spec(0), 1, 0, 3).expect("actor");
+        let mut actor = Actor::new(0, &spec(1), 1, 0, 3, 2).expect("actor");
+        let start = actor.inputs().obs;
         assert_eq!(actor.inputs().history, [0.0, 0.0, 0.0]);
+        assert_eq!(
+            actor.inputs().window_seen,
+            [start.clone(), start.clone()].concat()
+        );
         actor.step(&[0.1], 0).expect("step");
         actor.step(&[0.2], 0).expect("step");
         assert_eq!(actor.inputs().history, [0.0, 0.1, 0.2]);
+        assert_eq!(actor.inputs().window_actions, [0.1, 0.2]);
         actor.step(&[0.3], 0).expect("step");
+        let before = actor.inputs().obs;
         actor.step(&[0.4], 0).expect("step");
-        assert_eq!(actor.inputs().history, [0.2, 0.3, 0.4]);
+        let inputs = actor.inputs();
+        assert_eq!(inputs.history, [0.2, 0.3, 0.4]);
+        assert_eq!(inputs.window_seen, [before, inputs.obs.clone()].concat());
     }
 }

@@ -39,6 +39,10 @@ use crate::spec::{DelaySpec, EnvSpec, SpecError};
 /// them (and MuJoCo's instability warnings) again.
 pub const DEFAULT_LOG_FILTER: &str = "warn,mujoco=error";
 
+/// The same at `info` for delayrl's own crates (the training binaries).
+pub const DEFAULT_LOG_FILTER_INFO: &str =
+    "warn,delayrl_learner=info,delayrl_actor=info,mujoco=error";
+
 /// `delayrl-env`: the Gymnasium-parity MuJoCo tasks of delayrl.
 #[derive(Debug, Parser)]
 #[command(name = "delayrl-env", version, about)]

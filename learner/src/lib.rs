@@ -1,11 +1,25 @@
 //! The delayrl learner.
 //!
 //! - [`reconcile`]: time reconciliation of actor records into true-state steps (pure).
+//! - [`replay`]: ring storage of reconciled steps; augmented inputs rebuilt at sampling (pure).
+//! - [`method`], [`nets`], [`agent`], [`adam`]: every method row as a configuration of one
+//!   actor-critic trainer (SAC, TD3, DDPG) on tch.
+//! - [`config`], [`train`]: the training run (config file + `--set` overrides, run directory,
+//!   metrics, checkpoints), with [`tensorboard`] event files and the [`plot`] of the curve.
 //!
-//! Later modules: replay, networks, trainers, the training run, policy serving.
+//! Later: the learner process, transports and policy serving.
 
+pub mod adam;
+pub mod agent;
+pub mod cli;
+pub mod config;
+pub mod method;
+pub mod nets;
+pub mod plot;
 pub mod reconcile;
 pub mod replay;
+pub mod tensorboard;
+pub mod train;
 
 /// What the linked libtorch offers: the version tch was built for, whether CUDA is
 /// usable, and the number of intra-op threads.

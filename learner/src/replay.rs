@@ -44,6 +44,8 @@ pub struct ReplayConfig {
     pub history: usize,
     /// `T_a`, the env's action delay.
     pub action_delay: usize,
+    /// `W`, steps of the `(õ_i, a_{i−1})` window of the sequence methods (0: none).
+    pub window: usize,
     /// What the actor saw before its first packet.
     pub start: StartPolicy,
 }
@@ -75,6 +77,14 @@ pub struct Batch {
     pub reward: Vec<f32>,
     /// 1 when `s_{i+T_a+1}` is terminal (no bootstrap), else 0.
     pub terminated: Vec<f32>,
+    /// `õ_{i−W+1..i}` (`size × W × obs_dim`; empty without a window).
+    pub window_seen: Vec<f32>,
+    /// `a_{i−W..i−1}` (`size × W × action_dim`).
+    pub window_actions: Vec<f32>,
+    /// `õ_{i−W+2..i+1}`.
+    pub next_window_seen: Vec<f32>,
+    /// `a_{i−W+1..i}`.
+    pub next_window_actions: Vec<f32>,
 }
 
 /// The ring buffer.
@@ -286,6 +296,53 @@ impl Replay {
         Some(())
     }
 
+    /// Appends the window `(õ_k, a_{k−1})`, `k = i−W+1..=i`, of decision `seq`; before
+    /// the episode's start the start policy's view and zero actions.
+    fn push_window(&self, seq: u64, seen: &mut Vec<f32>, actions: &mut Vec<f32>) -> Option<()> {
+        let (w, d, a) = (self.cfg.window, self.cfg.obs_dim, self.cfg.action_dim);
+        // Decisions of the window, oldest first; NONE before the episode's start.
+        let mut chain = vec![NONE; w];
+        let mut cur = Some(seq);
+        for k in (0..w).rev() {
+            match cur {
+                Some(c) => {
+                    chain[k] = c;
+                    cur = match self.back(c, 1)? {
+                        NONE => None,
+                        p => Some(p),
+                    };
+                }
+                None => break,
+            }
+        }
+        let first = self.first[self.slot(seq)];
+        for k in chain {
+            if k == NONE {
+                match self.cfg.start {
+                    StartPolicy::Zeros => seen.extend(std::iter::repeat_n(0.0, d)),
+                    StartPolicy::RepeatFirst => {
+                        if !self.alive(first) {
+                            return None;
+                        }
+                        let f = self.slot(first);
+                        seen.extend_from_slice(&self.obs[f * d..(f + 1) * d]);
+                    }
+                }
+                actions.extend(std::iter::repeat_n(0.0, a));
+                continue;
+            }
+            self.push_seen(k, seen)?;
+            match self.back(k, 1)? {
+                NONE => actions.extend(std::iter::repeat_n(0.0, a)),
+                p => {
+                    let slot = self.slot(p);
+                    actions.extend_from_slice(&self.action[slot * a..(slot + 1) * a]);
+                }
+            }
+        }
+        Some(())
+    }
+
     /// Appends row `seq` to `batch` if every slot it needs is alive.
     fn push_row(&self, seq: u64, batch: &mut Batch) -> bool {
         if !self.alive(seq) || self.flags[self.slot(seq)] & HAS_ACTION == 0 {
@@ -302,7 +359,19 @@ impl Replay {
             return false;
         };
         let mark = batch.clone_lengths();
-        let ok = self.push_seen(seq, &mut batch.seen).is_some()
+        let windows = self.cfg.window == 0
+            || (self
+                .push_window(seq, &mut batch.window_seen, &mut batch.window_actions)
+                .is_some()
+                && self
+                    .push_window(
+                        next_decision,
+                        &mut batch.next_window_seen,
+                        &mut batch.next_window_actions,
+                    )
+                    .is_some());
+        let ok = windows
+            && self.push_seen(seq, &mut batch.seen).is_some()
             && self
                 .push_seen(next_decision, &mut batch.next_seen)
                 .is_some()
@@ -367,23 +436,30 @@ impl Replay {
 
 /// Lengths of a batch's vectors, to roll back a half-built row.
 #[derive(Debug, Clone, Copy)]
-struct Lengths([usize; 4]);
+struct Lengths([usize; 8]);
 
 impl Batch {
-    fn clone_lengths(&self) -> Lengths {
-        Lengths([
-            self.seen.len(),
-            self.next_seen.len(),
-            self.history.len(),
-            self.next_history.len(),
-        ])
+    fn parts(&mut self) -> [&mut Vec<f32>; 8] {
+        [
+            &mut self.seen,
+            &mut self.next_seen,
+            &mut self.history,
+            &mut self.next_history,
+            &mut self.window_seen,
+            &mut self.window_actions,
+            &mut self.next_window_seen,
+            &mut self.next_window_actions,
+        ]
+    }
+
+    fn clone_lengths(&mut self) -> Lengths {
+        Lengths(self.parts().map(|v| v.len()))
     }
 
     fn truncate_to(&mut self, mark: Lengths) {
-        self.seen.truncate(mark.0[0]);
-        self.next_seen.truncate(mark.0[1]);
-        self.history.truncate(mark.0[2]);
-        self.next_history.truncate(mark.0[3]);
+        for (v, len) in self.parts().into_iter().zip(mark.0) {
+            v.truncate(len);
+        }
     }
 }
 
@@ -429,8 +505,30 @@ mod tests {
             action_dim: 1,
             history,
             action_delay,
+            window: 0,
             start,
         }
+    }
+
+    #[test]
+    fn windows_pair_each_seen_state_with_the_action_before_it() {
+        let mut r = Replay::new(ReplayConfig {
+            window: 3,
+            ..cfg(100, 0, 0, StartPolicy::RepeatFirst)
+        });
+        for s in episode(0, 5, 1) {
+            r.insert(&s);
+        }
+        // Decision 3, δ = 1: window k = 1..=3 → õ = (s_0, s_1, s_2), a_{k−1} = (a_0, a_1, a_2).
+        let b = r.row(3).expect("sampleable");
+        assert_eq!(b.window_seen, [0.0, 1.0, 2.0]);
+        assert_eq!(b.window_actions, [0.5, 1.5, 2.5]);
+        assert_eq!(b.next_window_seen, [1.0, 2.0, 3.0]);
+        assert_eq!(b.next_window_actions, [1.5, 2.5, 3.5]);
+        // Decision 1: padded with the start view (s_0) and zero actions.
+        let b = r.row(1).expect("sampleable");
+        assert_eq!(b.window_seen, [0.0, 0.0, 0.0]);
+        assert_eq!(b.window_actions, [0.0, 0.0, 0.5]);
     }
 
     #[test]

@@ -4,3 +4,4 @@ mod delay;
 mod env_check;
 mod parity;
 mod reconcile;
+mod training;

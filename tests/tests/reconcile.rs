@@ -28,7 +28,7 @@ struct Run {
 }
 
 fn run_actor(spec: &EnvSpec, num_envs: usize, steps: usize, seed: u64) -> Run {
-    let mut actor = Actor::new(0, spec, num_envs, seed, 2).expect("actor");
+    let mut actor = Actor::new(0, spec, num_envs, seed, 2, 0).expect("actor");
     let mut truth: Truth = actor
         .record_truth(true)
         .into_iter()
@@ -203,6 +203,7 @@ proptest! {
             action_dim: act_dim,
             history,
             action_delay: action_delay as usize,
+            window: 0,
             start: StartPolicy::RepeatFirst,
         });
         for s in &steps {

@@ -1,0 +1,113 @@
+//! The learning curve: evaluation return (± one std) over env steps, as a PNG.
+//!
+//! Text needs a TrueType font: `$DELAYRL_FONT`, else DejaVu Sans (Debian's
+//! `fonts-dejavu-core`, which `deploy/bootstrap.sh` installs).
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use plotters::prelude::*;
+
+const FONT_CANDIDATES: [&str; 2] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+];
+
+/// Registers the font once; `Err` says why there is none.
+fn font() -> Result<(), String> {
+    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
+    FONT.get_or_init(|| {
+        let path = std::env::var_os("DELAYRL_FONT")
+            .map(PathBuf::from)
+            .or_else(|| {
+                FONT_CANDIDATES
+                    .iter()
+                    .map(PathBuf::from)
+                    .find(|p| p.is_file())
+            })
+            .ok_or("no TrueType font (set DELAYRL_FONT or install fonts-dejavu-core)")?;
+        let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+            .map_err(|_| format!("{} is not a usable font", path.display()))
+    })
+    .clone()
+}
+
+/// `(step, mean, std)` rows of a `metrics.csv`.
+pub fn read_curve(metrics: &Path) -> Result<Vec<(f64, f64, f64)>, String> {
+    let text =
+        std::fs::read_to_string(metrics).map_err(|e| format!("{}: {e}", metrics.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines
+        .next()
+        .ok_or("empty metrics file")?
+        .split(',')
+        .collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .ok_or(format!("metrics file has no column {name}"))
+    };
+    let (s, m, d) = (col("step")?, col("eval_return")?, col("eval_return_std")?);
+    lines
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            let num = |i: usize| {
+                f.get(i)
+                    .and_then(|v| v.parse::<f64>().ok())
+                    .ok_or(format!("bad row: {l}"))
+            };
+            Ok((num(s)?, num(m)?, num(d)?))
+        })
+        .collect()
+}
+
+/// Draws the learning curve of `metrics` into `png`.
+pub fn learning_curve(metrics: &Path, png: &Path, title: &str) -> Result<(), String> {
+    font()?;
+    let rows = read_curve(metrics)?;
+    if rows.is_empty() {
+        return Ok(());
+    }
+    let x_max = rows.iter().map(|r| r.0).fold(1.0, f64::max);
+    let lo = rows.iter().map(|r| r.1 - r.2).fold(f64::INFINITY, f64::min);
+    let hi = rows
+        .iter()
+        .map(|r| r.1 + r.2)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let pad = ((hi - lo) * 0.05).max(1.0);
+    let root = BitMapBackend::new(png, (800, 500)).into_drawing_area();
+    let draw = |e: String| format!("drawing {}: {e}", png.display());
+    root.fill(&WHITE).map_err(|e| draw(e.to_string()))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 24))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0.0..x_max, (lo - pad)..(hi + pad))
+        .map_err(|e| draw(e.to_string()))?;
+    chart
+        .configure_mesh()
+        .x_desc("env steps")
+        .y_desc("evaluation return")
+        .draw()
+        .map_err(|e| draw(e.to_string()))?;
+    let band: Vec<(f64, f64)> = rows
+        .iter()
+        .map(|r| (r.0, r.1 + r.2))
+        .chain(rows.iter().rev().map(|r| (r.0, r.1 - r.2)))
+        .collect();
+    chart
+        .draw_series(std::iter::once(Polygon::new(band, BLUE.mix(0.2))))
+        .map_err(|e| draw(e.to_string()))?;
+    chart
+        .draw_series(LineSeries::new(
+            rows.iter().map(|r| (r.0, r.1)),
+            BLUE.stroke_width(2),
+        ))
+        .map_err(|e| draw(e.to_string()))?;
+    root.present().map_err(|e| draw(e.to_string()))
+}

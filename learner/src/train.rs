@@ -1,0 +1,485 @@
+//! The one-process training run: actor components stepping delayed vectorised envs,
+//! the reconciler, the replay buffer and the agent, joined by an in-process hand-off
+//! of records (the next issue puts the same pieces in separate processes).
+//!
+//! Each iteration: the actor acts on every env (uniform random actions during the
+//! warm-up, the policy after), its records go through the reconciler into the
+//! replay, and the agent makes as many updates as `update_ratio` × (env steps after
+//! warm-up) asks for. Every `eval_every` env steps: `eval_episodes` deterministic
+//! episodes under the same delay, a `metrics.csv` row, TensorBoard scalars, the
+//! learning curve, and a checkpoint (written to a temporary folder, then renamed).
+//!
+//! The run directory:
+//!
+//! ```text
+//! config.toml                    the resolved configuration
+//! metrics.csv                    one row per evaluation
+//! events.out.tfevents.*          the same scalars for TensorBoard
+//! learning_curve.png             evaluation return over env steps
+//! checkpoints/step-<N>/          agent (safetensors) + state.json; `latest` names the newest
+//! ```
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use delayrl_actor::{Actor, Policy};
+use delayrl_common::env::EnvError;
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+use serde::{Deserialize, Serialize};
+
+use crate::agent::{Agent, Losses};
+use crate::config::TrainConfig;
+use crate::nets::Dims;
+use crate::reconcile::{ReconcileStats, Reconciler};
+use crate::replay::{Replay, ReplayConfig};
+use crate::tensorboard::EventWriter;
+
+/// Errors of a training run.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// An environment error.
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// A file in the run directory.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// The OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// libtorch refused to save or load.
+    #[error("checkpoint {}: {source}", path.display())]
+    Checkpoint {
+        /// The checkpoint folder.
+        path: PathBuf,
+        /// tch's error.
+        #[source]
+        source: tch::TchError,
+    },
+    /// The run directory holds nothing to resume or evaluate.
+    #[error("{0}")]
+    Missing(String),
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// One row of `metrics.csv`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MetricsRow {
+    /// Env steps so far.
+    pub step: u64,
+    /// Seconds since the run started.
+    pub wall_time: f64,
+    /// Mean deterministic evaluation return.
+    pub eval_return: f64,
+    /// Its standard deviation.
+    pub eval_return_std: f64,
+    /// Mean return of the last 10 training episodes (NaN before the first).
+    pub train_return: f64,
+    /// Last critic loss.
+    pub critic_loss: f64,
+    /// Last actor loss.
+    pub actor_loss: f64,
+    /// Last prediction / encoding loss.
+    pub aux_loss: f64,
+    /// Entropy temperature α.
+    pub alpha: f64,
+    /// Mean Q of the last batch.
+    pub q: f64,
+    /// Env steps per second since the start.
+    pub env_steps_per_s: f64,
+    /// Gradient updates so far.
+    pub updates: u64,
+    /// Training episodes finished.
+    pub episodes: u64,
+    /// Reconciler gaps + duplicates + malformed records so far (0 in a healthy run).
+    pub record_faults: u64,
+}
+
+const CSV_HEADER: &str = "step,wall_time,eval_return,eval_return_std,train_return,critic_loss,actor_loss,aux_loss,alpha,q,env_steps_per_s,updates,episodes,record_faults";
+
+impl MetricsRow {
+    fn csv(&self) -> String {
+        format!(
+            "{},{:.3},{},{},{},{},{},{},{},{},{:.1},{},{},{}",
+            self.step,
+            self.wall_time,
+            self.eval_return,
+            self.eval_return_std,
+            self.train_return,
+            self.critic_loss,
+            self.actor_loss,
+            self.aux_loss,
+            self.alpha,
+            self.q,
+            self.env_steps_per_s,
+            self.updates,
+            self.episodes,
+            self.record_faults
+        )
+    }
+}
+
+/// Counters a checkpoint carries beyond the agent.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RunState {
+    /// Env steps done.
+    pub env_steps: u64,
+    /// Training episodes finished.
+    pub episodes: u64,
+    /// Next evaluation at this env step.
+    pub next_eval: u64,
+}
+
+/// How a run is driven.
+#[derive(Debug, Clone, Default)]
+pub struct TrainOptions {
+    /// Show a progress bar (on a terminal).
+    pub progress: bool,
+    /// Continue from the run directory's latest checkpoint.
+    pub resume: bool,
+}
+
+/// What a finished run reports.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainSummary {
+    /// Every evaluation row.
+    pub rows: Vec<MetricsRow>,
+    /// Env steps per second over the run.
+    pub env_steps_per_s: f64,
+    /// The run directory.
+    pub run_dir: PathBuf,
+}
+
+/// Evaluation: `episodes` deterministic episodes (one per env, run together).
+pub fn evaluate(
+    agent: &mut Agent,
+    cfg: &TrainConfig,
+    episodes: u32,
+    seed: u64,
+) -> Result<(f64, f64), EnvError> {
+    let n = episodes.max(1) as usize;
+    let mut actor = Actor::new(1, &cfg.env, n, seed, cfg.history_len(), cfg.window_len())?;
+    let mut returns: Vec<Option<f64>> = vec![None; n];
+    while returns.iter().any(Option::is_none) {
+        let actions = agent.act(&actor.inputs(), true);
+        let out = actor.step(&actions, agent.version())?;
+        for ep in out.finished {
+            let slot = &mut returns[ep.key.env_id as usize];
+            if slot.is_none() {
+                *slot = Some(ep.ret);
+            }
+        }
+    }
+    let r: Vec<f64> = returns.into_iter().flatten().collect();
+    let mean = r.iter().sum::<f64>() / r.len() as f64;
+    let std = (r.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / r.len() as f64).sqrt();
+    Ok((mean, std))
+}
+
+/// Builds the agent a config describes.
+pub fn build_agent(cfg: &TrainConfig) -> Result<Agent, EnvError> {
+    let probe = cfg.env.build(0)?;
+    let dims = Dims {
+        obs: probe.observation_space().dim() as i64,
+        action: probe.action_space().dim() as i64,
+        history: cfg.history_len() as i64,
+        window: cfg.window_len() as i64,
+    };
+    Ok(Agent::new(
+        cfg.agent(),
+        dims,
+        probe.action_space(),
+        cfg.seed,
+    ))
+}
+
+/// The newest checkpoint folder of a run directory.
+pub fn latest_checkpoint(run_dir: &Path) -> Result<PathBuf, TrainError> {
+    let pointer = run_dir.join("checkpoints").join("latest");
+    let name = fs::read_to_string(&pointer).map_err(|_| {
+        TrainError::Missing(format!(
+            "{} has no checkpoint (no {})",
+            run_dir.display(),
+            pointer.display()
+        ))
+    })?;
+    Ok(run_dir.join("checkpoints").join(name.trim()))
+}
+
+fn save_checkpoint(run_dir: &Path, agent: &Agent, state: &RunState) -> Result<PathBuf, TrainError> {
+    let root = run_dir.join("checkpoints");
+    fs::create_dir_all(&root).map_err(io_err(&root))?;
+    let name = format!("step-{}", state.env_steps);
+    let tmp = root.join(format!(".{name}.tmp"));
+    let dir = root.join(&name);
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+    }
+    fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    agent.save(&tmp).map_err(|source| TrainError::Checkpoint {
+        path: tmp.clone(),
+        source,
+    })?;
+    let json = serde_json::to_string_pretty(state).expect("invariant: state serialises");
+    fs::write(tmp.join("state.json"), json).map_err(io_err(&tmp))?;
+    if dir.exists() {
+        fs::remove_dir_all(&dir).map_err(io_err(&dir))?;
+    }
+    fs::rename(&tmp, &dir).map_err(io_err(&dir))?;
+    // Point `latest` at it atomically, then drop all but the two newest.
+    let pointer = root.join("latest");
+    let pointer_tmp = root.join(".latest.tmp");
+    fs::write(&pointer_tmp, &name).map_err(io_err(&pointer_tmp))?;
+    fs::rename(&pointer_tmp, &pointer).map_err(io_err(&pointer))?;
+    let mut old: Vec<(u64, PathBuf)> = fs::read_dir(&root)
+        .map_err(io_err(&root))?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let n = e
+                .file_name()
+                .to_string_lossy()
+                .strip_prefix("step-")?
+                .parse()
+                .ok()?;
+            Some((n, e.path()))
+        })
+        .collect();
+    old.sort();
+    for (_, path) in old.iter().rev().skip(2) {
+        let _ = fs::remove_dir_all(path);
+    }
+    Ok(dir)
+}
+
+/// Loads the run's latest checkpoint into `agent`; returns its counters.
+pub fn load_checkpoint(run_dir: &Path, agent: &mut Agent) -> Result<RunState, TrainError> {
+    let dir = latest_checkpoint(run_dir)?;
+    agent.load(&dir).map_err(|source| TrainError::Checkpoint {
+        path: dir.clone(),
+        source,
+    })?;
+    let path = dir.join("state.json");
+    let text = fs::read_to_string(&path).map_err(io_err(&path))?;
+    serde_json::from_str(&text).map_err(|e| TrainError::Missing(format!("{}: {e}", path.display())))
+}
+
+fn mean_last(returns: &[f64], n: usize) -> f64 {
+    if returns.is_empty() {
+        return f64::NAN;
+    }
+    let tail = &returns[returns.len().saturating_sub(n)..];
+    tail.iter().sum::<f64>() / tail.len() as f64
+}
+
+/// Runs a training run into `run_dir`.
+pub fn train(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    opts: &TrainOptions,
+) -> Result<TrainSummary, TrainError> {
+    tch::set_num_threads(cfg.torch_threads);
+    fs::create_dir_all(run_dir).map_err(io_err(run_dir))?;
+    let config_path = run_dir.join("config.toml");
+    fs::write(&config_path, cfg.to_toml()).map_err(io_err(&config_path))?;
+
+    let mut agent = build_agent(cfg)?;
+    let mut state = RunState {
+        next_eval: cfg.eval_every.min(cfg.total_steps),
+        ..RunState::default()
+    };
+    if opts.resume {
+        state = load_checkpoint(run_dir, &mut agent)?;
+        tracing::info!(
+            env_steps = state.env_steps,
+            "resumed from the latest checkpoint"
+        );
+    }
+    let num_envs = cfg.num_envs as usize;
+    // Env seeds of a resumed run move on, so it does not replay the same episodes.
+    let env_seed = cfg.seed.wrapping_add(state.env_steps);
+    let mut actor = Actor::new(
+        0,
+        &cfg.env,
+        num_envs,
+        env_seed,
+        cfg.history_len(),
+        cfg.window_len(),
+    )?;
+    let (obs_dim, action_dim) = (actor.obs_dim(), actor.action_dim());
+    let action_space = cfg.env.build(0)?.action_space().clone();
+    let mut reconciler = Reconciler::new(obs_dim, action_dim, cfg.env.delay.max);
+    let capacity = cfg.replay_capacity.min(cfg.total_steps + 1024) as usize;
+    let mut replay = Replay::new(ReplayConfig {
+        capacity,
+        obs_dim,
+        action_dim,
+        history: cfg.history_len(),
+        action_delay: cfg.env.action_delay as usize,
+        window: cfg.window_len(),
+        start: cfg.env.start,
+    });
+    tracing::info!(
+        env = %cfg.env.id, delay = %cfg.env.delay, method = %cfg.method, algo = %cfg.algo,
+        history = cfg.history_len(), replay_mib = capacity * Replay::bytes_per_step(obs_dim, action_dim) / (1 << 20),
+        "training"
+    );
+
+    let metrics_path = run_dir.join("metrics.csv");
+    let fresh = !opts.resume || !metrics_path.exists();
+    let mut metrics = fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .map_err(io_err(&metrics_path))?;
+    if fresh {
+        writeln!(metrics, "{CSV_HEADER}").map_err(io_err(&metrics_path))?;
+    }
+    let mut events = EventWriter::create(run_dir).map_err(io_err(run_dir))?;
+    let bar = opts
+        .progress
+        .then(|| progress_bar(cfg.total_steps, state.env_steps));
+
+    let mut rng = Pcg64::seed_from_u64(cfg.seed ^ 0x5EED);
+    let mut reconciled = Vec::new();
+    let mut train_returns = Vec::new();
+    let mut losses = Losses::default();
+    let mut rows = Vec::new();
+    let start = Instant::now();
+    let start_steps = state.env_steps;
+    let updates_at_start = agent.updates();
+    let warmup_end = if opts.resume {
+        state.env_steps
+    } else {
+        cfg.warmup_steps
+    };
+    while state.env_steps < cfg.total_steps {
+        let actions = if state.env_steps < warmup_end {
+            (0..num_envs)
+                .flat_map(|_| action_space.sample(&mut rng))
+                .collect()
+        } else {
+            agent.act(&actor.inputs(), false)
+        };
+        let out = actor.step(&actions, agent.version())?;
+        for record in out.records {
+            reconciler.push(record, &mut reconciled);
+        }
+        for step in reconciled.drain(..) {
+            replay.insert(&step);
+        }
+        train_returns.extend(out.finished.iter().map(|e| e.ret));
+        state.episodes += out.finished.len() as u64;
+        state.env_steps += num_envs as u64;
+
+        if state.env_steps >= warmup_end {
+            let due = updates_at_start
+                + ((state.env_steps - warmup_end.max(start_steps)) as f64 * cfg.update_ratio)
+                    as u64;
+            while agent.updates() < due {
+                match replay.sample(cfg.batch_size as usize, &mut rng) {
+                    Some(batch) => losses = agent.update(&batch),
+                    None => break,
+                }
+            }
+        }
+        if let Some(bar) = &bar {
+            bar.set_position(state.env_steps);
+        }
+        if state.env_steps >= state.next_eval || state.env_steps >= cfg.total_steps {
+            let (eval_return, eval_return_std) = evaluate(
+                &mut agent,
+                cfg,
+                cfg.eval_episodes,
+                cfg.seed.wrapping_add(1_000_000 + state.env_steps),
+            )?;
+            let elapsed = start.elapsed().as_secs_f64();
+            let stats: ReconcileStats = reconciler.stats();
+            let row = MetricsRow {
+                step: state.env_steps,
+                wall_time: elapsed,
+                eval_return,
+                eval_return_std,
+                train_return: mean_last(&train_returns, 10),
+                critic_loss: losses.critic,
+                actor_loss: losses.actor,
+                aux_loss: losses.aux,
+                alpha: losses.alpha,
+                q: losses.q,
+                env_steps_per_s: (state.env_steps - start_steps) as f64 / elapsed.max(1e-9),
+                updates: agent.updates(),
+                episodes: state.episodes,
+                record_faults: stats.gaps + stats.duplicates + stats.malformed,
+            };
+            writeln!(metrics, "{}", row.csv()).map_err(io_err(&metrics_path))?;
+            metrics.flush().map_err(io_err(&metrics_path))?;
+            for (tag, value) in [
+                ("charts/eval_return", row.eval_return),
+                ("charts/train_return", row.train_return),
+                ("charts/env_steps_per_s", row.env_steps_per_s),
+                ("losses/critic", row.critic_loss),
+                ("losses/actor", row.actor_loss),
+                ("losses/aux", row.aux_loss),
+                ("losses/alpha", row.alpha),
+                ("losses/q", row.q),
+            ] {
+                events
+                    .scalar(tag, row.step, value)
+                    .map_err(io_err(events.path()))?;
+            }
+            events.flush().map_err(io_err(run_dir))?;
+            tracing::info!(
+                step = row.step,
+                eval_return = format!("{:.1}", row.eval_return),
+                train_return = format!("{:.1}", row.train_return),
+                sps = format!("{:.0}", row.env_steps_per_s),
+                "evaluation"
+            );
+            if let Some(bar) = &bar {
+                bar.set_message(format!("eval {:.1}", row.eval_return));
+            }
+            rows.push(row);
+            while state.next_eval <= state.env_steps {
+                state.next_eval += cfg.eval_every;
+            }
+            crate::plot::learning_curve(
+                &metrics_path,
+                &run_dir.join("learning_curve.png"),
+                &cfg.env.id,
+            )
+            .unwrap_or_else(|e| tracing::warn!("learning curve not drawn: {e}"));
+            save_checkpoint(run_dir, &agent, &state)?;
+        }
+    }
+    if let Some(bar) = bar {
+        bar.finish();
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    Ok(TrainSummary {
+        rows,
+        env_steps_per_s: (state.env_steps - start_steps) as f64 / elapsed.max(1e-9),
+        run_dir: run_dir.to_owned(),
+    })
+}
+
+fn progress_bar(total: u64, at: u64) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(total);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps {per_sec} {msg} ETA {eta}",
+        )
+        .expect("invariant: a valid template"),
+    );
+    bar.set_position(at);
+    bar
+}
