@@ -33,7 +33,8 @@ done
 
 stamp="$deps/.bootstrap-$flavour-torch$TORCH_VERSION-mujoco$MUJOCO_VERSION-gym$GYMNASIUM_VERSION"
 if [ -f "$stamp" ] && [ -e "$deps/libtorch/lib/libtorch_cpu.so" ] \
-   && [ -e "$deps/mujoco/libmujoco.so" ] && [ -e "$deps/gym-assets/half_cheetah.xml" ]; then
+   && [ -e "$deps/mujoco/libmujoco.so" ] && [ -e "$deps/gym-assets/half_cheetah.xml" ] \
+   && [ -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ]; then
   exit 0
 fi
 
@@ -47,6 +48,8 @@ command -v python3 >/dev/null 2>&1 || need_apt+=(python3 python3-venv python3-pi
 if command -v python3 >/dev/null 2>&1 && ! python3 -c 'import venv, ensurepip' >/dev/null 2>&1; then
   need_apt+=(python3-venv)
 fi
+# The learning-curve PNG needs a TrueType font.
+[ -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] || need_apt+=(fonts-dejavu-core)
 if [ ${#need_apt[@]} -gt 0 ]; then
   log "installing system packages: ${need_apt[*]}"
   if [ "$(id -u)" -eq 0 ]; then sudo=""; else sudo="sudo"; fi

@@ -10,6 +10,27 @@
 //! [`make`] builds any registered task from its id, wrapped in its 1000-step
 //! `TimeLimit` exactly as `gymnasium.make` does; [`TASKS`] lists them.
 
+/// Forwards the `Env` methods a wrapper does not change to `self.inner`.
+macro_rules! delegate_env {
+    () => {
+        fn id(&self) -> &str {
+            self.inner.id()
+        }
+        fn observation_space(&self) -> &BoxSpace {
+            self.inner.observation_space()
+        }
+        fn action_space(&self) -> &BoxSpace {
+            self.inner.action_space()
+        }
+        fn dt(&self) -> f64 {
+            self.inner.dt()
+        }
+        fn physics_state(&self) -> Option<PhysicsState> {
+            self.inner.physics_state()
+        }
+    };
+}
+
 pub mod ant;
 pub mod checker;
 pub mod half_cheetah;
@@ -293,18 +314,8 @@ impl<E: Env> TimeLimit<E> {
 }
 
 impl<E: Env> Env for TimeLimit<E> {
-    fn id(&self) -> &str {
-        self.inner.id()
-    }
-    fn observation_space(&self) -> &BoxSpace {
-        self.inner.observation_space()
-    }
-    fn action_space(&self) -> &BoxSpace {
-        self.inner.action_space()
-    }
-    fn dt(&self) -> f64 {
-        self.inner.dt()
-    }
+    delegate_env!();
+
     fn reset(&mut self, seed: Option<u64>) -> Result<(Vec<f64>, Info), EnvError> {
         let out = self.inner.reset(seed)?;
         self.elapsed = 0;
@@ -330,9 +341,6 @@ impl<E: Env> Env for TimeLimit<E> {
         self.elapsed = 0;
         self.over = false;
         Ok(out)
-    }
-    fn physics_state(&self) -> Option<PhysicsState> {
-        self.inner.physics_state()
     }
 }
 

@@ -249,6 +249,18 @@ pub struct Agent {
     rng: RefCell<Pcg64>,
 }
 
+/// Row-major parts of a batch of network inputs.
+#[derive(Debug, Clone, Copy)]
+struct RawInputs<'a> {
+    rows: usize,
+    state: &'a [f32],
+    seen: &'a [f32],
+    history: &'a [f32],
+    delay: &'a [f32],
+    window_seen: &'a [f32],
+    window_actions: &'a [f32],
+}
+
 fn tensor(v: &[f32], shape: &[i64]) -> Tensor {
     Tensor::from_slice(v).view(shape)
 }
@@ -373,62 +385,61 @@ impl Agent {
         self.cfg.max_delay.max(1) as f32
     }
 
-    /// Inputs of the current (`next = false`) or next decision of a batch.
-    fn batch_inputs(&self, b: &Batch, next: bool) -> Inputs {
-        let n = b.size as i64;
+    /// Tensors from row-major `f32` parts (env-unit actions, raw delays).
+    fn inputs(&self, raw: RawInputs<'_>) -> Inputs {
+        let n = raw.rows as i64;
         let Dims {
             obs,
             action,
             history,
             window,
         } = self.dims;
-        let pick = |cur: &[f32], nxt: &[f32]| if next { nxt.to_vec() } else { cur.to_vec() };
-        let delay: Vec<f32> = pick(&b.delay, &b.next_delay)
-            .iter()
-            .map(|d| d / self.delay_scale())
-            .collect();
-        let w = if b.window_seen.is_empty() { 0 } else { window };
+        let w = if raw.window_seen.is_empty() {
+            0
+        } else {
+            window
+        };
+        let delay: Vec<f32> = raw.delay.iter().map(|d| d / self.delay_scale()).collect();
         Inputs {
-            state: tensor(&pick(&b.state, &b.next_state), &[n, obs]),
-            seen: tensor(&pick(&b.seen, &b.next_seen), &[n, obs]),
-            history: tensor(
-                &self.normalise(&pick(&b.history, &b.next_history)),
-                &[n, history * action],
-            ),
+            state: tensor(raw.state, &[n, obs]),
+            seen: tensor(raw.seen, &[n, obs]),
+            history: tensor(&self.normalise(raw.history), &[n, history * action]),
             delay: tensor(&delay, &[n, 1]),
-            window_seen: tensor(&pick(&b.window_seen, &b.next_window_seen), &[n, w, obs]),
-            window_actions: tensor(
-                &self.normalise(&pick(&b.window_actions, &b.next_window_actions)),
-                &[n, w, action],
-            ),
+            window_seen: tensor(raw.window_seen, &[n, w, obs]),
+            window_actions: tensor(&self.normalise(raw.window_actions), &[n, w, action]),
         }
     }
 
-    fn policy_inputs(&self, x: &PolicyInputs) -> Inputs {
-        let n = x.num_envs as i64;
-        let Dims {
-            obs,
-            action,
-            history,
-            window,
-        } = self.dims;
-        let f = |v: &[f64]| v.iter().map(|x| *x as f32).collect::<Vec<f32>>();
-        let w = if x.window_seen.is_empty() { 0 } else { window };
-        let delay: Vec<f32> = x
-            .delay
-            .iter()
-            .map(|d| *d as f32 / self.delay_scale())
-            .collect();
-        let seen = tensor(&f(&x.obs), &[n, obs]);
-        Inputs {
-            // The true state is never an actor input; the slot holds õ for the shapes.
-            state: seen.shallow_clone(),
-            seen,
-            history: tensor(&self.normalise(&f(&x.history)), &[n, history * action]),
-            delay: tensor(&delay, &[n, 1]),
-            window_seen: tensor(&f(&x.window_seen), &[n, w, obs]),
-            window_actions: tensor(&self.normalise(&f(&x.window_actions)), &[n, w, action]),
+    /// Inputs of the current (`next = false`) or next decision of a batch.
+    fn batch_inputs(&self, b: &Batch, next: bool) -> Inputs {
+        fn pick<'a>(next: bool, cur: &'a [f32], nxt: &'a [f32]) -> &'a [f32] {
+            if next { nxt } else { cur }
         }
+        self.inputs(RawInputs {
+            rows: b.size,
+            state: pick(next, &b.state, &b.next_state),
+            seen: pick(next, &b.seen, &b.next_seen),
+            history: pick(next, &b.history, &b.next_history),
+            delay: pick(next, &b.delay, &b.next_delay),
+            window_seen: pick(next, &b.window_seen, &b.next_window_seen),
+            window_actions: pick(next, &b.window_actions, &b.next_window_actions),
+        })
+    }
+
+    fn policy_inputs(&self, x: &PolicyInputs) -> Inputs {
+        let f = |v: &[f64]| v.iter().map(|x| *x as f32).collect::<Vec<f32>>();
+        let seen = f(&x.obs);
+        let delay: Vec<f32> = x.delay.iter().map(|d| *d as f32).collect();
+        self.inputs(RawInputs {
+            rows: x.num_envs,
+            // The true state is never an actor input; the slot holds õ for the shapes.
+            state: &seen,
+            seen: &seen,
+            history: &f(&x.history),
+            delay: &delay,
+            window_seen: &f(&x.window_seen),
+            window_actions: &f(&x.window_actions),
+        })
     }
 
     /// Normalised action, its log-probability (SAC) and the auxiliary reconstruction.

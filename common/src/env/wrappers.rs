@@ -18,27 +18,6 @@ use rand_pcg::Pcg64;
 
 use super::{BoxSpace, Env, EnvError, Info, PhysicsState, Step};
 
-/// Forwards the `Env` methods a wrapper does not change to `self.inner`.
-macro_rules! delegate_env {
-    () => {
-        fn id(&self) -> &str {
-            self.inner.id()
-        }
-        fn observation_space(&self) -> &BoxSpace {
-            self.inner.observation_space()
-        }
-        fn action_space(&self) -> &BoxSpace {
-            self.inner.action_space()
-        }
-        fn dt(&self) -> f64 {
-            self.inner.dt()
-        }
-        fn physics_state(&self) -> Option<PhysicsState> {
-            self.inner.physics_state()
-        }
-    };
-}
-
 /// Adds `N(0, σ²)` to every observation the inner env returns.
 #[derive(Debug)]
 pub struct ObsNoise<E> {
