@@ -101,7 +101,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             let summary = train::train(&cfg, &run_dir, &opts)?;
             let last = summary.rows.last();
             println!(
-                "trained {} {} on {} ({} delay {}): final evaluation return {:.1} ± {:.1}, {:.0} env steps/s",
+                "trained {} {} on {} ({} delay {}): final evaluation return {:.1} ± {:.1}, {:.0} env steps/s ({:.0} after the warm-up)",
                 cfg.method,
                 cfg.algo,
                 cfg.env.id,
@@ -109,7 +109,8 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                 cfg.env.delay.max,
                 last.map_or(f64::NAN, |r| r.eval_return),
                 last.map_or(f64::NAN, |r| r.eval_return_std),
-                summary.env_steps_per_s
+                summary.env_steps_per_s,
+                summary.learning_steps_per_s
             );
             println!("run directory: {}", summary.run_dir.display());
             Ok(())

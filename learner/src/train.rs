@@ -157,6 +157,9 @@ pub struct TrainSummary {
     pub rows: Vec<MetricsRow>,
     /// Env steps per second over the run.
     pub env_steps_per_s: f64,
+    /// Env steps per second after the warm-up (acting with the policy, updating; the
+    /// evaluations' time included).
+    pub learning_steps_per_s: f64,
     /// The run directory.
     pub run_dir: PathBuf,
 }
@@ -336,14 +339,27 @@ pub fn train(
     );
 
     let metrics_path = run_dir.join("metrics.csv");
-    let fresh = !opts.resume || !metrics_path.exists();
+    // A fresh run starts a fresh file; a resumed one appends to its own.
+    let append = opts.resume && metrics_path.exists();
     let mut metrics = fs::OpenOptions::new()
         .create(true)
-        .append(true)
+        .write(true)
+        .append(append)
+        .truncate(!append)
         .open(&metrics_path)
         .map_err(io_err(&metrics_path))?;
-    if fresh {
+    if !append {
         writeln!(metrics, "{CSV_HEADER}").map_err(io_err(&metrics_path))?;
+        // The old run's TensorBoard events would mix with this one's.
+        for entry in fs::read_dir(run_dir).map_err(io_err(run_dir))?.flatten() {
+            if entry
+                .file_name()
+                .to_string_lossy()
+                .starts_with("events.out.tfevents.")
+            {
+                fs::remove_file(entry.path()).map_err(io_err(&entry.path()))?;
+            }
+        }
     }
     let mut events = EventWriter::create(run_dir).map_err(io_err(run_dir))?;
     let bar = opts
@@ -363,7 +379,11 @@ pub fn train(
     } else {
         cfg.warmup_steps
     };
+    let mut learning_since: Option<(Instant, u64)> = None;
     while state.env_steps < cfg.total_steps {
+        if learning_since.is_none() && state.env_steps >= warmup_end {
+            learning_since = Some((Instant::now(), state.env_steps));
+        }
         let actions = if state.env_steps < warmup_end {
             (0..num_envs)
                 .flat_map(|_| action_space.sample(&mut rng))
@@ -465,9 +485,13 @@ pub fn train(
         bar.finish();
     }
     let elapsed = start.elapsed().as_secs_f64();
+    let learning_steps_per_s = learning_since.map_or(f64::NAN, |(t, at)| {
+        (state.env_steps - at) as f64 / t.elapsed().as_secs_f64().max(1e-9)
+    });
     Ok(TrainSummary {
         rows,
         env_steps_per_s: (state.env_steps - start_steps) as f64 / elapsed.max(1e-9),
+        learning_steps_per_s,
         run_dir: run_dir.to_owned(),
     })
 }

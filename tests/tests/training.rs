@@ -154,3 +154,39 @@ fn a_seeded_run_is_reproducible_and_resumes() {
         "resume appends to metrics.csv"
     );
 }
+
+/// Every method row trains end to end through the same run loop: real actors, the
+/// reconciler, the replay's windows and histories, the networks, evaluation and a
+/// checkpoint (tiny networks and budget: this checks the wiring, not learning).
+#[test]
+fn every_method_runs_through_the_training_loop() {
+    for method in delayrl_learner::method::Method::ALL {
+        for (algo, action_delay) in [("sac", 0), ("td3", 1), ("ddpg", 0)] {
+            let cfg = config(&[
+                "env.id=Hopper-v4",
+                "env.delay.kind=unfixed",
+                "env.delay.max=2",
+                &format!("env.action_delay={action_delay}"),
+                &format!("method={method}"),
+                &format!("algo={algo}"),
+                "total_steps=240",
+                "warmup_steps=120",
+                "eval_every=120",
+                "eval_episodes=1",
+                "batch_size=16",
+                "hidden=[16, 16]",
+            ]);
+            let dir = run_dir(&format!("methods/{method}-{algo}"));
+            let summary = train::train(&cfg, &dir, &TrainOptions::default())
+                .unwrap_or_else(|e| panic!("{method} {algo}: {e}"));
+            let last = summary.rows.last().expect("two evaluations");
+            assert_eq!(summary.rows.len(), 2, "{method} {algo}");
+            assert!(last.updates > 0, "{method} {algo}: no update ran");
+            assert!(
+                last.critic_loss.is_finite() && last.eval_return.is_finite(),
+                "{method} {algo}: {last:?}"
+            );
+            assert_eq!(last.record_faults, 0);
+        }
+    }
+}
