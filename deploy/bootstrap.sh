@@ -34,7 +34,7 @@ done
 stamp="$deps/.bootstrap-$flavour-torch$TORCH_VERSION-mujoco$MUJOCO_VERSION-gym$GYMNASIUM_VERSION"
 if [ -f "$stamp" ] && [ -e "$deps/libtorch/lib/libtorch_cpu.so" ] \
    && [ -e "$deps/mujoco/libmujoco.so" ] && [ -e "$deps/gym-assets/half_cheetah.xml" ] \
-   && [ -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ]; then
+   && [ -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -e "$deps/flavour" ]; then
   exit 0
 fi
 
@@ -91,5 +91,6 @@ ln -sfn "$site/torch" "$deps/libtorch"
 ln -sfn "$site/mujoco" "$deps/mujoco"
 ln -sfn "$assets" "$deps/gym-assets"
 rm -f "$deps"/.bootstrap-*
+echo "$flavour" > "$deps/flavour"
 touch "$stamp"
 log "ready: LIBTORCH=$deps/libtorch MUJOCO_DYNAMIC_LINK_DIR=$deps/mujoco assets=$deps/gym-assets"
