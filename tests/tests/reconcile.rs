@@ -18,8 +18,13 @@ use rand_pcg::Pcg64;
 
 type Truth = HashMap<(EpisodeKey, u64), Vec<f64>>;
 
+/// What the actor fed its policy at one decision: õ, history, window (seen, actions).
+type Seen = (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>);
+
 struct Run {
     records: Vec<StepRecord>,
+    /// Per decision (episode, step): the policy inputs of that env.
+    inputs: HashMap<(EpisodeKey, u64), Seen>,
     truth: Truth,
     /// Final step of every finished episode.
     ends: BTreeMap<EpisodeKey, u64>,
@@ -28,7 +33,19 @@ struct Run {
 }
 
 fn run_actor(spec: &EnvSpec, num_envs: usize, steps: usize, seed: u64) -> Run {
-    let mut actor = Actor::new(0, spec, num_envs, seed, 2, 0).expect("actor");
+    run_actor_with(spec, num_envs, steps, seed, 2, 0)
+}
+
+fn run_actor_with(
+    spec: &EnvSpec,
+    num_envs: usize,
+    steps: usize,
+    seed: u64,
+    history: usize,
+    window: usize,
+) -> Run {
+    let mut actor = Actor::new(0, spec, num_envs, seed, history, window).expect("actor");
+    let mut inputs = HashMap::new();
     let mut truth: Truth = actor
         .record_truth(true)
         .into_iter()
@@ -41,7 +58,24 @@ fn run_actor(spec: &EnvSpec, num_envs: usize, steps: usize, seed: u64) -> Run {
     let dim = actor.action_dim() * num_envs;
     for _ in 0..steps {
         let actions: Vec<f64> = (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let before = actor.inputs();
         let out = actor.step(&actions, 1).expect("step");
+        let split = |v: &[f64], i: usize| {
+            let n = v.len() / num_envs;
+            v[i * n..(i + 1) * n].to_vec()
+        };
+        for r in out.records.iter().filter(|r| r.action.is_some()) {
+            let i = r.key.env_id as usize;
+            inputs.insert(
+                (r.key, r.step),
+                (
+                    split(&before.obs, i),
+                    split(&before.history, i),
+                    split(&before.window_seen, i),
+                    split(&before.window_actions, i),
+                ),
+            );
+        }
         for r in &out.records {
             for p in &r.packets {
                 rewards.insert((r.key, p.origin_step), p.reward);
@@ -53,6 +87,7 @@ fn run_actor(spec: &EnvSpec, num_envs: usize, steps: usize, seed: u64) -> Run {
     }
     Run {
         records,
+        inputs,
         truth,
         ends,
         rewards,
@@ -179,16 +214,19 @@ proptest! {
     #[test]
     fn replay_rows_are_what_the_actor_saw(
         id in task(), max in 0u32..=4, action_delay in 0u32..=2, history in 0usize..=5,
-        steps in 30usize..=200, seed in any::<u64>(),
+        steps in 30usize..=200, seed in any::<u64>(), zeros in any::<bool>(),
     ) {
+        let start = if zeros { StartPolicy::Zeros } else { StartPolicy::RepeatFirst };
         let spec = EnvSpec {
             delay: DelaySpec { kind: DelayKind::Unfixed, max },
             action_delay,
+            start,
             ..EnvSpec::plain(id).expect("id")
         }
         .validated()
         .expect("spec");
-        let run = run_actor(&spec, 2, steps, seed);
+        let window = history.max(1);
+        let run = run_actor_with(&spec, 2, steps, seed, history, window);
         let obs_dim = run.truth.values().next().expect("a state").len();
         let act_dim = run.records.iter().find_map(|r| r.action.as_ref()).expect("action").len();
         let issued: HashMap<(EpisodeKey, u64), Vec<f64>> = run
@@ -203,8 +241,8 @@ proptest! {
             action_dim: act_dim,
             history,
             action_delay: action_delay as usize,
-            window: 0,
-            start: StartPolicy::RepeatFirst,
+            window,
+            start,
         });
         for s in &steps {
             replay.insert(s);
@@ -223,8 +261,11 @@ proptest! {
             let truth = |step: u64| f32s(&run.truth[&(s.key, step)]);
             prop_assert_eq!(&row.state, &truth(s.step + ta));
             prop_assert_eq!(&row.next_state, &truth(s.step + ta + 1));
-            let seen = truth(s.step.saturating_sub(u64::from(s.delay)));
-            let seen = if s.step >= u64::from(s.delay) { seen } else { truth(0) };
+            let seen = match (s.step >= u64::from(s.delay), start) {
+                (true, _) => truth(s.step - u64::from(s.delay)),
+                (false, StartPolicy::RepeatFirst) => truth(0),
+                (false, StartPolicy::Zeros) => vec![0.0; obs_dim],
+            };
             prop_assert_eq!(&row.seen, &seen);
             prop_assert_eq!(&row.action, &f32s(&issued[&(s.key, s.step)]));
             let mut expected = Vec::new();
@@ -235,6 +276,13 @@ proptest! {
                 }
             }
             prop_assert_eq!(&row.history, &expected);
+            // Training sees exactly what the policy was fed when it acted.
+            let (obs, hist, win_seen, win_actions) = &run.inputs[&(s.key, s.step)];
+            prop_assert_eq!(&row.seen, &f32s(obs));
+            prop_assert_eq!(&row.history, &f32s(hist));
+            prop_assert_eq!(&row.window_seen, &f32s(win_seen));
+            prop_assert_eq!(&row.window_actions, &f32s(win_actions));
+            prop_assert_eq!(row.delay[0], s.delay as f32);
         }
         prop_assert!(rows > 0);
     }
