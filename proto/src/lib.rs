@@ -7,7 +7,9 @@
 //! It holds generated types only: no tch, no environment code. The same messages
 //! travel over gRPC and over iceoryx2 shared memory.
 //!
-//! Nothing is generated yet: the schema arrives with the distributed runtime.
+//! The schema is written (`proto/delayrl/v1/delayrl.proto`, every field documented,
+//! checked with `protoc`); its Rust code generation (protox + tonic-prost-build in
+//! `build.rs`) and the services arrive with the distributed runtime.
 
 /// Protobuf package of the wire schema; bumped only for breaking changes.
 pub const PACKAGE: &str = "delayrl.v1";
