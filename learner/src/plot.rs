@@ -67,17 +67,25 @@ pub fn read_curve(metrics: &Path) -> Result<Vec<(f64, f64, f64)>, String> {
 
 /// Draws the learning curve of `metrics` into `png`.
 pub fn learning_curve(metrics: &Path, png: &Path, title: &str) -> Result<(), String> {
-    font()?;
     let rows = read_curve(metrics)?;
-    if rows.is_empty() {
+    learning_curves(&[(String::new(), rows)], png, title)
+}
+
+/// Draws several labelled curves `(step, mean, std)` into one PNG (a legend when
+/// labels are given).
+pub fn learning_curves(
+    series: &[(String, Vec<(f64, f64, f64)>)],
+    png: &Path,
+    title: &str,
+) -> Result<(), String> {
+    font()?;
+    let all = || series.iter().flat_map(|(_, rows)| rows.iter());
+    if all().next().is_none() {
         return Ok(());
     }
-    let x_max = rows.iter().map(|r| r.0).fold(1.0, f64::max);
-    let lo = rows.iter().map(|r| r.1 - r.2).fold(f64::INFINITY, f64::min);
-    let hi = rows
-        .iter()
-        .map(|r| r.1 + r.2)
-        .fold(f64::NEG_INFINITY, f64::max);
+    let x_max = all().map(|r| r.0).fold(1.0, f64::max);
+    let lo = all().map(|r| r.1 - r.2).fold(f64::INFINITY, f64::min);
+    let hi = all().map(|r| r.1 + r.2).fold(f64::NEG_INFINITY, f64::max);
     let pad = ((hi - lo) * 0.05).max(1.0);
     let root = BitMapBackend::new(png, (800, 500)).into_drawing_area();
     let draw = |e: String| format!("drawing {}: {e}", png.display());
@@ -95,19 +103,36 @@ pub fn learning_curve(metrics: &Path, png: &Path, title: &str) -> Result<(), Str
         .y_desc("evaluation return")
         .draw()
         .map_err(|e| draw(e.to_string()))?;
-    let band: Vec<(f64, f64)> = rows
-        .iter()
-        .map(|r| (r.0, r.1 + r.2))
-        .chain(rows.iter().rev().map(|r| (r.0, r.1 - r.2)))
-        .collect();
-    chart
-        .draw_series(std::iter::once(Polygon::new(band, BLUE.mix(0.2))))
-        .map_err(|e| draw(e.to_string()))?;
-    chart
-        .draw_series(LineSeries::new(
-            rows.iter().map(|r| (r.0, r.1)),
-            BLUE.stroke_width(2),
-        ))
-        .map_err(|e| draw(e.to_string()))?;
+    for (i, (label, rows)) in series.iter().enumerate() {
+        let color = Palette99::pick(i).to_rgba();
+        let band: Vec<(f64, f64)> = rows
+            .iter()
+            .map(|r| (r.0, r.1 + r.2))
+            .chain(rows.iter().rev().map(|r| (r.0, r.1 - r.2)))
+            .collect();
+        chart
+            .draw_series(std::iter::once(Polygon::new(band, color.mix(0.15))))
+            .map_err(|e| draw(e.to_string()))?;
+        let line = chart
+            .draw_series(LineSeries::new(
+                rows.iter().map(|r| (r.0, r.1)),
+                color.stroke_width(2),
+            ))
+            .map_err(|e| draw(e.to_string()))?;
+        if !label.is_empty() {
+            line.label(label.as_str()).legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+        }
+    }
+    if series.iter().any(|(l, _)| !l.is_empty()) {
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .position(SeriesLabelPosition::UpperLeft)
+            .draw()
+            .map_err(|e| draw(e.to_string()))?;
+    }
     root.present().map_err(|e| draw(e.to_string()))
 }
