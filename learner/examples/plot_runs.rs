@@ -6,7 +6,7 @@ use std::path::Path;
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let (out, title) = (&args[0], &args[1]);
-    let series: Vec<(String, Vec<(f64, f64, f64)>)> = args[2..]
+    let series: Vec<delayrl_learner::plot::Series> = args[2..]
         .iter()
         .filter_map(|a| {
             let (label, dir) = a.split_once('=')?;

@@ -34,8 +34,14 @@ fn font() -> Result<(), String> {
     .clone()
 }
 
+/// One evaluation: `(env step, mean return, std of the return)`.
+pub type CurvePoint = (f64, f64, f64);
+
+/// A labelled learning curve.
+pub type Series = (String, Vec<CurvePoint>);
+
 /// `(step, mean, std)` rows of a `metrics.csv`.
-pub fn read_curve(metrics: &Path) -> Result<Vec<(f64, f64, f64)>, String> {
+pub fn read_curve(metrics: &Path) -> Result<Vec<CurvePoint>, String> {
     let text =
         std::fs::read_to_string(metrics).map_err(|e| format!("{}: {e}", metrics.display()))?;
     let mut lines = text.lines();
@@ -73,11 +79,7 @@ pub fn learning_curve(metrics: &Path, png: &Path, title: &str) -> Result<(), Str
 
 /// Draws several labelled curves `(step, mean, std)` into one PNG (a legend when
 /// labels are given).
-pub fn learning_curves(
-    series: &[(String, Vec<(f64, f64, f64)>)],
-    png: &Path,
-    title: &str,
-) -> Result<(), String> {
+pub fn learning_curves(series: &[Series], png: &Path, title: &str) -> Result<(), String> {
     font()?;
     let all = || series.iter().flat_map(|(_, rows)| rows.iter());
     if all().next().is_none() {
