@@ -7,8 +7,10 @@
 //!   and the action / initial-state file formats they read.
 //! - [`cli`]: the `delayrl-env` tool (`list`, `rollout`, `bench`, `report`).
 //!
-//! Later issues add the delay and noise wrappers, vectorised envs, the transport
-//! traits and the wire conversions here.
+//! - [`delay`], [`spec`], [`vec_env`]: the delayed-observation MDP, the env spec, M envs.
+//! - [`record`]: what an actor sends; [`wire`]: its conversion to and from `delayrl.v1`.
+//!
+//! The transport traits arrive with the distributed runtime.
 
 pub mod cli;
 pub mod delay;
@@ -17,3 +19,4 @@ pub mod record;
 pub mod rollout;
 pub mod spec;
 pub mod vec_env;
+pub mod wire;

@@ -1,15 +1,24 @@
 //! The delayrl wire schema.
 //!
-//! This crate will own the protobuf messages and gRPC services of package
-//! `delayrl.v1` (compiled from `proto/*.proto` in `build.rs`, without a system
+//! This crate owns the protobuf messages and gRPC services of package `delayrl.v1`,
+//! generated in `build.rs` from `proto/delayrl/v1/delayrl.proto` (protox, no system
 //! `protoc`): the actor's per-step records in batches, policy snapshots, and the
-//! `PushTransitions`, `WatchPolicy`, `GetPolicy`, `Act` and `Status` services.
+//! `Learner` service (`PushTransitions`, `WatchPolicy`, `GetPolicy`, `Act`, `Status`).
 //! It holds generated types only: no tch, no environment code. The same messages
-//! travel over gRPC and over iceoryx2 shared memory.
-//!
-//! The schema is written (`proto/delayrl/v1/delayrl.proto`, every field documented,
-//! checked with `protoc`); its Rust code generation (protox + tonic-prost-build in
-//! `build.rs`) and the services arrive with the distributed runtime.
+//! travel over gRPC and over iceoryx2 shared memory; the conversions to and from the
+//! project's own types live in `delayrl-common` (`wire`).
 
 /// Protobuf package of the wire schema; bumped only for breaking changes.
 pub const PACKAGE: &str = "delayrl.v1";
+
+/// The generated `delayrl.v1` messages and the `Learner` service client and server.
+#[allow(
+    missing_docs,
+    unreachable_pub,
+    missing_debug_implementations,
+    clippy::all,
+    clippy::pedantic
+)]
+pub mod v1 {
+    tonic::include_proto!("delayrl.v1");
+}

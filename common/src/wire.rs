@@ -1,0 +1,488 @@
+//! Conversions between delayrl's types and the wire schema (`delayrl.v1`), used by both
+//! transports. Encoding never fails; decoding checks everything a peer could get wrong
+//! and names the field: a missing key, NaN or infinite numbers, an action on a final
+//! record (or none on another), an unknown enum value, an oversized message.
+//! Widths (obs and action dimensions) are the receiver's to check: they depend on the run.
+
+use delayrl_proto::v1;
+use prost::Message;
+
+use crate::delay::{DelayKind, Packet, StartPolicy};
+use crate::record::{EpisodeKey, StepRecord};
+use crate::spec::{DelaySpec, EnvSpec};
+
+/// A message from a peer that cannot be taken.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum WireError {
+    /// The bytes are not a message of the expected type.
+    #[error("undecodable {what}: {reason}")]
+    Decode {
+        /// The message type.
+        what: &'static str,
+        /// prost's message.
+        reason: String,
+    },
+    /// The message is larger than the receiver accepts.
+    #[error("{what} of {size} bytes exceeds the limit of {limit}")]
+    TooLarge {
+        /// The message type.
+        what: &'static str,
+        /// Its size.
+        size: usize,
+        /// The limit.
+        limit: usize,
+    },
+    /// A field is missing or wrong.
+    #[error("{field}: {reason}")]
+    Invalid {
+        /// Dotted path of the field, e.g. `records[3].packets[0].obs[2]`.
+        field: String,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+fn invalid(field: impl Into<String>, reason: impl Into<String>) -> WireError {
+    WireError::Invalid {
+        field: field.into(),
+        reason: reason.into(),
+    }
+}
+
+fn finite(field: &str, values: &[f64]) -> Result<(), WireError> {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(i) => Err(invalid(
+            format!("{field}[{i}]"),
+            format!("{} is not finite", values[i]),
+        )),
+        None => Ok(()),
+    }
+}
+
+impl From<&Packet> for v1::Packet {
+    fn from(p: &Packet) -> Self {
+        v1::Packet {
+            origin_step: p.origin_step,
+            sensed_at_ns: p.sensed_at,
+            obs: p.obs.clone(),
+            reward: p.reward,
+        }
+    }
+}
+
+/// Decodes a packet; `field` names it in errors.
+pub fn packet_from_wire(p: v1::Packet, field: &str) -> Result<Packet, WireError> {
+    finite(&format!("{field}.obs"), &p.obs)?;
+    finite(&format!("{field}.reward"), &[p.reward])?;
+    Ok(Packet {
+        origin_step: p.origin_step,
+        sensed_at: p.sensed_at_ns,
+        obs: p.obs,
+        reward: p.reward,
+    })
+}
+
+impl From<&StepRecord> for v1::StepRecord {
+    fn from(r: &StepRecord) -> Self {
+        v1::StepRecord {
+            key: Some(v1::EpisodeKey {
+                actor_id: r.key.actor_id,
+                env_id: r.key.env_id,
+                episode_id: r.key.episode_id,
+            }),
+            step: r.step,
+            action: r.action.clone().unwrap_or_default(),
+            packets: r.packets.iter().map(v1::Packet::from).collect(),
+            delay: r.delay,
+            terminated: r.terminated,
+            truncated: r.truncated,
+            policy_version: r.policy_version,
+        }
+    }
+}
+
+/// Decodes a record; `field` names it in errors.
+pub fn record_from_wire(r: v1::StepRecord, field: &str) -> Result<StepRecord, WireError> {
+    let key = r
+        .key
+        .ok_or_else(|| invalid(format!("{field}.key"), "missing"))?;
+    let is_final = r.terminated || r.truncated;
+    let action = match (r.action.is_empty(), is_final) {
+        (true, true) => None,
+        (false, false) => {
+            finite(&format!("{field}.action"), &r.action)?;
+            Some(r.action)
+        }
+        (true, false) => {
+            return Err(invalid(
+                format!("{field}.action"),
+                "missing on a record that is not final",
+            ));
+        }
+        (false, true) => {
+            return Err(invalid(
+                format!("{field}.action"),
+                "present on a final record",
+            ));
+        }
+    };
+    let packets = r
+        .packets
+        .into_iter()
+        .enumerate()
+        .map(|(i, p)| packet_from_wire(p, &format!("{field}.packets[{i}]")))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(StepRecord {
+        key: EpisodeKey {
+            actor_id: key.actor_id,
+            env_id: key.env_id,
+            episode_id: key.episode_id,
+        },
+        step: r.step,
+        action,
+        packets,
+        delay: r.delay,
+        terminated: r.terminated,
+        truncated: r.truncated,
+        policy_version: r.policy_version,
+    })
+}
+
+/// A decoded batch of records.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Batch {
+    /// The run the actor belongs to.
+    pub run_id: String,
+    /// The sending actor.
+    pub actor_id: u32,
+    /// The batch's number in the actor's stream.
+    pub batch_seq: u64,
+    /// The records.
+    pub records: Vec<StepRecord>,
+}
+
+/// Encodes a batch as protobuf bytes.
+pub fn encode_batch(batch: &Batch) -> Vec<u8> {
+    batch_to_wire(batch).encode_to_vec()
+}
+
+/// The wire form of a batch.
+pub fn batch_to_wire(batch: &Batch) -> v1::RecordBatch {
+    v1::RecordBatch {
+        run_id: batch.run_id.clone(),
+        actor_id: batch.actor_id,
+        batch_seq: batch.batch_seq,
+        records: batch.records.iter().map(v1::StepRecord::from).collect(),
+    }
+}
+
+/// Decodes and checks a batch from its wire form.
+pub fn batch_from_wire(b: v1::RecordBatch) -> Result<Batch, WireError> {
+    let actor_id = b.actor_id;
+    let records = b
+        .records
+        .into_iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let field = format!("records[{i}]");
+            let record = record_from_wire(r, &field)?;
+            if record.key.actor_id != actor_id {
+                return Err(invalid(
+                    format!("{field}.key.actor_id"),
+                    format!("{} in a batch of actor {actor_id}", record.key.actor_id),
+                ));
+            }
+            Ok(record)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Batch {
+        run_id: b.run_id,
+        actor_id,
+        batch_seq: b.batch_seq,
+        records,
+    })
+}
+
+/// Decodes protobuf bytes of a batch, refusing more than `limit` bytes.
+pub fn decode_batch(bytes: &[u8], limit: usize) -> Result<Batch, WireError> {
+    if bytes.len() > limit {
+        return Err(WireError::TooLarge {
+            what: "RecordBatch",
+            size: bytes.len(),
+            limit,
+        });
+    }
+    let wire = v1::RecordBatch::decode(bytes).map_err(|e| WireError::Decode {
+        what: "RecordBatch",
+        reason: e.to_string(),
+    })?;
+    batch_from_wire(wire)
+}
+
+impl From<&EnvSpec> for v1::EnvSpec {
+    fn from(s: &EnvSpec) -> Self {
+        v1::EnvSpec {
+            id: s.id.clone(),
+            delay_kind: match s.delay.kind {
+                DelayKind::Fixed => v1::DelayKind::Fixed,
+                DelayKind::Unfixed => v1::DelayKind::Unfixed,
+            } as i32,
+            max_delay: s.delay.max,
+            action_delay: s.action_delay,
+            obs_noise: s.obs_noise,
+            noisy_action: s.noisy_action,
+            sticky_action: s.sticky_action,
+            start: match s.start {
+                StartPolicy::RepeatFirst => v1::StartPolicy::RepeatFirst,
+                StartPolicy::Zeros => v1::StartPolicy::Zeros,
+            } as i32,
+            default_action: s.default_action.clone().unwrap_or_default(),
+        }
+    }
+}
+
+/// Decodes an env spec and validates it as a spec file would be.
+pub fn env_spec_from_wire(s: v1::EnvSpec) -> Result<EnvSpec, WireError> {
+    let kind = match v1::DelayKind::try_from(s.delay_kind) {
+        Ok(v1::DelayKind::Fixed) => DelayKind::Fixed,
+        Ok(v1::DelayKind::Unfixed) => DelayKind::Unfixed,
+        _ => {
+            return Err(invalid(
+                "env.delay_kind",
+                format!("unknown value {}", s.delay_kind),
+            ));
+        }
+    };
+    let start = match v1::StartPolicy::try_from(s.start) {
+        Ok(v1::StartPolicy::RepeatFirst) => StartPolicy::RepeatFirst,
+        Ok(v1::StartPolicy::Zeros) => StartPolicy::Zeros,
+        _ => return Err(invalid("env.start", format!("unknown value {}", s.start))),
+    };
+    EnvSpec {
+        id: s.id,
+        delay: DelaySpec {
+            kind,
+            max: s.max_delay,
+        },
+        action_delay: s.action_delay,
+        obs_noise: s.obs_noise,
+        noisy_action: s.noisy_action,
+        sticky_action: s.sticky_action,
+        start,
+        default_action: (!s.default_action.is_empty()).then_some(s.default_action),
+    }
+    .validated()
+    .map_err(|e| invalid(format!("env.{}", e.field), e.reason))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn packet() -> impl Strategy<Value = Packet> {
+        (
+            any::<u64>(),
+            any::<u64>(),
+            prop::collection::vec(-1e6f64..1e6, 0..20),
+            -1e3f64..1e3,
+        )
+            .prop_map(|(origin_step, sensed_at, obs, reward)| Packet {
+                origin_step,
+                sensed_at,
+                obs,
+                reward,
+            })
+    }
+
+    fn record() -> impl Strategy<Value = StepRecord> {
+        (
+            (any::<u32>(), any::<u32>(), any::<u64>()),
+            any::<u64>(),
+            prop::option::of(prop::collection::vec(-1.0f64..1.0, 1..8)),
+            prop::collection::vec(packet(), 0..4),
+            any::<u32>(),
+            any::<bool>(),
+            any::<u64>(),
+        )
+            .prop_map(
+                |((actor_id, env_id, episode_id), step, action, packets, delay, term, version)| {
+                    let is_final = action.is_none();
+                    StepRecord {
+                        key: EpisodeKey {
+                            actor_id,
+                            env_id,
+                            episode_id,
+                        },
+                        step,
+                        action,
+                        packets,
+                        delay,
+                        terminated: is_final && term,
+                        truncated: is_final && !term,
+                        policy_version: version,
+                    }
+                },
+            )
+    }
+
+    proptest! {
+        #[test]
+        fn batches_round_trip_through_bytes(records in prop::collection::vec(record(), 0..6), seq in any::<u64>()) {
+            let actor_id = 9;
+            let records: Vec<StepRecord> = records
+                .into_iter()
+                .map(|mut r| {
+                    r.key.actor_id = actor_id;
+                    r
+                })
+                .collect();
+            let batch = Batch { run_id: "run-1".into(), actor_id, batch_seq: seq, records };
+            let bytes = encode_batch(&batch);
+            prop_assert_eq!(decode_batch(&bytes, 1 << 30).expect("decodes"), batch);
+        }
+
+        #[test]
+        fn env_specs_round_trip(max in 0u32..=20, ta in 0u32..=3, unfixed in any::<bool>(), zeros in any::<bool>(),
+                                 noise in 0.0f64..1.0, p in 0.0f64..=1.0) {
+            let spec = EnvSpec {
+                delay: DelaySpec { kind: if unfixed { DelayKind::Unfixed } else { DelayKind::Fixed }, max },
+                action_delay: ta,
+                obs_noise: noise,
+                noisy_action: noise,
+                sticky_action: p,
+                start: if zeros { StartPolicy::Zeros } else { StartPolicy::RepeatFirst },
+                ..EnvSpec::plain("Hopper-v4").expect("id")
+            };
+            prop_assert_eq!(env_spec_from_wire(v1::EnvSpec::from(&spec)).expect("decodes"), spec);
+        }
+    }
+
+    fn one(record: StepRecord) -> v1::RecordBatch {
+        batch_to_wire(&Batch {
+            run_id: "r".into(),
+            actor_id: record.key.actor_id,
+            batch_seq: 0,
+            records: vec![record],
+        })
+    }
+
+    fn base() -> StepRecord {
+        StepRecord {
+            key: EpisodeKey {
+                actor_id: 1,
+                env_id: 0,
+                episode_id: 0,
+            },
+            step: 3,
+            action: Some(vec![0.5]),
+            packets: vec![Packet {
+                origin_step: 1,
+                sensed_at: 5,
+                obs: vec![0.1, 0.2],
+                reward: 1.0,
+            }],
+            delay: 2,
+            terminated: false,
+            truncated: false,
+            policy_version: 4,
+        }
+    }
+
+    #[test]
+    fn bad_records_name_the_field() {
+        let mut nan = one(base());
+        nan.records[0].packets[0].obs[1] = f64::NAN;
+        let e = batch_from_wire(nan).expect_err("NaN");
+        assert_eq!(
+            e.to_string(),
+            "records[0].packets[0].obs[1]: NaN is not finite"
+        );
+
+        let mut inf = one(base());
+        inf.records[0].action[0] = f64::INFINITY;
+        assert!(
+            batch_from_wire(inf)
+                .expect_err("inf")
+                .to_string()
+                .starts_with("records[0].action[0]")
+        );
+
+        let mut no_key = one(base());
+        no_key.records[0].key = None;
+        assert_eq!(
+            batch_from_wire(no_key).expect_err("key").to_string(),
+            "records[0].key: missing"
+        );
+
+        let mut final_with_action = one(base());
+        final_with_action.records[0].terminated = true;
+        assert!(
+            batch_from_wire(final_with_action)
+                .expect_err("final")
+                .to_string()
+                .contains("present on a final record")
+        );
+
+        let mut no_action = one(base());
+        no_action.records[0].action.clear();
+        assert!(
+            batch_from_wire(no_action)
+                .expect_err("action")
+                .to_string()
+                .contains("missing on a record")
+        );
+
+        let mut other_actor = one(base());
+        other_actor.actor_id = 2;
+        assert!(
+            batch_from_wire(other_actor)
+                .expect_err("actor")
+                .to_string()
+                .contains("key.actor_id")
+        );
+
+        let bytes = encode_batch(&Batch {
+            run_id: "r".into(),
+            actor_id: 1,
+            batch_seq: 0,
+            records: vec![base()],
+        });
+        assert!(matches!(
+            decode_batch(&bytes, 10),
+            Err(WireError::TooLarge { .. })
+        ));
+        assert!(matches!(
+            decode_batch(&[0xFF, 0xFF, 0xFF], 100),
+            Err(WireError::Decode { .. })
+        ));
+    }
+
+    #[test]
+    fn bad_specs_name_the_field() {
+        let mut wire = v1::EnvSpec::from(&EnvSpec::plain("Ant-v4").expect("id"));
+        wire.delay_kind = 7;
+        assert_eq!(
+            env_spec_from_wire(wire.clone())
+                .expect_err("kind")
+                .to_string(),
+            "env.delay_kind: unknown value 7"
+        );
+        wire.delay_kind = v1::DelayKind::Fixed as i32;
+        wire.sticky_action = 2.0;
+        assert!(
+            env_spec_from_wire(wire.clone())
+                .expect_err("p")
+                .to_string()
+                .starts_with("env.sticky_action")
+        );
+        wire.sticky_action = 0.0;
+        wire.id = "Nope-v1".into();
+        assert!(
+            env_spec_from_wire(wire)
+                .expect_err("id")
+                .to_string()
+                .starts_with("env.id")
+        );
+    }
+}
