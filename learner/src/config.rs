@@ -13,7 +13,8 @@
 //! warmup_steps = 10000       # uniform random actions first
 //! eval_every = 5000
 //! eval_episodes = 10         # deterministic episodes, same delay
-//! # history = T + T_a        # H, actions in the augmented input (window W = max(H, 1))
+//! # history = T + T_a        # H, actions in the augmented input
+//! # window = max(H, 1)       # W, steps the sequence methods read (e.g. 64 with batch_size = 32)
 //! num_envs = 1
 //! update_ratio = 1.0         # gradient updates per inserted env step
 //! batch_size = 256
@@ -91,6 +92,9 @@ pub struct TrainConfig {
     /// `H`; default `T + T_a`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub history: Option<u32>,
+    /// `W`, steps of the `(õ_i, a_{i−1})` window of the sequence methods; default `max(H, 1)`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub window: Option<u32>,
     /// Envs stepped together.
     pub num_envs: u32,
     /// Gradient updates per inserted env step.
@@ -142,6 +146,7 @@ impl Default for TrainConfig {
             eval_every: 5_000,
             eval_episodes: 10,
             history: None,
+            window: None,
             num_envs: 1,
             update_ratio: 1.0,
             batch_size: 256,
@@ -165,7 +170,12 @@ impl Default for TrainConfig {
 }
 
 /// Keys that may be set although their default is "absent".
-const OPTIONAL_KEYS: [&str; 3] = ["history", "checkpoint_every", "env.default_action"];
+const OPTIONAL_KEYS: [&str; 4] = [
+    "history",
+    "window",
+    "checkpoint_every",
+    "env.default_action",
+];
 
 /// Parses one `--set` value as TOML (number, bool, array, quoted string), or else as
 /// a bare string.
@@ -336,6 +346,9 @@ impl TrainConfig {
         if self.history.is_some_and(|h| h > 1000) {
             return Err(err("history", "must be ≤ 1000"));
         }
+        if self.window.is_some_and(|w| w == 0 || w > 1000) {
+            return Err(err("window", "must be between 1 and 1000"));
+        }
         Ok(())
     }
 
@@ -345,10 +358,12 @@ impl TrainConfig {
             .map_or(self.env.delay.max + self.env.action_delay, |h| h) as usize
     }
 
-    /// `W`: the window of the sequence methods (`max(H, 1)`), 0 for the others.
+    /// `W`: the window of the sequence methods (configured, or `max(H, 1)`), 0 for
+    /// the others.
     pub fn window_len(&self) -> usize {
         if self.method.sequence_model().is_some() {
-            self.history_len().max(1)
+            self.window
+                .map_or(self.history_len().max(1), |w| w as usize)
         } else {
             0
         }
@@ -410,6 +425,7 @@ mod tests {
             "eval_every=1000",
             "eval_episodes=3",
             "history=6",
+            "window=8",
         ])
         .expect("valid overrides");
         assert_eq!(cfg.env.id, "Hopper-v4");
@@ -422,6 +438,19 @@ mod tests {
             (Method::DelayAware, Algo::Td3, 7)
         );
         assert_eq!(cfg.history_len(), 6);
+        assert_eq!(cfg.window_len(), 0, "delay-aware reads no window");
+        assert_eq!(
+            set(&["method=augmented-rnn", "window=64"])
+                .expect("ok")
+                .window_len(),
+            64
+        );
+        assert_eq!(
+            set(&["method=augmented-rnn", "env.delay.max=3"])
+                .expect("ok")
+                .window_len(),
+            3
+        );
         assert_eq!(
             set(&["env.delay.max=3", "env.action_delay=2"])
                 .expect("ok")
