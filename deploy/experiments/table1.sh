@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
 # Paper Table 1 on HalfCheetah-v4: methods x fixed delays x seeds, two runs at a time
+# (runs whose folder holds a `done` file are skipped, so the script resumes a queue)
 # (one torch thread each), into runs/table1/. Usage:
 #   deploy/experiments/table1.sh [STEPS] [JOBS]
 # Each run: delayrl-learner train --set env.id=HalfCheetah-v4 --set env.delay.max=D
@@ -22,6 +23,9 @@ for seed in 0 1; do
   for spec in "reconciled-critic 0" "augmented-mlp 0"; do
     queue+=("$spec $seed")
   done
+done
+for seed in 0 1; do
+  queue+=("encoding-detached 4 $seed")
 done
 run() {
   local method=$1 delay=$2 seed=$3

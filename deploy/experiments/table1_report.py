@@ -26,7 +26,7 @@ for name in sorted(os.listdir(root)):
 base = scores.get(("vanilla", 0))
 ref = statistics.mean(s for _, s, _ in base) if base else None
 delays = sorted({d for _, d in scores})
-methods = [m for m in ("vanilla", "reconciled-critic", "augmented-mlp") if any(k[0] == m for k in scores)]
+methods = [m for m in ("vanilla", "reconciled-critic", "augmented-mlp", "encoding-detached") if any(k[0] == m for k in scores)]
 print("| method | " + " | ".join(f"delay {d}: return (seeds) | delay {d}: % of vanilla d0" for d in delays) + " |")
 print("|---|" + "---|---|" * len(delays))
 for m in methods:
