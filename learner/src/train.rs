@@ -320,7 +320,12 @@ pub fn train(
         cfg.window_len(),
     )?;
     let (obs_dim, action_dim) = (actor.obs_dim(), actor.action_dim());
-    let action_space = cfg.env.build(0)?.action_space().clone();
+    let action_space = actor
+        .envs()
+        .env(0)
+        .expect("invariant: num_envs ≥ 1 (validated)")
+        .action_space()
+        .clone();
     let mut reconciler = Reconciler::new(obs_dim, action_dim, cfg.env.delay.max);
     let capacity = cfg.replay_capacity.min(cfg.total_steps + 1024) as usize;
     let mut replay = Replay::new(ReplayConfig {
