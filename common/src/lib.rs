@@ -10,7 +10,8 @@
 //! - [`delay`], [`spec`], [`vec_env`]: the delayed-observation MDP, the env spec, M envs.
 //! - [`record`]: what an actor sends; [`wire`]: its conversion to and from `delayrl.v1`.
 //!
-//! The transport traits arrive with the distributed runtime.
+//! - [`transport`]: the actor/learner transport traits and their in-process,
+//!   iceoryx2 shared-memory and gRPC implementations.
 
 pub mod cli;
 pub mod delay;
@@ -18,5 +19,6 @@ pub mod env;
 pub mod record;
 pub mod rollout;
 pub mod spec;
+pub mod transport;
 pub mod vec_env;
 pub mod wire;

@@ -1,0 +1,334 @@
+//! The transport conformance suite: every case runs against the in-process, the
+//! shared-memory and the gRPC implementation.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::mpsc::{Receiver, sync_channel};
+use std::time::{Duration, Instant};
+
+use delayrl_proto::v1;
+
+use super::grpc::{ActSession, GrpcActor, GrpcEndpoint, LearnerServices};
+use super::inproc::InProcEndpoint;
+use super::shm::{ShmActor, ShmEndpoint, ShmLimits};
+use super::*;
+use crate::delay::Packet;
+use crate::record::{EpisodeKey, StepRecord};
+use crate::wire;
+
+const OBS: usize = 17;
+const ACT: usize = 6;
+
+#[derive(Debug, Clone, Copy)]
+enum Kind {
+    InProc,
+    Shm,
+    Grpc,
+}
+
+struct NoServices;
+
+impl LearnerServices for NoServices {
+    fn status(&self) -> v1::StatusResponse {
+        v1::StatusResponse::default()
+    }
+    fn act_session(&self, _: &v1::ActStart) -> Result<Box<dyn ActSession>, tonic::Status> {
+        Err(tonic::Status::unimplemented("no policy in this test"))
+    }
+}
+
+type Connect = Box<dyn Fn(u32) -> Box<dyn ActorLink>>;
+
+struct Setup {
+    endpoint: Box<dyn LearnerEndpoint>,
+    rx: Receiver<Inbound>,
+    hub: Hub,
+    connect: Connect,
+}
+
+fn run_id() -> String {
+    static N: AtomicU32 = AtomicU32::new(0);
+    format!(
+        "conf-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    )
+}
+
+fn setup(kind: Kind, queue: usize) -> Setup {
+    let (tx, rx) = sync_channel(queue);
+    let hub = Hub {
+        spec: Arc::new(IngestSpec {
+            run_id: run_id(),
+            obs_dim: OBS,
+            action_dim: ACT,
+            max_delay: 4,
+            max_batch_bytes: 1 << 20,
+        }),
+        tx,
+        counters: Arc::default(),
+        policies: Arc::default(),
+    };
+    let (endpoint, connect): (Box<dyn LearnerEndpoint>, Connect) = match kind {
+        Kind::InProc => {
+            let e = InProcEndpoint::new(hub.clone());
+            let links = InProcEndpoint::new(hub.clone());
+            (Box::new(e), Box::new(move |_| Box::new(links.connect())))
+        }
+        Kind::Shm => {
+            let e = ShmEndpoint::start(hub.clone(), ShmLimits::default()).expect("shm endpoint");
+            let run = hub.spec.run_id.clone();
+            (
+                Box::new(e),
+                Box::new(move |id| Box::new(ShmActor::connect(&run, id).expect("shm actor"))),
+            )
+        }
+        Kind::Grpc => {
+            let e = GrpcEndpoint::start(
+                hub.clone(),
+                "127.0.0.1:0".parse().expect("addr"),
+                Arc::new(NoServices),
+            )
+            .expect("grpc endpoint");
+            let addr = e.local_addr().to_string();
+            (
+                Box::new(e),
+                Box::new(move |id| Box::new(GrpcActor::connect(&addr, id).expect("grpc actor"))),
+            )
+        }
+    };
+    Setup {
+        endpoint,
+        rx,
+        hub,
+        connect,
+    }
+}
+
+fn record(actor_id: u32, step: u64) -> StepRecord {
+    StepRecord {
+        key: EpisodeKey {
+            actor_id,
+            env_id: 0,
+            episode_id: 0,
+        },
+        step,
+        action: Some((0..ACT).map(|i| (step as f64 + i as f64) / 100.0).collect()),
+        packets: vec![Packet {
+            origin_step: step,
+            sensed_at: 1000 + step,
+            obs: (0..OBS)
+                .map(|i| (step * 31 + i as u64) as f64 * 0.5)
+                .collect(),
+            reward: step as f64 * 0.25,
+        }],
+        delay: 0,
+        terminated: false,
+        truncated: false,
+        policy_version: step / 10,
+    }
+}
+
+fn batch(run_id: &str, actor_id: u32, seq: u64, per_batch: u64) -> v1::RecordBatch {
+    wire::batch_to_wire(&wire::Batch {
+        run_id: run_id.to_owned(),
+        actor_id,
+        batch_seq: seq,
+        records: (seq * per_batch..(seq + 1) * per_batch)
+            .map(|s| record(actor_id, s))
+            .collect(),
+    })
+}
+
+fn recv_n(rx: &Receiver<Inbound>, n: usize) -> Vec<Inbound> {
+    (0..n)
+        .map(|i| {
+            rx.recv_timeout(Duration::from_secs(20))
+                .unwrap_or_else(|e| panic!("batch {i} of {n} did not arrive: {e}"))
+        })
+        .collect()
+}
+
+fn snapshot(version: u64) -> Arc<v1::PolicySnapshot> {
+    Arc::new(v1::PolicySnapshot {
+        version,
+        tensors: vec![v1::Tensor {
+            name: "actor/head/l0/weight".into(),
+            shape: vec![256, 256],
+            dtype: v1::DType::DtypeF32 as i32,
+            data: vec![version as u8; 256 * 256 * 4],
+        }],
+        ..Default::default()
+    })
+}
+
+macro_rules! conformance {
+    ($($name:ident),* $(,)?) => {
+        mod inproc_backend { $( #[test] fn $name() { super::$name(super::Kind::InProc) } )* }
+        mod shm_backend { $( #[test] fn $name() { super::$name(super::Kind::Shm) } )* }
+        mod grpc_backend { $( #[test] fn $name() { super::$name(super::Kind::Grpc) } )* }
+    };
+}
+
+conformance!(
+    records_from_every_actor_arrive_intact_and_in_order,
+    snapshots_reach_actors_newest_first_and_late_joiners,
+    a_refused_batch_is_counted_and_the_learner_goes_on,
+    a_learner_that_stops_taking_records_stops_its_actors_without_loss,
+);
+
+fn records_from_every_actor_arrive_intact_and_in_order(kind: Kind) {
+    let s = setup(kind, 64);
+    let run = s.hub.spec.run_id.clone();
+    let mut links: Vec<_> = (1..=2).map(|id| (s.connect)(id)).collect();
+    for seq in 0..20 {
+        for (id, link) in (1..=2).zip(links.iter_mut()) {
+            link.send(&batch(&run, id, seq, 8)).expect("send");
+        }
+    }
+    let got = recv_n(&s.rx, 40);
+    for id in 1..=2u32 {
+        let mine: Vec<&Inbound> = got.iter().filter(|b| b.actor_id == id).collect();
+        assert_eq!(mine.len(), 20);
+        let seqs: Vec<u64> = mine.iter().map(|b| b.batch_seq).collect();
+        assert_eq!(seqs, (0..20).collect::<Vec<_>>());
+        let records: Vec<StepRecord> = mine.iter().flat_map(|b| b.records.clone()).collect();
+        let expected: Vec<StepRecord> = (0..160).map(|st| record(id, st)).collect();
+        assert_eq!(records, expected, "records of actor {id}");
+    }
+    assert_eq!(s.hub.counters.records.load(Ordering::Relaxed), 320);
+    assert_eq!(s.hub.counters.rejected_batches.load(Ordering::Relaxed), 0);
+}
+
+fn snapshots_reach_actors_newest_first_and_late_joiners(kind: Kind) {
+    let mut s = setup(kind, 8);
+    let mut early = (s.connect)(1);
+    assert!(
+        early.poll_policy().expect("poll").is_none(),
+        "nothing published yet"
+    );
+    let publish = |s: &mut Setup, v: u64| {
+        let snap = snapshot(v);
+        s.hub.policies.put(snap.clone());
+        s.endpoint.publish(&snap).expect("publish");
+    };
+    publish(&mut s, 1);
+    let first = early
+        .wait_policy(Duration::from_secs(10))
+        .expect("wait")
+        .expect("version 1 arrives");
+    assert_eq!(first.version, 1);
+    assert_eq!(first.tensors[0].data.len(), 256 * 256 * 4);
+    assert!(first.tensors[0].data.iter().all(|b| *b == 1));
+    publish(&mut s, 2);
+    publish(&mut s, 3);
+    // Versions only increase, each at most once, and the newest arrives.
+    let mut versions = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while versions.last() != Some(&3) && Instant::now() < deadline {
+        if let Some(p) = early.wait_policy(Duration::from_millis(100)).expect("wait") {
+            versions.push(p.version);
+        }
+    }
+    assert_eq!(versions.last(), Some(&3), "{versions:?}");
+    assert!(versions.windows(2).all(|w| w[0] < w[1]), "{versions:?}");
+    assert!(
+        early.poll_policy().expect("poll").is_none(),
+        "no version twice"
+    );
+    // A late joiner starts with the newest.
+    let mut late = (s.connect)(2);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let p = loop {
+        s.endpoint.maintain().expect("maintain");
+        if let Some(p) = late.poll_policy().expect("poll") {
+            break p;
+        }
+        assert!(Instant::now() < deadline, "the newest never arrived");
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    assert_eq!(p.version, 3);
+}
+
+fn a_refused_batch_is_counted_and_the_learner_goes_on(kind: Kind) {
+    let s = setup(kind, 64);
+    let run = s.hub.spec.run_id.clone();
+    let counters = s.hub.counters.clone();
+    let wait_rejected = |n: u64| {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while counters.rejected_batches.load(Ordering::Relaxed) < n && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert_eq!(counters.rejected_batches.load(Ordering::Relaxed), n);
+    };
+    let mut wrong_width = batch(&run, 1, 0, 2);
+    wrong_width.records[1].packets[0].obs.push(0.0);
+    let mut nan = batch(&run, 1, 0, 2);
+    nan.records[0].action[2] = f64::NAN;
+    let other_run = batch("another-run", 1, 0, 2);
+    let mut out_of_order = batch(&run, 1, 0, 3);
+    out_of_order.records.swap(1, 2);
+    for (i, bad) in [wrong_width, nan, other_run, out_of_order]
+        .iter()
+        .enumerate()
+    {
+        // A fresh link each time: over gRPC a refusal ends the stream.
+        let mut link = (s.connect)(1);
+        let first = link.send(bad);
+        wait_rejected(i as u64 + 1);
+        if let Err(e) = first {
+            assert!(matches!(e, TransportError::Rejected(_)), "{e}");
+        }
+        if matches!(kind, Kind::Grpc) {
+            // The refusal reaches the sender on its next call.
+            let e = (0..200)
+                .find_map(|_| {
+                    std::thread::sleep(Duration::from_millis(10));
+                    link.send(&batch(&run, 1, 0, 1)).err()
+                })
+                .expect("the stream was ended");
+            assert!(matches!(e, TransportError::Rejected(_)), "{e}");
+        }
+    }
+    assert_eq!(counters.unknown_run.load(Ordering::Relaxed), 1);
+    assert_eq!(counters.malformed.load(Ordering::Relaxed), 3);
+    // Good batches from a healthy actor still arrive.
+    let mut good = (s.connect)(2);
+    for seq in 0..3 {
+        good.send(&batch(&run, 2, seq, 4)).expect("send");
+    }
+    let got = recv_n(&s.rx, 3);
+    assert!(got.iter().all(|b| b.actor_id == 2));
+    assert_eq!(got.iter().map(|b| b.records.len()).sum::<usize>(), 12);
+    assert!(s.rx.try_recv().is_err(), "nothing refused was passed on");
+}
+
+fn a_learner_that_stops_taking_records_stops_its_actors_without_loss(kind: Kind) {
+    let s = setup(kind, 2);
+    let run = s.hub.spec.run_id.clone();
+    let total = 200u64;
+    let sent = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let mut link = (s.connect)(1);
+    let counter = sent.clone();
+    let sender = std::thread::spawn(move || {
+        for seq in 0..total {
+            // 64 HalfCheetah-sized records: ≈ 16 KB per batch.
+            link.send(&batch(&run, 1, seq, 64)).expect("send");
+            counter.fetch_add(1, Ordering::Relaxed);
+        }
+    });
+    std::thread::sleep(Duration::from_millis(500));
+    let before_draining = sent.load(Ordering::Relaxed);
+    assert!(
+        before_draining < total,
+        "the sender should wait for the learner ({before_draining} of {total} sent)"
+    );
+    let got = recv_n(&s.rx, total as usize);
+    sender.join().expect("sender");
+    let seqs: Vec<u64> = got.iter().map(|b| b.batch_seq).collect();
+    assert_eq!(
+        seqs,
+        (0..total).collect::<Vec<_>>(),
+        "every batch, in order"
+    );
+}

@@ -1,0 +1,544 @@
+//! The gRPC transport (tonic): the `delayrl.v1.Learner` service for actors on other
+//! hosts and for any client.
+//!
+//! The server ([`GrpcEndpoint`]) runs on its own tokio runtime beside the learner's
+//! training thread. `PushTransitions` checks every batch ([`StreamCheck`]) and hands
+//! it to the hub's bounded queue; while the queue is full the stream is not read, so
+//! HTTP/2 flow control slows the actor down. A refused batch ends the stream with a
+//! status naming what is wrong (`INVALID_ARGUMENT`, or `NOT_FOUND` for another run)
+//! and is counted; the learner goes on. `WatchPolicy`, `GetPolicy` answer from the
+//! hub's policy store; `Act` and `Status` from the learner ([`LearnerServices`]).
+//!
+//! The client ([`GrpcActor`]) keeps one `PushTransitions` and one `WatchPolicy` stream
+//! open on a small runtime of its own, behind the blocking [`ActorLink`] calls.
+
+use std::net::SocketAddr;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use delayrl_proto::v1;
+use delayrl_proto::v1::learner_client::LearnerClient;
+use delayrl_proto::v1::learner_server::{Learner, LearnerServer};
+use prost::Message;
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::{Stream, StreamExt};
+use tokio_util::sync::CancellationToken;
+use tonic::{Request, Response, Status, Streaming};
+
+use super::{ActorLink, Hub, LearnerEndpoint, Rejection, StreamCheck, TransportError};
+
+/// The largest policy snapshot either side takes, in bytes.
+pub const MAX_SNAPSHOT_BYTES: usize = 256 << 20;
+
+/// What the learner answers beyond records and snapshots.
+pub trait LearnerServices: Send + Sync + 'static {
+    /// The learner's state for `Status`.
+    fn status(&self) -> v1::StatusResponse;
+    /// A session for an `Act` stream.
+    fn act_session(&self, start: &v1::ActStart) -> Result<Box<dyn ActSession>, Status>;
+}
+
+/// One `Act` stream's state: its policy and action history.
+pub trait ActSession: Send {
+    /// The action for one observation.
+    fn act(&mut self, obs: &v1::ActObservation) -> Result<v1::ActResponse, Status>;
+}
+
+/// The status a refusal travels as.
+pub fn status_of(r: &Rejection) -> Status {
+    match r {
+        Rejection::UnknownRun { .. } => Status::not_found(r.to_string()),
+        _ => Status::invalid_argument(r.to_string()),
+    }
+}
+
+struct Service {
+    hub: Hub,
+    policy_rx: watch::Receiver<Option<Arc<v1::PolicySnapshot>>>,
+    services: Arc<dyn LearnerServices>,
+}
+
+impl Service {
+    fn check_run(&self, run_id: &str) -> Result<(), Status> {
+        if run_id.is_empty() || run_id == self.hub.spec.run_id {
+            Ok(())
+        } else {
+            Err(Status::not_found(format!(
+                "unknown run id {run_id:?} (this learner runs {:?})",
+                self.hub.spec.run_id
+            )))
+        }
+    }
+}
+
+type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
+
+#[tonic::async_trait]
+impl Learner for Service {
+    type PushTransitionsStream = BoxStream<v1::PushAck>;
+
+    async fn push_transitions(
+        &self,
+        request: Request<Streaming<v1::RecordBatch>>,
+    ) -> Result<Response<Self::PushTransitionsStream>, Status> {
+        let mut inbound = request.into_inner();
+        let hub = self.hub.clone();
+        let (tx, rx) = mpsc::channel(16);
+        tokio::spawn(async move {
+            let mut check = StreamCheck::new();
+            while let Some(item) = inbound.next().await {
+                let batch = match item {
+                    Ok(b) => b,
+                    Err(status) => {
+                        // Undecodable or over tonic's own size limit: counted as refused.
+                        let r = Rejection::Malformed(crate::wire::WireError::Decode {
+                            what: "RecordBatch",
+                            reason: status.message().to_owned(),
+                        });
+                        hub.counters.reject(&r);
+                        let _ = tx.send(Err(status_of(&r))).await;
+                        return;
+                    }
+                };
+                let (seq, n) = (batch.batch_seq, batch.records.len() as u64);
+                let size = batch.encoded_len();
+                // The hub's queue is a blocking one: wait for room off the async threads.
+                let taken = {
+                    let hub = hub.clone();
+                    let mut c = std::mem::take(&mut check);
+                    let out = tokio::task::spawn_blocking(move || {
+                        let r = hub.take(&mut c, batch, size, "grpc");
+                        (r, c)
+                    })
+                    .await;
+                    match out {
+                        Ok((r, c)) => {
+                            check = c;
+                            r
+                        }
+                        Err(_) => return,
+                    }
+                };
+                let reply = match taken {
+                    Ok(true) => Ok(v1::PushAck {
+                        batch_seq: seq,
+                        accepted: n,
+                        rejected: 0,
+                        learner_env_steps: 0,
+                        policy_version: 0,
+                    }),
+                    Ok(false) => Err(Status::unavailable("the learner is stopping")),
+                    Err(r) => {
+                        tracing::warn!("grpc: refused a batch: {r}");
+                        Err(status_of(&r))
+                    }
+                };
+                let end = reply.is_err();
+                if tx.send(reply).await.is_err() || end {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    type WatchPolicyStream = BoxStream<v1::PolicySnapshot>;
+
+    async fn watch_policy(
+        &self,
+        request: Request<v1::WatchPolicyRequest>,
+    ) -> Result<Response<Self::WatchPolicyStream>, Status> {
+        let req = request.into_inner();
+        self.check_run(&req.run_id)?;
+        let mut rx = self.policy_rx.clone();
+        let (tx, out) = mpsc::channel(2);
+        tokio::spawn(async move {
+            let mut last = req.after_version;
+            loop {
+                let newest = rx.borrow_and_update().clone();
+                if let Some(s) = newest.filter(|s| s.version > last) {
+                    last = s.version;
+                    if tx.send(Ok((*s).clone())).await.is_err() {
+                        return;
+                    }
+                }
+                tokio::select! {
+                    changed = rx.changed() => if changed.is_err() { return },
+                    _ = tx.closed() => return,
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(out))))
+    }
+
+    async fn get_policy(
+        &self,
+        request: Request<v1::GetPolicyRequest>,
+    ) -> Result<Response<v1::PolicySnapshot>, Status> {
+        let req = request.into_inner();
+        self.check_run(&req.run_id)?;
+        match self.hub.policies.get(req.version) {
+            Some(s) => Ok(Response::new((*s).clone())),
+            None if req.version == 0 => Err(Status::unavailable("no policy published yet")),
+            None => Err(Status::not_found(format!(
+                "policy version {} is not held (the newest {} are)",
+                req.version,
+                super::POLICY_VERSIONS_KEPT
+            ))),
+        }
+    }
+
+    type ActStream = BoxStream<v1::ActResponse>;
+
+    async fn act(
+        &self,
+        request: Request<Streaming<v1::ActRequest>>,
+    ) -> Result<Response<Self::ActStream>, Status> {
+        let mut inbound = request.into_inner();
+        let first = inbound
+            .next()
+            .await
+            .ok_or_else(|| Status::invalid_argument("an Act stream starts with `start`"))??;
+        let Some(v1::act_request::Kind::Start(start)) = first.kind else {
+            return Err(Status::invalid_argument(
+                "the first message of an Act stream must be `start`",
+            ));
+        };
+        self.check_run(&start.run_id)?;
+        let services = self.services.clone();
+        let mut session = tokio::task::spawn_blocking(move || services.act_session(&start))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))??;
+        let (tx, out) = mpsc::channel(4);
+        tokio::spawn(async move {
+            while let Some(item) = inbound.next().await {
+                let reply = match item {
+                    Ok(v1::ActRequest {
+                        kind: Some(v1::act_request::Kind::Observation(obs)),
+                    }) => {
+                        let (r, s) = tokio::task::spawn_blocking(move || {
+                            let r = session.act(&obs);
+                            (r, session)
+                        })
+                        .await
+                        .unwrap_or_else(|e| panic!("act session panicked: {e}"));
+                        session = s;
+                        r
+                    }
+                    Ok(_) => Err(Status::invalid_argument(
+                        "after `start`, an Act stream carries observations only",
+                    )),
+                    Err(status) => Err(status),
+                };
+                let end = reply.is_err();
+                if tx.send(reply).await.is_err() || end {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(out))))
+    }
+
+    async fn status(
+        &self,
+        _request: Request<v1::StatusRequest>,
+    ) -> Result<Response<v1::StatusResponse>, Status> {
+        let services = self.services.clone();
+        let status = tokio::task::spawn_blocking(move || services.status())
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?;
+        Ok(Response::new(status))
+    }
+}
+
+/// The learner's gRPC server.
+#[derive(Debug)]
+pub struct GrpcEndpoint {
+    addr: SocketAddr,
+    policy_tx: watch::Sender<Option<Arc<v1::PolicySnapshot>>>,
+    stop: CancellationToken,
+    runtime: Option<tokio::runtime::Runtime>,
+    server: Option<tokio::task::JoinHandle<()>>,
+}
+
+impl GrpcEndpoint {
+    /// Binds `listen` (port 0: any free port) and serves until dropped.
+    pub fn start(
+        hub: Hub,
+        listen: SocketAddr,
+        services: Arc<dyn LearnerServices>,
+    ) -> Result<Self, TransportError> {
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .thread_name("grpc")
+            .enable_all()
+            .build()
+            .map_err(|e| TransportError::Unreachable {
+                addr: listen.to_string(),
+                reason: format!("starting the gRPC runtime: {e}"),
+            })?;
+        let listener = runtime
+            .block_on(tokio::net::TcpListener::bind(listen))
+            .map_err(|e| TransportError::Unreachable {
+                addr: listen.to_string(),
+                reason: format!("cannot listen: {e}"),
+            })?;
+        let addr = listener
+            .local_addr()
+            .map_err(|e| TransportError::Unreachable {
+                addr: listen.to_string(),
+                reason: e.to_string(),
+            })?;
+        let (policy_tx, policy_rx) = watch::channel(hub.policies.latest());
+        let max_decode = 2 * hub.spec.max_batch_bytes + 1024;
+        let service = LearnerServer::new(Service {
+            hub,
+            policy_rx,
+            services,
+        })
+        .max_decoding_message_size(max_decode)
+        .max_encoding_message_size(MAX_SNAPSHOT_BYTES);
+        let stop = CancellationToken::new();
+        let token = stop.clone();
+        let server = runtime.spawn(async move {
+            let result = tonic::transport::Server::builder()
+                .add_service(service)
+                .serve_with_incoming_shutdown(TcpListenerStream::new(listener), token.cancelled())
+                .await;
+            if let Err(e) = result {
+                tracing::error!("gRPC server stopped: {e}");
+            }
+        });
+        tracing::info!(%addr, "gRPC listening");
+        Ok(Self {
+            addr,
+            policy_tx,
+            stop,
+            runtime: Some(runtime),
+            server: Some(server),
+        })
+    }
+
+    /// The address bound.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.addr
+    }
+}
+
+impl Drop for GrpcEndpoint {
+    fn drop(&mut self) {
+        self.stop.cancel();
+        if let (Some(rt), Some(server)) = (self.runtime.take(), self.server.take()) {
+            let _ =
+                rt.block_on(async { tokio::time::timeout(Duration::from_secs(2), server).await });
+            rt.shutdown_timeout(Duration::from_millis(200));
+        }
+    }
+}
+
+impl LearnerEndpoint for GrpcEndpoint {
+    fn publish(&mut self, snapshot: &Arc<v1::PolicySnapshot>) -> Result<(), TransportError> {
+        self.policy_tx.send_replace(Some(snapshot.clone()));
+        Ok(())
+    }
+
+    fn name(&self) -> &'static str {
+        "grpc"
+    }
+}
+
+/// The actor side of the gRPC transport.
+#[derive(Debug)]
+pub struct GrpcActor {
+    addr: String,
+    batches: Option<mpsc::Sender<v1::RecordBatch>>,
+    acks_done: Option<tokio::task::JoinHandle<()>>,
+    failure: Arc<Mutex<Option<TransportError>>>,
+    policies: watch::Receiver<Option<Arc<v1::PolicySnapshot>>>,
+    seen: u64,
+    // Last: dropping the runtime ends the streams.
+    _runtime: tokio::runtime::Runtime,
+}
+
+/// A client channel to `host:port` (plain HTTP/2).
+pub async fn channel(host_port: &str) -> Result<tonic::transport::Channel, TransportError> {
+    let unreachable = |reason: String| TransportError::Unreachable {
+        addr: format!("grpc://{host_port}"),
+        reason,
+    };
+    tonic::transport::Endpoint::from_shared(format!("http://{host_port}"))
+        .map_err(|e| unreachable(e.to_string()))?
+        .connect_timeout(Duration::from_secs(3))
+        .tcp_nodelay(true)
+        .connect()
+        .await
+        .map_err(|e| {
+            unreachable(format!(
+                "{e}: {}",
+                std::error::Error::source(&e).map_or(String::new(), |s| s.to_string())
+            ))
+        })
+}
+
+fn status_error(s: &Status) -> TransportError {
+    match s.code() {
+        tonic::Code::InvalidArgument | tonic::Code::NotFound => {
+            TransportError::Rejected(format!("{:?}: {}", s.code(), s.message()))
+        }
+        _ => TransportError::Disconnected(format!("{:?}: {}", s.code(), s.message())),
+    }
+}
+
+impl GrpcActor {
+    /// Opens the record and policy streams to the learner at `host_port`.
+    pub fn connect(host_port: &str, _actor_id: u32) -> Result<Self, TransportError> {
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .thread_name("grpc-actor")
+            .enable_all()
+            .build()
+            .map_err(|e| TransportError::Unreachable {
+                addr: format!("grpc://{host_port}"),
+                reason: format!("starting a runtime: {e}"),
+            })?;
+        let (batches, brx) = mpsc::channel::<v1::RecordBatch>(4);
+        let failure = Arc::new(Mutex::new(None));
+        let (ptx, policies) = watch::channel(None);
+        let runtime_acks = runtime.block_on(async {
+            let ch = channel(host_port).await?;
+            let mut client = LearnerClient::new(ch)
+                .max_decoding_message_size(MAX_SNAPSHOT_BYTES)
+                .max_encoding_message_size(MAX_SNAPSHOT_BYTES);
+            let mut watch_stream = client
+                .watch_policy(v1::WatchPolicyRequest {
+                    run_id: String::new(),
+                    after_version: 0,
+                })
+                .await
+                .map_err(|s| status_error(&s))?
+                .into_inner();
+            let fail = failure.clone();
+            tokio::spawn(async move {
+                loop {
+                    match watch_stream.next().await {
+                        Some(Ok(s)) => {
+                            ptx.send_replace(Some(Arc::new(s)));
+                        }
+                        Some(Err(s)) => {
+                            set_failure(&fail, status_error(&s));
+                            return;
+                        }
+                        None => {
+                            set_failure(
+                                &fail,
+                                TransportError::Disconnected("the policy stream ended".into()),
+                            );
+                            return;
+                        }
+                    }
+                }
+            });
+            let mut acks = client
+                .push_transitions(ReceiverStream::new(brx))
+                .await
+                .map_err(|s| status_error(&s))?
+                .into_inner();
+            let fail = failure.clone();
+            let acks_done = tokio::spawn(async move {
+                loop {
+                    match acks.next().await {
+                        Some(Ok(_ack)) => {}
+                        Some(Err(s)) => {
+                            set_failure(&fail, status_error(&s));
+                            return;
+                        }
+                        None => {
+                            set_failure(
+                                &fail,
+                                TransportError::Disconnected("the record stream ended".into()),
+                            );
+                            return;
+                        }
+                    }
+                }
+            });
+            Ok::<_, TransportError>(acks_done)
+        })?;
+        Ok(Self {
+            addr: host_port.to_owned(),
+            batches: Some(batches),
+            acks_done: Some(runtime_acks),
+            failure,
+            policies,
+            seen: 0,
+            _runtime: runtime,
+        })
+    }
+
+    fn failed(&self) -> Option<TransportError> {
+        self.failure
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+}
+
+impl Drop for GrpcActor {
+    /// Ends the record stream and waits (up to 10 s) until the learner has
+    /// acknowledged what was sent, so closing loses nothing in flight.
+    fn drop(&mut self) {
+        self.batches = None;
+        if let Some(done) = self.acks_done.take() {
+            let _ = self
+                ._runtime
+                .block_on(async { tokio::time::timeout(Duration::from_secs(10), done).await });
+        }
+    }
+}
+
+fn set_failure(slot: &Mutex<Option<TransportError>>, e: TransportError) {
+    let mut slot = slot.lock().unwrap_or_else(|p| p.into_inner());
+    if slot.is_none() {
+        *slot = Some(e);
+    }
+}
+
+impl ActorLink for GrpcActor {
+    fn send(&mut self, batch: &v1::RecordBatch) -> Result<(), TransportError> {
+        if let Some(e) = self.failed() {
+            return Err(e);
+        }
+        let Some(batches) = &self.batches else {
+            return Err(TransportError::Disconnected("closed".into()));
+        };
+        if batches.blocking_send(batch.clone()).is_err() {
+            // The stream ended; its status arrives on the acknowledgement task.
+            for _ in 0..100 {
+                if let Some(e) = self.failed() {
+                    return Err(e);
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            return Err(self.failed().unwrap_or_else(|| {
+                TransportError::Disconnected(format!("the stream to grpc://{} closed", self.addr))
+            }));
+        }
+        Ok(())
+    }
+
+    fn poll_policy(&mut self) -> Result<Option<Arc<v1::PolicySnapshot>>, TransportError> {
+        let newest = self.policies.borrow_and_update().clone();
+        match newest.filter(|s| s.version > self.seen) {
+            Some(s) => {
+                self.seen = s.version;
+                Ok(Some(s))
+            }
+            None => match self.failed() {
+                Some(e) => Err(e),
+                None => Ok(None),
+            },
+        }
+    }
+}

@@ -1,0 +1,339 @@
+//! The shared-memory transport (iceoryx2, same host, same uid).
+//!
+//! Two publish–subscribe services per run, both carrying `[u8]` slices of the
+//! `delayrl.v1` protobuf encoding:
+//!
+//! - `delayrl/<run>/actor_to_learner`: every actor publishes its [`v1::RecordBatch`]es,
+//!   the learner subscribes. The service does not overflow and publishers retry until
+//!   delivered: when the learner's buffer is full, an actor's `send` waits (flow
+//!   control; nothing is dropped).
+//! - `delayrl/<run>/learner_to_actor`: the learner publishes [`v1::PolicySnapshot`]s with
+//!   a history of one, so an actor that joins late gets the newest at once; it
+//!   overflows (an actor that did not read an old snapshot has no use for it).
+//!
+//! iceoryx2 keeps its state in `/dev/shm` and `/tmp/iceoryx2/`; every process of a run
+//! must run as the same user.
+
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use delayrl_proto::v1;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use prost::Message;
+use tokio_util::sync::CancellationToken;
+
+use super::{ActorLink, Hub, LearnerEndpoint, StreamCheck, TransportError};
+
+type Svc = ipc_threadsafe::Service;
+
+/// Sizes of a run's shared-memory services.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ShmLimits {
+    /// Actors that may be connected at once.
+    pub max_actors: usize,
+    /// Batches an actor may have in the learner's buffer before its `send` waits.
+    pub buffer: usize,
+}
+
+impl Default for ShmLimits {
+    fn default() -> Self {
+        Self {
+            max_actors: 32,
+            buffer: 16,
+        }
+    }
+}
+
+fn shm_err(what: &str) -> impl FnOnce(&dyn std::fmt::Debug) -> TransportError + '_ {
+    move |e| TransportError::Shm(format!("{what}: {e:?}"))
+}
+
+fn node() -> Result<Node<Svc>, TransportError> {
+    // iceoryx2 reports its own failures on stderr; ours carry the context instead.
+    set_log_level(LogLevel::Fatal);
+    NodeBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Svc>()
+        .map_err(|e| shm_err("creating an iceoryx2 node")(&e))
+}
+
+fn service_name(run_id: &str, direction: &str) -> Result<ServiceName, TransportError> {
+    super::valid_run_id(run_id).map_err(TransportError::Shm)?;
+    ServiceName::new(&format!("delayrl/{run_id}/{direction}"))
+        .map_err(|e| shm_err("service name")(&e))
+}
+
+/// The learner side: a thread that takes actors' batches into the hub, and the
+/// publisher of snapshots.
+#[derive(Debug)]
+pub struct ShmEndpoint {
+    // Field order is drop order: the publisher before the node that owns it.
+    publisher: Publisher<Svc, [u8], ()>,
+    _policy_service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ()>,
+    _node: Node<Svc>,
+    stop: CancellationToken,
+    ingest: Option<JoinHandle<()>>,
+}
+
+impl ShmEndpoint {
+    /// Creates the run's services and starts taking batches into `hub`.
+    pub fn start(hub: Hub, limits: ShmLimits) -> Result<Self, TransportError> {
+        let run_id = hub.spec.run_id.clone();
+        let node = node()?;
+        let policy_service = node
+            .service_builder(&service_name(&run_id, "learner_to_actor")?)
+            .publish_subscribe::<[u8]>()
+            .max_publishers(1)
+            .max_subscribers(limits.max_actors + 8)
+            .max_nodes(limits.max_actors + 8)
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .subscriber_max_borrowed_samples(1)
+            .enable_safe_overflow(true)
+            .create()
+            .map_err(|e| shm_err("creating the learner_to_actor service (is another learner running this run id?)")(&e))?;
+        let publisher = policy_service
+            .publisher_builder()
+            .initial_max_slice_len(1 << 20)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| shm_err("creating the policy publisher")(&e))?;
+
+        let stop = CancellationToken::new();
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let token = stop.clone();
+        let ingest = std::thread::Builder::new()
+            .name("shm-ingest".into())
+            .spawn(move || ingest_loop(hub, limits, token, ready_tx))
+            .map_err(|e| TransportError::Shm(format!("starting the ingest thread: {e}")))?;
+        match ready_rx.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => return Err(e),
+            Err(_) => return Err(TransportError::Shm("the ingest thread died".into())),
+        }
+        Ok(Self {
+            publisher,
+            _policy_service: policy_service,
+            _node: node,
+            stop,
+            ingest: Some(ingest),
+        })
+    }
+}
+
+fn ingest_loop(
+    hub: Hub,
+    limits: ShmLimits,
+    stop: CancellationToken,
+    ready: std::sync::mpsc::Sender<Result<(), TransportError>>,
+) {
+    let setup = || -> Result<_, TransportError> {
+        let node = node()?;
+        let service = node
+            .service_builder(&service_name(&hub.spec.run_id, "actor_to_learner")?)
+            .publish_subscribe::<[u8]>()
+            .max_publishers(limits.max_actors)
+            .max_subscribers(1)
+            .max_nodes(limits.max_actors + 8)
+            .history_size(0)
+            .subscriber_max_buffer_size(limits.buffer)
+            .subscriber_max_borrowed_samples(2)
+            .enable_safe_overflow(false)
+            .create()
+            .map_err(|e| shm_err("creating the actor_to_learner service")(&e))?;
+        let subscriber: Subscriber<Svc, [u8], ()> = service
+            .subscriber_builder()
+            .buffer_size(limits.buffer)
+            .create()
+            .map_err(|e| shm_err("creating the record subscriber")(&e))?;
+        Ok((node, service, subscriber))
+    };
+    let (_node, _service, subscriber) = match setup() {
+        Ok(parts) => {
+            let _ = ready.send(Ok(()));
+            parts
+        }
+        Err(e) => {
+            let _ = ready.send(Err(e));
+            return;
+        }
+    };
+    let mut check = StreamCheck::new();
+    let mut idle = 0u32;
+    while !stop.is_cancelled() {
+        match subscriber.receive() {
+            Ok(Some(sample)) => {
+                idle = 0;
+                match hub.take_bytes(&mut check, sample.payload(), "shm") {
+                    Ok(true) => {}
+                    Ok(false) => return,
+                    Err(r) => tracing::warn!("shm: refused a batch: {r}"),
+                }
+            }
+            Ok(None) => {
+                // Spin briefly, then back off to short sleeps.
+                idle = idle.saturating_add(1);
+                if idle < 64 {
+                    std::hint::spin_loop();
+                } else {
+                    std::thread::sleep(Duration::from_micros(if idle < 1024 { 20 } else { 200 }));
+                }
+            }
+            Err(e) => {
+                tracing::warn!("shm: receive failed: {e:?}");
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+    }
+}
+
+impl Drop for ShmEndpoint {
+    fn drop(&mut self) {
+        self.stop.cancel();
+        if let Some(t) = self.ingest.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl LearnerEndpoint for ShmEndpoint {
+    fn publish(&mut self, snapshot: &Arc<v1::PolicySnapshot>) -> Result<(), TransportError> {
+        let bytes = snapshot.encode_to_vec();
+        let sample = self
+            .publisher
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| shm_err("loaning a policy sample")(&e))?;
+        sample
+            .write_from_slice(&bytes)
+            .send()
+            .map_err(|e| shm_err("publishing a policy")(&e))?;
+        Ok(())
+    }
+
+    fn maintain(&mut self) -> Result<(), TransportError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.publisher
+            .update_connections()
+            .map_err(|e| shm_err("connecting new actors")(&e))
+    }
+
+    fn name(&self) -> &'static str {
+        "shm"
+    }
+}
+
+/// The actor side of the shared-memory transport.
+#[derive(Debug)]
+pub struct ShmActor {
+    publisher: Publisher<Svc, [u8], ()>,
+    subscriber: Subscriber<Svc, [u8], ()>,
+    _records: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ()>,
+    _policies: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ()>,
+    _node: Node<Svc>,
+    run_id: String,
+    seen: u64,
+}
+
+impl ShmActor {
+    /// Opens the run's services; [`TransportError::Unreachable`] when no learner runs
+    /// `run_id` on this host.
+    pub fn connect(run_id: &str, _actor_id: u32) -> Result<Self, TransportError> {
+        let node = node()?;
+        let unreachable = |what: &str, e: &dyn std::fmt::Debug| TransportError::Unreachable {
+            addr: format!("shm://{run_id}"),
+            reason: format!("{what}: {e:?}"),
+        };
+        let records = node
+            .service_builder(&service_name(run_id, "actor_to_learner")?)
+            .publish_subscribe::<[u8]>()
+            .open()
+            .map_err(|e| unreachable("no learner serves this run id on this host", &e))?;
+        let policies = node
+            .service_builder(&service_name(run_id, "learner_to_actor")?)
+            .publish_subscribe::<[u8]>()
+            .open()
+            .map_err(|e| unreachable("no learner serves this run id on this host", &e))?;
+        let publisher = records
+            .publisher_builder()
+            .initial_max_slice_len(64 << 10)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| unreachable("creating a record publisher (too many actors?)", &e))?;
+        let subscriber = policies
+            .subscriber_builder()
+            .history_request(1)
+            .buffer_size(1)
+            .create()
+            .map_err(|e| unreachable("creating a policy subscriber (too many actors?)", &e))?;
+        Ok(Self {
+            publisher,
+            subscriber,
+            _records: records,
+            _policies: policies,
+            _node: node,
+            run_id: run_id.to_owned(),
+            seen: 0,
+        })
+    }
+
+    fn learner_alive(&self) -> bool {
+        // The learner is the only subscriber of the records and the only publisher of
+        // the snapshots.
+        self._records.dynamic_config().number_of_subscribers() > 0
+    }
+}
+
+impl ActorLink for ShmActor {
+    fn send(&mut self, batch: &v1::RecordBatch) -> Result<(), TransportError> {
+        if !self.learner_alive() {
+            return Err(TransportError::Disconnected(format!(
+                "the learner of shm://{} is gone",
+                self.run_id
+            )));
+        }
+        let bytes = batch.encode_to_vec();
+        let sample = self
+            .publisher
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| shm_err("loaning a record sample")(&e))?;
+        let delivered = sample
+            .write_from_slice(&bytes)
+            .send()
+            .map_err(|e| TransportError::Disconnected(format!("sending records: {e:?}")))?;
+        if delivered == 0 {
+            return Err(TransportError::Disconnected(format!(
+                "the learner of shm://{} took nothing",
+                self.run_id
+            )));
+        }
+        Ok(())
+    }
+
+    fn poll_policy(&mut self) -> Result<Option<Arc<v1::PolicySnapshot>>, TransportError> {
+        let mut newest: Option<Arc<v1::PolicySnapshot>> = None;
+        loop {
+            let sample = self
+                .subscriber
+                .receive()
+                .map_err(|e| TransportError::Disconnected(format!("receiving policies: {e:?}")))?;
+            let Some(sample) = sample else { break };
+            let snap = v1::PolicySnapshot::decode(sample.payload()).map_err(|e| {
+                crate::wire::WireError::Decode {
+                    what: "PolicySnapshot",
+                    reason: e.to_string(),
+                }
+            })?;
+            if snap.version > self.seen {
+                self.seen = snap.version;
+                newest = Some(Arc::new(snap));
+            }
+        }
+        Ok(newest)
+    }
+}
