@@ -10,7 +10,9 @@
 //! leaves it. The policy itself is behind the [`Policy`] trait, so this crate needs no
 //! tch: the learner implements it with its networks.
 //!
-//! The process binary (`delayrl-actor`) arrives with the distributed runtime.
+//! [`run`] is the actor process's loop (connect to a learner, take the env spec and
+//! weights from its snapshots, step, batch and send records, swap policies, reconnect);
+//! the `delayrl-actor` binary (in `delayrl-learner`, which owns the networks) drives it.
 
 use std::collections::VecDeque;
 
@@ -19,6 +21,8 @@ use delayrl_common::env::EnvError;
 use delayrl_common::record::{EpisodeKey, StepRecord};
 use delayrl_common::spec::EnvSpec;
 use delayrl_common::vec_env::VecEnv;
+
+pub mod run;
 
 pub use delayrl_common::env::{Env, make};
 
@@ -211,6 +215,15 @@ impl Actor {
                 (key, 0, view.start_truth.clone())
             })
             .collect()
+    }
+
+    /// Numbers this actor's episodes from `base` on (before the first step): a
+    /// restarted actor process picks a larger base than its previous life, so the
+    /// learner never sees an episode id twice.
+    pub fn start_episodes_at(&mut self, base: u64) {
+        for view in &mut self.views {
+            view.episode_id += base;
+        }
     }
 
     /// Number of envs.

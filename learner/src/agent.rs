@@ -367,6 +367,35 @@ impl Agent {
         self.actor_vs.variables()
     }
 
+    /// Copies the policy's variables in by name (what a snapshot carries). Every
+    /// variable of the actor network must be there with its shape; on an error
+    /// nothing is changed.
+    pub fn load_policy(&mut self, tensors: &HashMap<String, Tensor>) -> Result<(), String> {
+        let mut vars: Vec<(String, Tensor)> = self.actor_vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        for (name, var) in &vars {
+            let src = tensors
+                .get(name)
+                .ok_or_else(|| format!("the snapshot has no tensor {name:?}"))?;
+            if src.size() != var.size() {
+                return Err(format!(
+                    "tensor {name:?} has shape {:?}, the network needs {:?}",
+                    src.size(),
+                    var.size()
+                ));
+            }
+        }
+        if let Some(extra) = tensors.keys().find(|k| !vars.iter().any(|(n, _)| n == *k)) {
+            return Err(format!("the network has no variable {extra:?}"));
+        }
+        tch::no_grad(|| {
+            for (name, var) in &mut vars {
+                var.copy_(&tensors[name.as_str()]);
+            }
+        });
+        Ok(())
+    }
+
     /// The current entropy temperature α.
     pub fn alpha(&self) -> f64 {
         self.log_alpha.exp().double_value(&[0])

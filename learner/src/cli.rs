@@ -1,11 +1,19 @@
-//! The `delayrl-learner` command line: `train` and `eval`.
+//! The `delayrl-learner` command line: `train` (the local launcher, or one process),
+//! `serve`, `actor` (also the `delayrl-actor` binary) and `eval`.
 
 use std::io::IsTerminal;
+use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::time::Duration;
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
+use delayrl_actor::run::{ActorError, ActorOptions};
+use delayrl_common::transport::LearnerAddr;
+use tokio_util::sync::CancellationToken;
 
 use crate::config::{ConfigError, TrainConfig};
+use crate::launch::{self, LaunchOptions};
+use crate::serve::{self, ServeOptions};
 use crate::train::{self, TrainError, TrainOptions};
 
 /// `delayrl-learner`: train and evaluate delay-robust agents.
@@ -20,7 +28,8 @@ pub struct Cli {
 /// The subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Cmd {
-    /// Train in one process (actors and learner as components) into a run directory.
+    /// Train into a run directory: this process serves, N actor processes step the
+    /// envs over shared memory (`--actors 0` or `actors = 0`: one per core).
     Train {
         /// A TOML config file; every key is optional.
         #[arg(long)]
@@ -37,7 +46,50 @@ pub enum Cmd {
         /// No progress bar even on a terminal.
         #[arg(long)]
         no_progress: bool,
+        /// Actor processes (overrides the `actors` key; 0: one per core).
+        #[arg(long)]
+        actors: Option<u32>,
+        /// Also serve gRPC on HOST:PORT (remote actors and clients may join).
+        #[arg(long)]
+        listen: Option<SocketAddr>,
+        /// One process, no transports: the actor as a component of the learner
+        /// (deterministic under a seed; what the tests and Table 1 use).
+        #[arg(long)]
+        in_process: bool,
     },
+    /// Serve a run to actors and clients: gRPC on --listen and shared memory, until
+    /// `total_steps` env steps are in.
+    Serve {
+        /// gRPC address (port 0: any free port; the bound one is printed).
+        #[arg(long, default_value = "127.0.0.1:50051")]
+        listen: SocketAddr,
+        /// Do not serve shared memory.
+        #[arg(long)]
+        no_shm: bool,
+        /// The run id (default: from the run directory's name and the process id).
+        #[arg(long)]
+        run_id: Option<String>,
+        /// A TOML config file; every key is optional.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// The run directory (default: runs/<env>-…).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// Override a config key (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Continue from the run directory's latest checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// No progress bar even on a terminal.
+        #[arg(long)]
+        no_progress: bool,
+        /// Write every record taken (ingest.pb) and reconciled step (transitions.jsonl).
+        #[arg(long)]
+        dump: bool,
+    },
+    /// Run an actor process against a learner.
+    Actor(ActorArgs),
     /// Score a run's latest checkpoint with deterministic episodes.
     Eval {
         /// The run directory.
@@ -52,6 +104,146 @@ pub enum Cmd {
     },
 }
 
+/// The actor process's arguments (`delayrl-learner actor`, `delayrl-actor`).
+#[derive(Debug, Clone, Args)]
+pub struct ActorArgs {
+    /// The learner: grpc://HOST:PORT or shm://RUN_ID.
+    #[arg(long)]
+    pub learner: String,
+    /// This actor's id, unique within the run (default: the process id).
+    #[arg(long)]
+    pub actor_id: Option<u32>,
+    /// Envs in this actor (default: the run's num_envs).
+    #[arg(long)]
+    pub envs: Option<usize>,
+    /// Records per batch (default: the run's actor_batch).
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// Seed (default: the run's seed and the actor id).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Stop after this many env steps.
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    /// Give up when no learner answers for this many seconds (default: never).
+    #[arg(long)]
+    pub give_up_after: Option<u64>,
+}
+
+/// A token cancelled by SIGINT or SIGTERM.
+pub fn shutdown_on_signals() -> CancellationToken {
+    let token = CancellationToken::new();
+    let t = token.clone();
+    let spawned = std::thread::Builder::new()
+        .name("signals".into())
+        .spawn(move || {
+            let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+            else {
+                return;
+            };
+            rt.block_on(async {
+                use tokio::signal::unix::{SignalKind, signal};
+                let (Ok(mut term), Ok(mut int)) = (
+                    signal(SignalKind::terminate()),
+                    signal(SignalKind::interrupt()),
+                ) else {
+                    return;
+                };
+                tokio::select! {
+                    _ = term.recv() => {},
+                    _ = int.recv() => {},
+                }
+                tracing::info!("stopping (signal)");
+                t.cancel();
+            });
+        });
+    if let Err(e) = spawned {
+        tracing::warn!("no signal handling: {e}");
+    }
+    token
+}
+
+/// Runs an actor process.
+pub fn run_actor(args: ActorArgs) -> Result<(), CliError> {
+    let learner: LearnerAddr = args
+        .learner
+        .parse()
+        .map_err(|e: delayrl_common::transport::TransportError| CliError::Actor(e.to_string()))?;
+    tch::set_num_threads(1);
+    let opts = ActorOptions {
+        learner,
+        actor_id: args.actor_id.unwrap_or_else(std::process::id),
+        num_envs: args.envs,
+        batch: args.batch,
+        seed: args.seed,
+        max_steps: args.max_steps,
+        give_up_after: args.give_up_after.map(Duration::from_secs),
+        stop: shutdown_on_signals(),
+    };
+    let report = delayrl_actor::run::run(&opts, &mut crate::snapshot::Loader)
+        .map_err(|e: ActorError| CliError::Actor(e.to_string()))?;
+    println!(
+        "{}",
+        serde_json::json!({
+            "actor_id": opts.actor_id,
+            "env_steps": report.env_steps,
+            "episodes": report.episodes,
+            "batches": report.batches,
+            "records": report.records,
+            "swaps": report.swaps,
+            "versions": report.versions,
+            "connections": report.connections,
+            "lost_records": report.lost_records,
+            "run_finished": report.run_finished,
+        })
+    );
+    Ok(())
+}
+
+fn default_run_dir(cfg: &TrainConfig) -> PathBuf {
+    PathBuf::from("runs").join(format!(
+        "{}-{}-{}-{}-seed{}",
+        cfg.env.id, cfg.env.delay.kind, cfg.env.delay.max, cfg.method, cfg.seed
+    ))
+}
+
+fn load_config(
+    config: Option<&std::path::Path>,
+    set: &[String],
+    resume: bool,
+    run_dir: Option<&std::path::Path>,
+) -> Result<TrainConfig, CliError> {
+    if resume && config.is_none() && set.is_empty() {
+        // Resuming: the run's own resolved config.
+        let dir = run_dir.ok_or_else(|| ConfigError {
+            key: "--run-dir".into(),
+            reason: "--resume needs the run directory".into(),
+        })?;
+        Ok(TrainConfig::load(Some(&dir.join("config.toml")), &[])?)
+    } else {
+        Ok(TrainConfig::load(config, set)?)
+    }
+}
+
+fn print_summary(cfg: &TrainConfig, summary: &train::TrainSummary) {
+    let last = summary.rows.last();
+    println!(
+        "trained {} {} on {} ({} delay {}): final evaluation return {:.1} ± {:.1}, {:.0} env steps/s ({:.0} after the warm-up)",
+        cfg.method,
+        cfg.algo,
+        cfg.env.id,
+        cfg.env.delay.kind,
+        cfg.env.delay.max,
+        last.map_or(f64::NAN, |r| r.eval_return),
+        last.map_or(f64::NAN, |r| r.eval_return_std),
+        summary.env_steps_per_s,
+        summary.learning_steps_per_s
+    );
+    println!("run directory: {}", summary.run_dir.display());
+}
+
 /// Errors of the tool.
 #[derive(Debug, thiserror::Error)]
 pub enum CliError {
@@ -64,6 +256,9 @@ pub enum CliError {
     /// An environment error.
     #[error(transparent)]
     Env(#[from] delayrl_common::env::EnvError),
+    /// An actor process failed.
+    #[error("actor: {0}")]
+    Actor(String),
 }
 
 /// Runs the tool.
@@ -75,46 +270,93 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             set,
             resume,
             no_progress,
+            actors,
+            listen,
+            in_process,
         } => {
-            let cfg = if resume && config.is_none() && set.is_empty() {
-                // Resuming: the run's own resolved config.
-                let dir = run_dir.clone().ok_or_else(|| ConfigError {
-                    key: "--run-dir".into(),
-                    reason: "--resume needs the run directory".into(),
-                })?;
-                TrainConfig::load(Some(&dir.join("config.toml")), &[])?
-            } else {
-                TrainConfig::load(config.as_deref(), &set)?
-            };
-            let run_dir = run_dir.unwrap_or_else(|| {
-                PathBuf::from("runs").join(format!(
-                    "{}-{}-{}-{}-seed{}",
-                    cfg.env.id, cfg.env.delay.kind, cfg.env.delay.max, cfg.method, cfg.seed
-                ))
-            });
+            let mut cfg = load_config(config.as_deref(), &set, resume, run_dir.as_deref())?;
+            if let Some(n) = actors {
+                cfg.actors = n;
+                cfg.validate()?;
+            }
+            let run_dir = run_dir.unwrap_or_else(|| default_run_dir(&cfg));
             tracing::info!("config:\n{}", cfg.to_toml());
             eprintln!("run directory: {}", run_dir.display());
             let opts = TrainOptions {
                 progress: !no_progress && std::io::stderr().is_terminal(),
                 resume,
             };
-            let summary = train::train(&cfg, &run_dir, &opts)?;
-            let last = summary.rows.last();
-            println!(
-                "trained {} {} on {} ({} delay {}): final evaluation return {:.1} ± {:.1}, {:.0} env steps/s ({:.0} after the warm-up)",
-                cfg.method,
-                cfg.algo,
-                cfg.env.id,
-                cfg.env.delay.kind,
-                cfg.env.delay.max,
-                last.map_or(f64::NAN, |r| r.eval_return),
-                last.map_or(f64::NAN, |r| r.eval_return_std),
-                summary.env_steps_per_s,
-                summary.learning_steps_per_s
-            );
-            println!("run directory: {}", summary.run_dir.display());
+            let summary = if in_process {
+                train::train(&cfg, &run_dir, &opts)?
+            } else {
+                let (summary, sup) = launch::launch(
+                    &cfg,
+                    &run_dir,
+                    LaunchOptions {
+                        actors: cfg.actors as usize,
+                        listen,
+                        train: opts,
+                        stop: shutdown_on_signals(),
+                    },
+                )?;
+                println!(
+                    "actors: {} started, {} restarted",
+                    sup.started, sup.restarts
+                );
+                summary
+            };
+            print_summary(&cfg, &summary);
             Ok(())
         }
+        Cmd::Serve {
+            listen,
+            no_shm,
+            run_id,
+            config,
+            run_dir,
+            set,
+            resume,
+            no_progress,
+            dump,
+        } => {
+            let cfg = load_config(config.as_deref(), &set, resume, run_dir.as_deref())?;
+            let run_dir = run_dir.unwrap_or_else(|| default_run_dir(&cfg));
+            let run_id = run_id.unwrap_or_else(|| launch::run_id_for(&run_dir));
+            delayrl_common::transport::valid_run_id(&run_id).map_err(|reason| ConfigError {
+                key: "--run-id".into(),
+                reason,
+            })?;
+            tracing::info!("config:\n{}", cfg.to_toml());
+            let summary = serve::serve(
+                &cfg,
+                &run_dir,
+                ServeOptions {
+                    listen: Some(listen),
+                    shm: !no_shm,
+                    run_id,
+                    train: TrainOptions {
+                        progress: !no_progress && std::io::stderr().is_terminal(),
+                        resume,
+                    },
+                    stop: shutdown_on_signals(),
+                    on_ready: Some(Box::new(|r: &serve::Ready| {
+                        use std::io::Write;
+                        let mut out = std::io::stdout().lock();
+                        if let Some(addr) = r.grpc {
+                            let _ = writeln!(out, "listening on grpc://{addr}");
+                        }
+                        if r.shm {
+                            let _ = writeln!(out, "listening on shm://{}", r.run_id);
+                        }
+                        let _ = out.flush();
+                    })),
+                    dump,
+                },
+            )?;
+            print_summary(&cfg, &summary);
+            Ok(())
+        }
+        Cmd::Actor(args) => run_actor(args),
         Cmd::Eval {
             run,
             episodes,

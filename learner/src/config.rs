@@ -15,7 +15,6 @@
 //! eval_episodes = 10         # deterministic episodes, same delay
 //! # history = T + T_a        # H, actions in the augmented input
 //! # window = max(H, 1)       # W, steps the sequence methods read (e.g. 64 with batch_size = 32)
-//! num_envs = 1
 //! update_ratio = 1.0         # gradient updates per inserted env step
 //! batch_size = 256
 //! replay_capacity = 1000000
@@ -33,6 +32,13 @@
 //! policy_delay = 2           # TD3
 //! torch_threads = 1
 //! # checkpoint_every = eval_every
+//! num_envs = 1               # M: envs per actor (per actor process in distributed runs)
+//! # Distributed runs (`delayrl-learner train` with actor processes, `serve`):
+//! actors = 0                 # actor processes the launcher starts; 0: one per core
+//! actor_batch = 32           # records per batch an actor sends
+//! publish_every = 100        # gradient updates between policy snapshots
+//! max_policy_lag = 50        # versions; older records are dropped (counted)
+//! rate_slack = 256           # updates the trainer may owe before actors must wait
 //!
 //! [env]                      # the environment spec (see delayrl_common::spec)
 //! id = "HalfCheetah-v4"
@@ -132,6 +138,18 @@ pub struct TrainConfig {
     /// Env steps between checkpoints; default `eval_every`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub checkpoint_every: Option<u64>,
+    /// Distributed runs: actor processes the launcher starts (0: one per core).
+    pub actors: u32,
+    /// Distributed runs: records an actor sends per batch.
+    pub actor_batch: u32,
+    /// Distributed runs: gradient updates between published policy snapshots.
+    pub publish_every: u64,
+    /// Distributed runs: records chosen by a policy more than this many versions older
+    /// than the newest published are dropped (with the rest of their episode), counted.
+    pub max_policy_lag: u64,
+    /// Distributed runs: how many updates the trainer may owe (update ratio × inserted
+    /// steps − updates done) before it stops taking records, so actors wait for it.
+    pub rate_slack: u64,
 }
 
 impl Default for TrainConfig {
@@ -165,6 +183,11 @@ impl Default for TrainConfig {
             policy_delay: 2,
             torch_threads: 1,
             checkpoint_every: None,
+            actors: 0,
+            actor_batch: 32,
+            publish_every: 100,
+            max_policy_lag: 50,
+            rate_slack: 256,
         }
     }
 }
@@ -339,6 +362,15 @@ impl TrainConfig {
         }
         if self.torch_threads < 1 {
             return Err(err("torch_threads", "must be ≥ 1"));
+        }
+        if self.actor_batch == 0 || self.actor_batch > 65_536 {
+            return Err(err("actor_batch", "must be between 1 and 65536"));
+        }
+        if self.publish_every == 0 {
+            return Err(err("publish_every", "must be > 0"));
+        }
+        if self.actors > 1024 {
+            return Err(err("actors", "must be ≤ 1024"));
         }
         if self.checkpoint_every == Some(0) {
             return Err(err("checkpoint_every", "must be > 0"));

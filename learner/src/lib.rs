@@ -12,12 +12,15 @@
 pub mod adam;
 pub mod agent;
 pub mod cli;
+pub mod launch;
 pub mod config;
 pub mod method;
 pub mod nets;
 pub mod plot;
 pub mod reconcile;
 pub mod replay;
+pub mod serve;
+pub mod snapshot;
 pub mod tensorboard;
 pub mod train;
 

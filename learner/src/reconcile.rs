@@ -149,6 +149,18 @@ impl Reconciler {
             .sum()
     }
 
+    /// Forgets the open episode `key` (the learner drops the rest of it, e.g. for
+    /// policy lag); its waiting steps count as dropped. Later records of it are
+    /// taken as a new start and break at once (counted as gaps) unless they start at 0.
+    pub fn abandon(&mut self, key: &EpisodeKey) {
+        let env = (key.actor_id, key.env_id);
+        if self.open.get(&env).is_some_and(|e| e.episode_id == key.episode_id) {
+            if let Some(e) = self.open.remove(&env) {
+                self.stats.dropped_steps += e.records.len() as u64;
+            }
+        }
+    }
+
     /// Takes in one record; appends every step it completes to `out`, in step order
     /// per episode.
     pub fn push(&mut self, record: StepRecord, out: &mut Vec<ReconciledStep>) {

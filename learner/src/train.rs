@@ -33,7 +33,7 @@ use serde::{Deserialize, Serialize};
 use crate::agent::{Agent, Losses};
 use crate::config::TrainConfig;
 use crate::nets::Dims;
-use crate::reconcile::{ReconcileStats, Reconciler};
+use crate::reconcile::Reconciler;
 use crate::replay::{Replay, ReplayConfig};
 use crate::tensorboard::EventWriter;
 
@@ -343,40 +343,12 @@ pub fn train(
         "training"
     );
 
-    let metrics_path = run_dir.join("metrics.csv");
-    // A fresh run starts a fresh file; a resumed one appends to its own.
-    let append = opts.resume && metrics_path.exists();
-    let mut metrics = fs::OpenOptions::new()
-        .create(true)
-        .write(true)
-        .append(append)
-        .truncate(!append)
-        .open(&metrics_path)
-        .map_err(io_err(&metrics_path))?;
-    if !append {
-        writeln!(metrics, "{CSV_HEADER}").map_err(io_err(&metrics_path))?;
-        // The old run's TensorBoard events would mix with this one's.
-        for entry in fs::read_dir(run_dir).map_err(io_err(run_dir))?.flatten() {
-            if entry
-                .file_name()
-                .to_string_lossy()
-                .starts_with("events.out.tfevents.")
-            {
-                fs::remove_file(entry.path()).map_err(io_err(&entry.path()))?;
-            }
-        }
-    }
-    let mut events = EventWriter::create(run_dir).map_err(io_err(run_dir))?;
-    let bar = opts
-        .progress
-        .then(|| progress_bar(cfg.total_steps, state.env_steps));
+    let mut log = RunLog::open(cfg, run_dir, opts, &state)?;
 
     let mut rng = Pcg64::seed_from_u64(cfg.seed ^ 0x5EED);
     let mut reconciled = Vec::new();
     let mut train_returns = Vec::new();
     let mut losses = Losses::default();
-    let mut rows = Vec::new();
-    let start = Instant::now();
     let start_steps = state.env_steps;
     let updates_at_start = agent.updates();
     let warmup_end = if opts.resume {
@@ -418,78 +390,20 @@ pub fn train(
                 }
             }
         }
-        if let Some(bar) = &bar {
-            bar.set_position(state.env_steps);
-        }
+        log.progress(state.env_steps);
         if state.env_steps >= state.next_eval || state.env_steps >= cfg.total_steps {
-            let (eval_return, eval_return_std) = evaluate(
-                &mut agent,
+            let faults = reconciler.stats();
+            log.evaluation(
                 cfg,
-                cfg.eval_episodes,
-                cfg.seed.wrapping_add(1_000_000 + state.env_steps),
+                &mut agent,
+                &mut state,
+                &train_returns,
+                &losses,
+                faults.gaps + faults.duplicates + faults.malformed,
             )?;
-            let elapsed = start.elapsed().as_secs_f64();
-            let stats: ReconcileStats = reconciler.stats();
-            let row = MetricsRow {
-                step: state.env_steps,
-                wall_time: elapsed,
-                eval_return,
-                eval_return_std,
-                train_return: mean_last(&train_returns, 10),
-                critic_loss: losses.critic,
-                actor_loss: losses.actor,
-                aux_loss: losses.aux,
-                alpha: losses.alpha,
-                q: losses.q,
-                env_steps_per_s: (state.env_steps - start_steps) as f64 / elapsed.max(1e-9),
-                updates: agent.updates(),
-                episodes: state.episodes,
-                record_faults: stats.gaps + stats.duplicates + stats.malformed,
-            };
-            writeln!(metrics, "{}", row.csv()).map_err(io_err(&metrics_path))?;
-            metrics.flush().map_err(io_err(&metrics_path))?;
-            for (tag, value) in [
-                ("charts/eval_return", row.eval_return),
-                ("charts/train_return", row.train_return),
-                ("charts/env_steps_per_s", row.env_steps_per_s),
-                ("losses/critic", row.critic_loss),
-                ("losses/actor", row.actor_loss),
-                ("losses/aux", row.aux_loss),
-                ("losses/alpha", row.alpha),
-                ("losses/q", row.q),
-            ] {
-                events
-                    .scalar(tag, row.step, value)
-                    .map_err(io_err(events.path()))?;
-            }
-            events.flush().map_err(io_err(run_dir))?;
-            tracing::info!(
-                step = row.step,
-                eval_return = format!("{:.1}", row.eval_return),
-                train_return = format!("{:.1}", row.train_return),
-                sps = format!("{:.0}", row.env_steps_per_s),
-                "evaluation"
-            );
-            if let Some(bar) = &bar {
-                bar.set_message(format!("eval {:.1}", row.eval_return));
-            }
-            rows.push(row);
-            while state.next_eval <= state.env_steps {
-                state.next_eval += cfg.eval_every;
-            }
-            crate::plot::learning_curve(
-                &metrics_path,
-                &run_dir.join("learning_curve.png"),
-                &cfg.env.id,
-            )
-            .unwrap_or_else(|e| tracing::warn!("learning curve not drawn: {e}"));
-            save_checkpoint(run_dir, &agent, &state)?;
         }
     }
-    if let Some(bar) = bar {
-        bar.finish();
-    }
-    let elapsed = start.elapsed().as_secs_f64();
+    let (rows, elapsed) = log.finish();
     let learning_steps_per_s = learning_since.map_or(f64::NAN, |(t, at)| {
         (state.env_steps - at) as f64 / t.elapsed().as_secs_f64().max(1e-9)
     });
@@ -499,6 +413,170 @@ pub fn train(
         learning_steps_per_s,
         run_dir: run_dir.to_owned(),
     })
+}
+
+/// The files of a run directory a run writes as it goes: `metrics.csv`, TensorBoard
+/// events, the learning curve, checkpoints; and the progress bar.
+pub(crate) struct RunLog {
+    run_dir: PathBuf,
+    metrics_path: PathBuf,
+    metrics: fs::File,
+    events: EventWriter,
+    bar: Option<indicatif::ProgressBar>,
+    rows: Vec<MetricsRow>,
+    start: Instant,
+    start_steps: u64,
+}
+
+impl RunLog {
+    /// Opens the run directory's files: a fresh run starts them anew, a resumed one
+    /// appends to its own.
+    pub(crate) fn open(
+        cfg: &TrainConfig,
+        run_dir: &Path,
+        opts: &TrainOptions,
+        state: &RunState,
+    ) -> Result<Self, TrainError> {
+        let metrics_path = run_dir.join("metrics.csv");
+        let append = opts.resume && metrics_path.exists();
+        let mut metrics = fs::OpenOptions::new()
+            .create(true)
+            .write(true)
+            .append(append)
+            .truncate(!append)
+            .open(&metrics_path)
+            .map_err(io_err(&metrics_path))?;
+        if !append {
+            writeln!(metrics, "{CSV_HEADER}").map_err(io_err(&metrics_path))?;
+            // The old run's TensorBoard events would mix with this one's.
+            for entry in fs::read_dir(run_dir).map_err(io_err(run_dir))?.flatten() {
+                if entry
+                    .file_name()
+                    .to_string_lossy()
+                    .starts_with("events.out.tfevents.")
+                {
+                    fs::remove_file(entry.path()).map_err(io_err(&entry.path()))?;
+                }
+            }
+        }
+        let events = EventWriter::create(run_dir).map_err(io_err(run_dir))?;
+        let bar = opts
+            .progress
+            .then(|| progress_bar(cfg.total_steps, state.env_steps));
+        Ok(Self {
+            run_dir: run_dir.to_owned(),
+            metrics_path,
+            metrics,
+            events,
+            bar,
+            rows: Vec::new(),
+            start: Instant::now(),
+            start_steps: state.env_steps,
+        })
+    }
+
+    /// Moves the progress bar.
+    pub(crate) fn progress(&self, env_steps: u64) {
+        if let Some(bar) = &self.bar {
+            bar.set_position(env_steps);
+        }
+    }
+
+    /// Shows a message beside the progress bar.
+    pub(crate) fn message(&self, msg: String) {
+        if let Some(bar) = &self.bar {
+            bar.set_message(msg);
+        }
+    }
+
+    /// Evaluates the agent, writes a metrics row, TensorBoard scalars, the learning
+    /// curve and a checkpoint, and moves `state.next_eval` on.
+    pub(crate) fn evaluation(
+        &mut self,
+        cfg: &TrainConfig,
+        agent: &mut Agent,
+        state: &mut RunState,
+        train_returns: &[f64],
+        losses: &Losses,
+        record_faults: u64,
+    ) -> Result<(), TrainError> {
+        let (eval_return, eval_return_std) = evaluate(
+            agent,
+            cfg,
+            cfg.eval_episodes,
+            cfg.seed.wrapping_add(1_000_000 + state.env_steps),
+        )?;
+        let elapsed = self.start.elapsed().as_secs_f64();
+        let row = MetricsRow {
+            step: state.env_steps,
+            wall_time: elapsed,
+            eval_return,
+            eval_return_std,
+            train_return: mean_last(train_returns, 10),
+            critic_loss: losses.critic,
+            actor_loss: losses.actor,
+            aux_loss: losses.aux,
+            alpha: losses.alpha,
+            q: losses.q,
+            env_steps_per_s: (state.env_steps - self.start_steps) as f64 / elapsed.max(1e-9),
+            updates: agent.updates(),
+            episodes: state.episodes,
+            record_faults,
+        };
+        let path = &self.metrics_path;
+        writeln!(self.metrics, "{}", row.csv()).map_err(io_err(path))?;
+        self.metrics.flush().map_err(io_err(path))?;
+        for (tag, value) in [
+            ("charts/eval_return", row.eval_return),
+            ("charts/train_return", row.train_return),
+            ("charts/env_steps_per_s", row.env_steps_per_s),
+            ("losses/critic", row.critic_loss),
+            ("losses/actor", row.actor_loss),
+            ("losses/aux", row.aux_loss),
+            ("losses/alpha", row.alpha),
+            ("losses/q", row.q),
+        ] {
+            self.events
+                .scalar(tag, row.step, value)
+                .map_err(io_err(self.events.path()))?;
+        }
+        self.events.flush().map_err(io_err(&self.run_dir))?;
+        tracing::info!(
+            step = row.step,
+            eval_return = format!("{:.1}", row.eval_return),
+            train_return = format!("{:.1}", row.train_return),
+            sps = format!("{:.0}", row.env_steps_per_s),
+            "evaluation"
+        );
+        self.message(format!("eval {:.1}", row.eval_return));
+        self.rows.push(row);
+        while state.next_eval <= state.env_steps {
+            state.next_eval += cfg.eval_every;
+        }
+        crate::plot::learning_curve(
+            &self.metrics_path,
+            &self.run_dir.join("learning_curve.png"),
+            &cfg.env.id,
+        )
+        .unwrap_or_else(|e| tracing::warn!("learning curve not drawn: {e}"));
+        save_checkpoint(&self.run_dir, agent, state)?;
+        Ok(())
+    }
+
+    /// Writes a scalar to the TensorBoard events.
+    pub(crate) fn scalar(&mut self, tag: &str, step: u64, value: f64) -> Result<(), TrainError> {
+        self.events
+            .scalar(tag, step, value)
+            .map_err(io_err(self.events.path()))
+    }
+
+    /// Closes the bar; returns the rows and the seconds since the start.
+    pub(crate) fn finish(self) -> (Vec<MetricsRow>, f64) {
+        if let Some(bar) = &self.bar {
+            bar.finish();
+        }
+        (self.rows, self.start.elapsed().as_secs_f64())
+    }
 }
 
 fn progress_bar(total: u64, at: u64) -> indicatif::ProgressBar {

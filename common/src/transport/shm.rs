@@ -52,8 +52,9 @@ fn shm_err(what: &str) -> impl FnOnce(&dyn std::fmt::Debug) -> TransportError + 
 }
 
 fn node() -> Result<Node<Svc>, TransportError> {
-    // iceoryx2 reports its own failures on stderr; ours carry the context instead.
-    set_log_level(LogLevel::Fatal);
+    // iceoryx2 reports its own failures on stderr; ours carry the context instead
+    // (IOX2_LOG_LEVEL=warn shows them).
+    set_log_level_from_env_or(LogLevel::Fatal);
     NodeBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()

@@ -1,0 +1,310 @@
+//! The actor process's loop.
+//!
+//! 1. Connect to the learner (`grpc://HOST:PORT` or `shm://RUN_ID`), retrying with
+//!    exponential backoff (100 ms to 5 s) while it is away.
+//! 2. Wait for its newest policy snapshot: it carries the env spec, `H`, `W` and the
+//!    weights, so an actor needs no configuration of its own.
+//! 3. Step M delayed envs: uniform random actions while the snapshot says `warmup`,
+//!    the policy's after; every record is tagged with the version that chose it.
+//!    Between steps, swap in the newest snapshot. Records go out in batches.
+//! 4. On a lost connection: reconnect, restart the episodes (what was in flight is
+//!    abandoned, so the learner sees no gaps), go on. On `run_finished` or a
+//!    cancelled stop token: send what is pending and return.
+
+use std::time::{Duration, Instant};
+
+use delayrl_common::env::{BoxSpace, EnvError};
+use delayrl_common::spec::EnvSpec;
+use delayrl_common::transport::{self, ActorLink, LearnerAddr, TransportError};
+use delayrl_common::wire;
+use delayrl_proto::v1;
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+use tokio_util::sync::CancellationToken;
+
+use crate::{Actor, Policy};
+
+/// What an actor builds from a snapshot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActorSetup {
+    /// The env spec.
+    pub env: EnvSpec,
+    /// M, envs per actor.
+    pub num_envs: usize,
+    /// H.
+    pub history: usize,
+    /// W.
+    pub window: usize,
+    /// Records per batch.
+    pub batch: usize,
+    /// This actor's seed (envs `seed + env_id`, random warm-up actions).
+    pub seed: u64,
+}
+
+/// Builds policies from snapshots (the learner crate implements it with its networks).
+pub trait SnapshotLoader {
+    /// The policy built.
+    type Policy: Policy;
+    /// A policy and the setup of actor `actor_id` from a first snapshot; `seed`
+    /// overrides the actor's seed (default: derived from the run's seed and the id).
+    fn build(
+        &mut self,
+        s: &v1::PolicySnapshot,
+        actor_id: u32,
+        seed: Option<u64>,
+    ) -> Result<(Self::Policy, ActorSetup), String>;
+    /// Swaps a newer snapshot's weights in.
+    fn swap(&mut self, policy: &mut Self::Policy, s: &v1::PolicySnapshot) -> Result<(), String>;
+}
+
+/// How an actor process runs.
+#[derive(Debug, Clone)]
+pub struct ActorOptions {
+    /// The learner.
+    pub learner: LearnerAddr,
+    /// This actor's id (unique within the run).
+    pub actor_id: u32,
+    /// Override M.
+    pub num_envs: Option<usize>,
+    /// Override the records per batch.
+    pub batch: Option<usize>,
+    /// Override the seed (default: the run's seed + a per-actor offset).
+    pub seed: Option<u64>,
+    /// Stop after this many env steps (benchmarks, tests).
+    pub max_steps: Option<u64>,
+    /// Give up when no learner answers for this long (default: never).
+    pub give_up_after: Option<Duration>,
+    /// Cancel to stop.
+    pub stop: CancellationToken,
+}
+
+/// What an actor did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ActorReport {
+    /// Env steps (decisions) taken.
+    pub env_steps: u64,
+    /// Episodes finished.
+    pub episodes: u64,
+    /// Batches sent.
+    pub batches: u64,
+    /// Records sent.
+    pub records: u64,
+    /// Policy versions swapped in.
+    pub swaps: u64,
+    /// Versions seen, in order.
+    pub versions: Vec<u64>,
+    /// Connections made.
+    pub connections: u64,
+    /// Records lost with a broken connection.
+    pub lost_records: u64,
+    /// The learner said the run is over.
+    pub run_finished: bool,
+}
+
+/// Why an actor stopped short.
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    /// No learner answered in time.
+    #[error("gave up: {0}")]
+    GaveUp(TransportError),
+    /// The snapshot cannot be used.
+    #[error("policy snapshot: {0}")]
+    Snapshot(String),
+    /// The envs failed.
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// The learner rejected this actor's records (a bug, not a network problem).
+    #[error(transparent)]
+    Rejected(TransportError),
+}
+
+fn episode_base() -> u64 {
+    // Wall-clock seconds × 2^20: a restarted process numbers its episodes above all of
+    // its previous life's (up to 2^20 episodes per second of that life).
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    secs << 20
+}
+
+fn sleep_unless(stop: &CancellationToken, d: Duration) {
+    let until = Instant::now() + d;
+    while Instant::now() < until && !stop.is_cancelled() {
+        std::thread::sleep(Duration::from_millis(10).min(until - Instant::now()));
+    }
+}
+
+struct Running<P> {
+    policy: P,
+    setup: ActorSetup,
+    actor: Actor,
+    space: BoxSpace,
+    rng: Pcg64,
+    run_id: String,
+    warmup: bool,
+    version: u64,
+}
+
+/// Runs an actor until the run finishes, `max_steps` are done or `stop` is cancelled.
+pub fn run<L: SnapshotLoader>(
+    opts: &ActorOptions,
+    loader: &mut L,
+) -> Result<ActorReport, ActorError> {
+    let mut report = ActorReport::default();
+    let mut running: Option<Running<L::Policy>> = None;
+    let mut backoff = Duration::from_millis(100);
+    let mut away_since = Instant::now();
+    let mut batch_seq = 0u64;
+    'connect: while !opts.stop.is_cancelled() {
+        let mut link: Box<dyn ActorLink> = match transport::connect(&opts.learner, opts.actor_id) {
+            Ok(l) => l,
+            Err(e) => {
+                if let Some(limit) = opts.give_up_after
+                    && away_since.elapsed() >= limit
+                {
+                    return Err(ActorError::GaveUp(e));
+                }
+                tracing::info!("learner not reachable, retrying in {backoff:?}: {e}");
+                sleep_unless(&opts.stop, backoff);
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+                continue;
+            }
+        };
+        let first = match link.wait_policy(Duration::from_secs(10)) {
+            Ok(Some(s)) => s,
+            Ok(None) | Err(_) => {
+                tracing::info!("connected, but no policy came; reconnecting");
+                sleep_unless(&opts.stop, backoff);
+                continue;
+            }
+        };
+        if first.run_finished {
+            report.run_finished = true;
+            break;
+        }
+        report.connections += 1;
+        backoff = Duration::from_millis(100);
+        tracing::info!(learner = %opts.learner, version = first.version, "connected");
+        // A new run (or the first connection) builds everything; a reconnection to the
+        // same run swaps the weights and restarts the episodes.
+        match running.as_mut().filter(|r| r.run_id == first.run_id) {
+            Some(r) => {
+                loader
+                    .swap(&mut r.policy, &first)
+                    .map_err(ActorError::Snapshot)?;
+                r.actor.restart()?;
+                r.warmup = first.warmup;
+                r.version = first.version;
+            }
+            None => {
+                let (policy, mut setup) = loader
+                    .build(&first, opts.actor_id, opts.seed)
+                    .map_err(ActorError::Snapshot)?;
+                let seed = setup.seed;
+                setup.num_envs = opts.num_envs.unwrap_or(setup.num_envs).max(1);
+                setup.batch = opts.batch.unwrap_or(setup.batch).max(1);
+                let mut actor = Actor::new(
+                    opts.actor_id,
+                    &setup.env,
+                    setup.num_envs,
+                    seed,
+                    setup.history,
+                    setup.window,
+                )?;
+                actor.start_episodes_at(episode_base());
+                let space = actor
+                    .envs()
+                    .env(0)
+                    .expect("invariant: at least one env")
+                    .action_space()
+                    .clone();
+                running = Some(Running {
+                    policy,
+                    setup,
+                    actor,
+                    space,
+                    rng: Pcg64::seed_from_u64(seed ^ 0xAC7),
+                    run_id: first.run_id.clone(),
+                    warmup: first.warmup,
+                    version: first.version,
+                });
+            }
+        }
+        report.versions.push(first.version);
+        let r = running.as_mut().expect("invariant: set above");
+        let mut pending: Vec<delayrl_common::record::StepRecord> = Vec::new();
+        loop {
+            let done = opts.stop.is_cancelled()
+                || opts.max_steps.is_some_and(|m| report.env_steps >= m);
+            match link.poll_policy() {
+                Ok(Some(s)) => {
+                    if s.run_finished {
+                        report.run_finished = true;
+                    } else if s.version > r.version {
+                        loader
+                            .swap(&mut r.policy, &s)
+                            .map_err(ActorError::Snapshot)?;
+                        r.warmup = s.warmup;
+                        r.version = s.version;
+                        report.swaps += 1;
+                        report.versions.push(s.version);
+                    }
+                }
+                Ok(None) => {}
+                Err(e) => {
+                    tracing::warn!("policy stream: {e}; reconnecting");
+                    report.lost_records += pending.len() as u64;
+                    away_since = Instant::now();
+                    continue 'connect;
+                }
+            }
+            let finishing = done || report.run_finished;
+            if !finishing {
+                let actions: Vec<f64> = if r.warmup {
+                    (0..r.setup.num_envs)
+                        .flat_map(|_| r.space.sample(&mut r.rng))
+                        .collect()
+                } else {
+                    r.policy.act(&r.actor.inputs(), false)
+                };
+                let out = r.actor.step(&actions, r.version)?;
+                report.env_steps += r.setup.num_envs as u64;
+                report.episodes += out.finished.len() as u64;
+                pending.extend(out.records);
+            }
+            if pending.len() >= r.setup.batch || (finishing && !pending.is_empty()) {
+                let records = std::mem::take(&mut pending);
+                let n = records.len() as u64;
+                let batch = wire::batch_to_wire(&wire::Batch {
+                    run_id: r.run_id.clone(),
+                    actor_id: opts.actor_id,
+                    batch_seq,
+                    records,
+                });
+                match link.send(&batch) {
+                    Ok(()) => {
+                        batch_seq += 1;
+                        report.batches += 1;
+                        report.records += n;
+                    }
+                    Err(TransportError::Rejected(m)) => {
+                        return Err(ActorError::Rejected(TransportError::Rejected(m)));
+                    }
+                    Err(e) => {
+                        if report.run_finished || done {
+                            break 'connect;
+                        }
+                        tracing::warn!("sending records: {e}; reconnecting");
+                        report.lost_records += n;
+                        away_since = Instant::now();
+                        continue 'connect;
+                    }
+                }
+            }
+            if finishing {
+                break 'connect;
+            }
+        }
+    }
+    Ok(report)
+}
