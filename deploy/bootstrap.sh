@@ -18,6 +18,8 @@ CUDA_RUNTIME=13.0.96
 CUDA_CUPTI=13.0.85
 MUJOCO_VERSION=3.17.0
 GYMNASIUM_VERSION=1.4.0
+# The Python gRPC client test generates its stubs from proto/ with grpcio-tools.
+GRPCIO_VERSION=1.86.0
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="$root/.venv"
@@ -31,7 +33,7 @@ for arg in "$@"; do
   esac
 done
 
-stamp="$deps/.bootstrap-$flavour-torch$TORCH_VERSION-mujoco$MUJOCO_VERSION-gym$GYMNASIUM_VERSION"
+stamp="$deps/.bootstrap-$flavour-torch$TORCH_VERSION-mujoco$MUJOCO_VERSION-gym$GYMNASIUM_VERSION-grpc$GRPCIO_VERSION"
 if [ -f "$stamp" ] && [ -e "$deps/libtorch/lib/libtorch_cpu.so" ] \
    && [ -e "$deps/mujoco/libmujoco.so" ] && [ -e "$deps/gym-assets/half_cheetah.xml" ] \
    && [ -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -e "$deps/flavour" ]; then
@@ -66,8 +68,9 @@ pip=("$py" -m pip install --disable-pip-version-check -q)
 
 # gymnasium and mujoco first: torch goes in last with --no-deps (lean flavour), so
 # pip has no reason to complain about the CUDA wheels the lean set leaves out.
-log "installing mujoco==$MUJOCO_VERSION gymnasium[mujoco]==$GYMNASIUM_VERSION"
-"${pip[@]}" "mujoco==$MUJOCO_VERSION" "gymnasium[mujoco]==$GYMNASIUM_VERSION"
+log "installing mujoco==$MUJOCO_VERSION gymnasium[mujoco]==$GYMNASIUM_VERSION grpcio(-tools)==$GRPCIO_VERSION"
+"${pip[@]}" "mujoco==$MUJOCO_VERSION" "gymnasium[mujoco]==$GYMNASIUM_VERSION" \
+  "grpcio==$GRPCIO_VERSION" "grpcio-tools==$GRPCIO_VERSION"
 if [ "$flavour" = cuda ]; then
   log "installing torch==$TORCH_VERSION with its CUDA dependencies"
   "${pip[@]}" "torch==$TORCH_VERSION"

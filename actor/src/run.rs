@@ -234,8 +234,8 @@ pub fn run<L: SnapshotLoader>(
         let r = running.as_mut().expect("invariant: set above");
         let mut pending: Vec<delayrl_common::record::StepRecord> = Vec::new();
         loop {
-            let done = opts.stop.is_cancelled()
-                || opts.max_steps.is_some_and(|m| report.env_steps >= m);
+            let done =
+                opts.stop.is_cancelled() || opts.max_steps.is_some_and(|m| report.env_steps >= m);
             match link.poll_policy() {
                 Ok(Some(s)) => {
                     if s.run_finished {

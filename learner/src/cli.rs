@@ -182,6 +182,7 @@ pub fn run_actor(args: ActorArgs) -> Result<(), CliError> {
         give_up_after: args.give_up_after.map(Duration::from_secs),
         stop: shutdown_on_signals(),
     };
+    let started = std::time::Instant::now();
     let report = delayrl_actor::run::run(&opts, &mut crate::snapshot::Loader)
         .map_err(|e: ActorError| CliError::Actor(e.to_string()))?;
     println!(
@@ -197,6 +198,7 @@ pub fn run_actor(args: ActorArgs) -> Result<(), CliError> {
             "connections": report.connections,
             "lost_records": report.lost_records,
             "run_finished": report.run_finished,
+            "seconds": started.elapsed().as_secs_f64(),
         })
     );
     Ok(())

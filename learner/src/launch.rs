@@ -56,7 +56,11 @@ pub fn run_id_for(run_dir: &Path) -> String {
         })
         .take(40)
         .collect();
-    format!("{}-{}", if name.is_empty() { "run" } else { &name }, std::process::id())
+    format!(
+        "{}-{}",
+        if name.is_empty() { "run" } else { &name },
+        std::process::id()
+    )
 }
 
 fn spawn_actor(exe: &Path, run_id: &str, id: u32, log_dir: &Path) -> std::io::Result<Child> {

@@ -12,8 +12,8 @@
 pub mod adam;
 pub mod agent;
 pub mod cli;
-pub mod launch;
 pub mod config;
+pub mod launch;
 pub mod method;
 pub mod nets;
 pub mod plot;

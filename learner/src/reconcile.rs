@@ -154,10 +154,13 @@ impl Reconciler {
     /// taken as a new start and break at once (counted as gaps) unless they start at 0.
     pub fn abandon(&mut self, key: &EpisodeKey) {
         let env = (key.actor_id, key.env_id);
-        if self.open.get(&env).is_some_and(|e| e.episode_id == key.episode_id) {
-            if let Some(e) = self.open.remove(&env) {
-                self.stats.dropped_steps += e.records.len() as u64;
-            }
+        if self
+            .open
+            .get(&env)
+            .is_some_and(|e| e.episode_id == key.episode_id)
+            && let Some(e) = self.open.remove(&env)
+        {
+            self.stats.dropped_steps += e.records.len() as u64;
         }
     }
 

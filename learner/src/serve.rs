@@ -54,6 +54,9 @@ pub const MAX_BATCH_BYTES: usize = 16 << 20;
 /// Batches the ingest queue holds before actors wait.
 pub const INGEST_QUEUE: usize = 16;
 
+/// Called once the transports are up.
+pub type OnReady = Box<dyn FnOnce(&Ready) + Send>;
+
 /// What a learner serving a run was told.
 pub struct ServeOptions {
     /// gRPC address to listen on (port 0: any free port); none: no gRPC.
@@ -67,7 +70,7 @@ pub struct ServeOptions {
     /// Cancelled: finish the current step, checkpoint, stop.
     pub stop: CancellationToken,
     /// Called once the transports are up.
-    pub on_ready: Option<Box<dyn FnOnce(&Ready) + Send>>,
+    pub on_ready: Option<OnReady>,
     /// Debugging and tests: write every record taken (`ingest.pb`, length-delimited
     /// `RecordBatch`es) and every reconciled step (`transitions.jsonl`) to the run dir.
     pub dump: bool,
@@ -221,7 +224,13 @@ struct Intake {
 
 impl Intake {
     fn take(&mut self, b: Inbound, state: &mut RunState, version: u64) -> Result<(), TrainError> {
-        tracing::trace!(actor_id = b.actor_id, batch_seq = b.batch_seq, records = b.records.len(), via = b.via, "batch");
+        tracing::trace!(
+            actor_id = b.actor_id,
+            batch_seq = b.batch_seq,
+            records = b.records.len(),
+            via = b.via,
+            "batch"
+        );
         self.last_seen.insert(b.actor_id, Instant::now());
         let mut b = b;
         let records = std::mem::take(&mut b.records);
@@ -297,7 +306,10 @@ pub fn serve(
     };
     if opts.train.resume {
         state = crate::train::load_checkpoint(run_dir, &mut agent)?;
-        tracing::info!(env_steps = state.env_steps, "resumed from the latest checkpoint");
+        tracing::info!(
+            env_steps = state.env_steps,
+            "resumed from the latest checkpoint"
+        );
     }
     let probe = cfg.env.build(0)?;
     let obs_dim = probe.observation_space().dim();
@@ -373,7 +385,11 @@ pub fn serve(
                        snap: &Arc<v1::PolicySnapshot>| {
         for e in endpoints.iter_mut() {
             if let Err(err) = e.publish(snap) {
-                tracing::warn!("{}: publishing policy {} failed: {err}", e.name(), snap.version);
+                tracing::warn!(
+                    "{}: publishing policy {} failed: {err}",
+                    e.name(),
+                    snap.version
+                );
             }
         }
     };
@@ -478,8 +494,7 @@ pub fn serve(
         }
         let due = if state.env_steps >= warmup_end {
             updates_at_start
-                + ((state.env_steps - warmup_end.max(start_steps)) as f64 * cfg.update_ratio)
-                    as u64
+                + ((state.env_steps - warmup_end.max(start_steps)) as f64 * cfg.update_ratio) as u64
         } else {
             agent.updates()
         };

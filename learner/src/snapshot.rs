@@ -113,9 +113,15 @@ fn tensors_of(s: &v1::PolicySnapshot) -> Result<HashMap<String, Tensor>, Snapsho
             .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
             .collect();
         if let Some(j) = values.iter().position(|v| !v.is_finite()) {
-            return Err(bad(format!("tensors[{i}] ({}): value {j} is not finite", t.name)));
+            return Err(bad(format!(
+                "tensors[{i}] ({}): value {j} is not finite",
+                t.name
+            )));
         }
-        out.insert(t.name.clone(), Tensor::from_slice(&values).view(t.shape.as_slice()));
+        out.insert(
+            t.name.clone(),
+            Tensor::from_slice(&values).view(t.shape.as_slice()),
+        );
     }
     Ok(out)
 }

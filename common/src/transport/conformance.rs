@@ -177,6 +177,20 @@ conformance!(
     a_learner_that_stops_taking_records_stops_its_actors_without_loss,
 );
 
+// Fairness between busy actors. Over shared memory this needs one actor per process
+// (iceoryx2 publishers in one process that retry delivery serialise on each other),
+// so the shared-memory case runs with real processes in
+// `learner/tests/distributed.rs` (every actor's share of the records is checked).
+#[test]
+fn busy_actors_share_the_learner_inproc() {
+    busy_actors_share_the_learner(Kind::InProc);
+}
+
+#[test]
+fn busy_actors_share_the_learner_grpc() {
+    busy_actors_share_the_learner(Kind::Grpc);
+}
+
 fn records_from_every_actor_arrive_intact_and_in_order(kind: Kind) {
     let s = setup(kind, 64);
     let run = s.hub.spec.run_id.clone();
@@ -331,4 +345,38 @@ fn a_learner_that_stops_taking_records_stops_its_actors_without_loss(kind: Kind)
         (0..total).collect::<Vec<_>>(),
         "every batch, in order"
     );
+}
+
+fn busy_actors_share_the_learner(kind: Kind) {
+    let s = setup(kind, 2);
+    let run = s.hub.spec.run_id.clone();
+    let senders: Vec<_> = (1..=3u32)
+        .map(|id| {
+            let mut link = (s.connect)(id);
+            let run = run.clone();
+            std::thread::spawn(move || {
+                for seq in 0..150 {
+                    if link.send(&batch(&run, id, seq, 16)).is_err() {
+                        return;
+                    }
+                }
+            })
+        })
+        .collect();
+    // Let every sender fill its buffers, then take the first 150 batches slowly.
+    std::thread::sleep(Duration::from_millis(300));
+    let mut per_actor = [0usize; 3];
+    for b in recv_n(&s.rx, 150) {
+        per_actor[b.actor_id as usize - 1] += 1;
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    assert!(
+        per_actor.iter().all(|n| *n >= 20),
+        "every busy actor is served: {per_actor:?}"
+    );
+    let rest = recv_n(&s.rx, 300);
+    assert_eq!(rest.len(), 300);
+    for t in senders {
+        t.join().expect("sender");
+    }
 }

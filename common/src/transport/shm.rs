@@ -142,7 +142,8 @@ fn ingest_loop(
             .max_nodes(limits.max_actors + 8)
             .history_size(0)
             .subscriber_max_buffer_size(limits.buffer)
-            .subscriber_max_borrowed_samples(2)
+            // One borrowed sample per actor: see the fairness note in the loop.
+            .subscriber_max_borrowed_samples(1)
             .enable_safe_overflow(false)
             .create()
             .map_err(|e| shm_err("creating the actor_to_learner service")(&e))?;
@@ -165,6 +166,12 @@ fn ingest_loop(
     };
     let mut check = StreamCheck::new();
     let mut idle = 0u32;
+    // Fairness: iceoryx2's `receive` takes from the first connection that has data,
+    // so one busy actor would starve the others. Each sample is kept (borrowed) after
+    // it is taken; a connection at its borrow limit (one) is skipped, so the next
+    // `receive` serves another actor. When every actor with data has been served
+    // once, or none has data, the round's samples are released.
+    let mut held = Vec::new();
     while !stop.is_cancelled() {
         match subscriber.receive() {
             Ok(Some(sample)) => {
@@ -174,6 +181,11 @@ fn ingest_loop(
                     Ok(false) => return,
                     Err(r) => tracing::warn!("shm: refused a batch: {r}"),
                 }
+                held.push(sample);
+            }
+            Ok(None) if !held.is_empty() => held.clear(),
+            Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows) => {
+                held.clear();
             }
             Ok(None) => {
                 // Spin briefly, then back off to short sleeps.
@@ -185,6 +197,7 @@ fn ingest_loop(
                 }
             }
             Err(e) => {
+                held.clear();
                 tracing::warn!("shm: receive failed: {e:?}");
                 std::thread::sleep(Duration::from_millis(1));
             }

@@ -76,8 +76,9 @@ impl Session {
         };
         self.obs = pad.clone();
         self.origin = None;
-        self.actions = std::iter::repeat_n(vec![0.0; self.action_dim], self.history.max(self.window))
-            .collect();
+        self.actions =
+            std::iter::repeat_n(vec![0.0; self.action_dim], self.history.max(self.window))
+                .collect();
         self.seen = std::iter::repeat_n(pad, self.window.saturating_sub(1)).collect();
         self.next = Some(0);
     }

@@ -1,0 +1,506 @@
+//! The distributed runtime for real: `delayrl-learner serve` and `delayrl-actor`
+//! processes over iceoryx2 shared memory and over gRPC on 127.0.0.1, clients in Rust
+//! and in Python (generated from `proto/` alone), malformed input.
+
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use delayrl_common::delay::Packet;
+use delayrl_common::env::Env;
+use delayrl_common::record::{EpisodeKey, StepRecord};
+use delayrl_common::wire;
+use delayrl_learner::reconcile::Reconciler;
+use delayrl_learner::serve::transition_json;
+use delayrl_proto::v1;
+use delayrl_proto::v1::learner_client::LearnerClient;
+use prost::Message;
+
+const LEARNER: &str = env!("CARGO_BIN_EXE_delayrl-learner");
+const ACTOR: &str = env!("CARGO_BIN_EXE_delayrl-actor");
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("delayrl-dist-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch dir");
+    dir
+}
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("workspace root")
+        .to_owned()
+}
+
+/// A child process killed when the test ends, whatever happens.
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+impl Proc {
+    fn wait_for(&mut self, limit: Duration) -> ExitStatus {
+        let deadline = Instant::now() + limit;
+        loop {
+            if let Some(s) = self.0.try_wait().expect("try_wait") {
+                return s;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "process did not exit in {limit:?}"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn terminate(&mut self) {
+        // SAFETY: a signal to our own child.
+        unsafe {
+            libc::kill(self.0.id() as libc::pid_t, libc::SIGTERM);
+        }
+    }
+}
+
+/// The small run every test serves: InvertedPendulum-v4, fixed delay 2.
+fn run_args(total_steps: u64) -> Vec<String> {
+    let quickstart = root().join("deploy/configs/quickstart.toml");
+    let mut args = vec![
+        "--config".to_owned(),
+        quickstart.display().to_string(),
+        "--no-progress".to_owned(),
+    ];
+    for kv in [
+        format!("total_steps={total_steps}"),
+        "warmup_steps=400".into(),
+        format!("eval_every={total_steps}"),
+        "eval_episodes=1".into(),
+        "hidden=[32, 32]".into(),
+        "batch_size=64".into(),
+        "publish_every=40".into(),
+        "num_envs=2".into(),
+        "actor_batch=16".into(),
+        "max_policy_lag=100000".into(),
+    ] {
+        args.push("--set".into());
+        args.push(kv);
+    }
+    args
+}
+
+/// Starts `serve` and waits for its "listening on grpc://…" line.
+fn serve(dir: &Path, run_id: &str, total_steps: u64, extra: &[&str]) -> (Proc, String) {
+    let mut cmd = Command::new(LEARNER);
+    cmd.args([
+        "serve",
+        "--listen",
+        "127.0.0.1:0",
+        "--run-id",
+        run_id,
+        "--run-dir",
+    ])
+    .arg(dir)
+    .args(run_args(total_steps))
+    .args(extra)
+    .stdout(Stdio::piped())
+    .stderr(std::fs::File::create(dir.with_extension("learner.log")).expect("log"));
+    let mut child = cmd.spawn().expect("spawn serve");
+    let stdout = child.stdout.take().expect("stdout");
+    let proc = Proc(child);
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if let Some(addr) = line.strip_prefix("listening on grpc://") {
+                let _ = tx.send(addr.to_owned());
+            }
+        }
+    });
+    let addr = rx
+        .recv_timeout(Duration::from_secs(60))
+        .unwrap_or_else(|_| {
+            panic!(
+                "serve did not start; see {}",
+                dir.with_extension("learner.log").display()
+            )
+        });
+    (proc, addr)
+}
+
+fn actor(url: &str, id: u32) -> Proc {
+    Proc(
+        Command::new(ACTOR)
+            .args([
+                "--learner",
+                url,
+                "--actor-id",
+                &id.to_string(),
+                "--give-up-after",
+                "30",
+            ])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("spawn actor"),
+    )
+}
+
+fn actor_report(p: &mut Proc) -> serde_json::Value {
+    let status = p.wait_for(Duration::from_secs(60));
+    let mut out = String::new();
+    p.0.stdout
+        .take()
+        .expect("stdout")
+        .read_to_string(&mut out)
+        .expect("read");
+    assert!(status.success(), "actor failed: {status} {out}");
+    serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("actor report {out:?}: {e}"))
+}
+
+fn ingest(dir: &Path) -> Vec<v1::RecordBatch> {
+    let bytes = std::fs::read(dir.join("ingest.pb")).expect("ingest.pb");
+    let mut buf = bytes.as_slice();
+    let mut out = Vec::new();
+    while !buf.is_empty() {
+        out.push(v1::RecordBatch::decode_length_delimited(&mut buf).expect("a batch"));
+    }
+    out
+}
+
+fn two_actors(transport: &str) {
+    let dir = scratch(transport);
+    let run_id = format!("dist-{transport}-{}", std::process::id());
+    let total = 2400;
+    let (mut learner, addr) = serve(&dir, &run_id, total, &["--dump"]);
+    let url = match transport {
+        "shm" => format!("shm://{run_id}"),
+        _ => format!("grpc://{addr}"),
+    };
+    let mut actors: Vec<Proc> = (1..=2).map(|id| actor(&url, id)).collect();
+    let status = learner.wait_for(Duration::from_secs(300));
+    assert!(status.success(), "learner: {status}");
+
+    // Policy versions reached both actors, increasing.
+    for (i, a) in actors.iter_mut().enumerate() {
+        let r = actor_report(a);
+        assert_eq!(r["run_finished"], true, "actor {}: {r}", i + 1);
+        let versions: Vec<u64> = r["versions"]
+            .as_array()
+            .expect("versions")
+            .iter()
+            .map(|v| v.as_u64().expect("u64"))
+            .collect();
+        assert!(versions.len() >= 3, "actor {}: {r}", i + 1);
+        assert!(versions.windows(2).all(|w| w[0] < w[1]), "{versions:?}");
+        assert!(r["records"].as_u64().expect("records") > 0);
+    }
+
+    // Records from every actor arrived; reconciling them anew gives exactly the
+    // transitions the learner trained on.
+    let batches = ingest(&dir);
+    let all: usize = batches.iter().map(|b| b.records.len()).sum();
+    for id in 1..=2 {
+        let mine: usize = batches
+            .iter()
+            .filter(|b| b.actor_id == id)
+            .map(|b| b.records.len())
+            .sum();
+        // Both actors are served: neither is starved by the other.
+        assert!(mine * 5 >= all, "actor {id} sent {mine} of {all} records");
+    }
+    let env = delayrl_common::env::make("InvertedPendulum-v4").expect("env");
+    let (obs, act) = (env.observation_space().dim(), env.action_space().dim());
+    let mut reconciler = Reconciler::new(obs, act, 2);
+    let mut steps = Vec::new();
+    let mut env_steps = 0;
+    for b in batches {
+        for r in b.records {
+            let r = wire::record_from_wire(r, "record").expect("a valid record");
+            env_steps += u64::from(r.action.is_some());
+            reconciler.push(r, &mut steps);
+        }
+    }
+    let expected: Vec<String> = steps.iter().map(transition_json).collect();
+    let got: Vec<String> = std::fs::read_to_string(dir.join("transitions.jsonl"))
+        .expect("transitions.jsonl")
+        .lines()
+        .map(str::to_owned)
+        .collect();
+    assert!(expected.len() > 1000, "{} transitions", expected.len());
+    assert_eq!(got.len(), expected.len());
+    assert!(
+        got == expected,
+        "the learner's transitions differ from a fresh reconciliation"
+    );
+    let stats = reconciler.stats();
+    assert_eq!((stats.gaps, stats.duplicates, stats.malformed), (0, 0, 0));
+    assert!(env_steps >= total);
+
+    // The run directory is the one-process trainer's.
+    let metrics = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics");
+    let last = metrics.lines().last().expect("a row");
+    let cols: Vec<&str> = last.split(',').collect();
+    assert_eq!(cols[0].parse::<u64>().expect("step"), env_steps);
+    // The rate limiter held one update per inserted step after the warm-up.
+    assert_eq!(cols[11].parse::<u64>().expect("updates"), env_steps - 400);
+    assert!(dir.join("checkpoints/latest").exists());
+}
+
+#[test]
+fn a_learner_and_two_actors_over_shared_memory() {
+    two_actors("shm");
+}
+
+#[test]
+fn a_learner_and_two_actors_over_grpc() {
+    two_actors("grpc");
+}
+
+fn record(actor_id: u32, step: u64, obs: usize) -> StepRecord {
+    StepRecord {
+        key: EpisodeKey {
+            actor_id,
+            env_id: 0,
+            episode_id: 0,
+        },
+        step,
+        action: Some(vec![0.1]),
+        packets: vec![Packet {
+            origin_step: step,
+            sensed_at: 1,
+            obs: vec![0.0; obs],
+            reward: 1.0,
+        }],
+        delay: 0,
+        terminated: false,
+        truncated: false,
+        policy_version: 1,
+    }
+}
+
+fn push_one(
+    rt: &tokio::runtime::Runtime,
+    client: &mut LearnerClient<tonic::transport::Channel>,
+    batch: v1::RecordBatch,
+) -> tonic::Code {
+    rt.block_on(async {
+        let stream = tokio_stream::iter(vec![batch]);
+        match client.push_transitions(stream).await {
+            Err(s) => s.code(),
+            Ok(resp) => {
+                let mut acks = resp.into_inner();
+                loop {
+                    match acks.message().await {
+                        Ok(Some(_)) => continue,
+                        Ok(None) => return tonic::Code::Ok,
+                        Err(s) => return s.code(),
+                    }
+                }
+            }
+        }
+    })
+}
+
+#[test]
+fn clients_get_policies_and_actions_and_bad_input_is_refused() {
+    let dir = scratch("clients");
+    let run_id = format!("dist-clients-{}", std::process::id());
+    let (mut learner, addr) = serve(&dir, &run_id, 100_000_000, &[]);
+    let _trainer = actor(&format!("shm://{run_id}"), 1);
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    let mut client = rt
+        .block_on(LearnerClient::connect(format!("http://{addr}")))
+        .expect("connect")
+        .max_decoding_message_size(256 << 20)
+        .max_encoding_message_size(256 << 20);
+    let status = |client: &mut LearnerClient<_>| {
+        rt.block_on(client.status(v1::StatusRequest {}))
+            .expect("status")
+            .into_inner()
+    };
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while status(&mut client).env_steps < 600 {
+        assert!(Instant::now() < deadline, "no training progress");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let st = status(&mut client);
+    assert_eq!(st.run_id, run_id);
+    assert!(st.connected_actors >= 1);
+
+    // GetPolicy: the newest snapshot, with its input spec.
+    let snap = rt
+        .block_on(client.get_policy(v1::GetPolicyRequest {
+            run_id: String::new(),
+            version: 0,
+        }))
+        .expect("get policy")
+        .into_inner();
+    assert!(
+        snap.version >= 2,
+        "warm-up over, a new version: {}",
+        snap.version
+    );
+    let input = snap.input.clone().expect("input");
+    assert_eq!((input.obs_dim, input.action_dim, input.history), (4, 1, 2));
+    assert!(!snap.tensors.is_empty());
+    let wrong = rt
+        .block_on(client.get_policy(v1::GetPolicyRequest {
+            run_id: "another-run".into(),
+            version: 0,
+        }))
+        .expect_err("another run");
+    assert_eq!(wrong.code(), tonic::Code::NotFound);
+
+    // Act: actions for a remote controller's packets.
+    let requests = std::iter::once(v1::ActRequest {
+        kind: Some(v1::act_request::Kind::Start(v1::ActStart {
+            run_id: String::new(),
+            deterministic: true,
+            policy_version: 0,
+        })),
+    })
+    .chain((0..10u64).map(|t| v1::ActRequest {
+        kind: Some(v1::act_request::Kind::Observation(v1::ActObservation {
+            step: t,
+            packets: vec![v1::Packet {
+                origin_step: t.saturating_sub(2),
+                sensed_at_ns: 0,
+                obs: vec![0.01 * t as f64; 4],
+                reward: 1.0,
+            }],
+            episode_start: t == 0,
+        })),
+    }))
+    .collect::<Vec<_>>();
+    let responses: Vec<v1::ActResponse> = rt.block_on(async {
+        let mut s = client
+            .act(tokio_stream::iter(requests))
+            .await
+            .expect("act")
+            .into_inner();
+        let mut out = Vec::new();
+        while let Some(r) = s.message().await.expect("act response") {
+            out.push(r);
+        }
+        out
+    });
+    assert_eq!(responses.len(), 10);
+    for (t, r) in responses.iter().enumerate() {
+        assert_eq!(r.step, t as u64);
+        assert_eq!(r.action.len(), 1);
+        assert!((-3.0..=3.0).contains(&r.action[0]), "{:?}", r.action);
+        assert_eq!(r.delay, (t as u32).min(2));
+    }
+
+    // Malformed input: refused with a status, counted; the learner goes on.
+    let good = |records: Vec<StepRecord>| {
+        wire::batch_to_wire(&wire::Batch {
+            run_id: run_id.clone(),
+            actor_id: 99,
+            batch_seq: 0,
+            records,
+        })
+    };
+    let rejected_before = st.counters.unwrap_or_default().rejected_batches;
+    let steps_before = status(&mut client).env_steps;
+    let mut wide = good(vec![record(99, 0, 4)]);
+    wide.records[0].packets[0].obs.push(1.0);
+    let mut nan = good(vec![record(99, 0, 4)]);
+    nan.records[0].packets[0].obs[1] = f64::NAN;
+    let mut other = good(vec![record(99, 0, 4)]);
+    other.run_id = "not-this-run".into();
+    let disorder = good(vec![record(99, 0, 4), record(99, 2, 4), record(99, 1, 4)]);
+    let huge = good((0..300_000).map(|s| record(99, s, 4)).collect());
+    assert!(huge.encoded_len() > 16 << 20);
+    for (what, batch, code) in [
+        ("wrong obs width", wide, tonic::Code::InvalidArgument),
+        ("NaN", nan, tonic::Code::InvalidArgument),
+        ("unknown run id", other, tonic::Code::NotFound),
+        ("out-of-order step", disorder, tonic::Code::InvalidArgument),
+        ("oversized", huge, tonic::Code::InvalidArgument),
+    ] {
+        assert_eq!(push_one(&rt, &mut client, batch), code, "{what}");
+    }
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let st = status(&mut client);
+        let c = st.counters.unwrap_or_default();
+        if c.rejected_batches >= rejected_before + 5 && st.env_steps > steps_before {
+            assert!(c.malformed >= 4, "{c:?}");
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "counters or progress missing: {c:?}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+
+    // A client written against the .proto file alone (Python grpcio).
+    let python = std::env::var("DELAYRL_PYTHON").unwrap_or_else(|_| ".venv/bin/python".into());
+    let python = if Path::new(&python).is_absolute() {
+        PathBuf::from(python)
+    } else {
+        root().join(python)
+    };
+    let out = Command::new(&python)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/grpc_client.py"))
+        .arg(root().join("proto"))
+        .arg(dir.join("py"))
+        .arg(&addr)
+        .output()
+        .expect("python");
+    assert!(
+        out.status.success(),
+        "python client: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let py: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert_eq!(py["run_id"], run_id.as_str());
+    assert!(py["version"].as_u64().expect("version") >= 2);
+    assert_eq!(py["obs_dim"], 4);
+    assert!(py["tensor_bytes"].as_u64().expect("bytes") > 0);
+    assert_eq!(py["method"], "augmented-mlp");
+    let actions = py["actions"].as_array().expect("actions");
+    assert_eq!(actions.len(), 20);
+    for (t, a) in actions.iter().enumerate() {
+        assert_eq!(a["step"], t as u64);
+        let v = a["action"][0].as_f64().expect("action");
+        assert!((-3.0..=3.0).contains(&v));
+        assert_eq!(a["delay"], (t as u64).min(2));
+    }
+
+    // SIGTERM: a clean exit.
+    learner.terminate();
+    assert!(learner.wait_for(Duration::from_secs(60)).success());
+}
+
+#[test]
+fn train_launches_supervised_actor_processes() {
+    let dir = scratch("launch");
+    let out = Command::new(LEARNER)
+        .args(["train", "--actors", "2", "--run-dir"])
+        .arg(&dir)
+        .args(run_args(1500))
+        .output()
+        .expect("train");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("actors: 2 started, 0 restarted"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("final evaluation return"), "{stdout}");
+    for id in 1..=2 {
+        let log = std::fs::read_to_string(dir.join(format!("actors/actor-{id}.log"))).expect("log");
+        assert!(log.contains("\"run_finished\":true"), "actor {id}: {log}");
+    }
+}
