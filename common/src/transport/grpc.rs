@@ -303,7 +303,12 @@ impl GrpcEndpoint {
         let stop = CancellationToken::new();
         let token = stop.clone();
         let server = runtime.spawn(async move {
+            // Windows larger than HTTP/2's 64 KiB default: a batch of a few hundred
+            // records is tens of KiB, and a snapshot hundreds.
             let result = tonic::transport::Server::builder()
+                .initial_stream_window_size(Some(4 << 20))
+                .initial_connection_window_size(Some(16 << 20))
+                .tcp_nodelay(true)
                 .add_service(service)
                 .serve_with_incoming_shutdown(TcpListenerStream::new(listener), token.cancelled())
                 .await;
@@ -371,6 +376,8 @@ pub async fn channel(host_port: &str) -> Result<tonic::transport::Channel, Trans
     tonic::transport::Endpoint::from_shared(format!("http://{host_port}"))
         .map_err(|e| unreachable(e.to_string()))?
         .connect_timeout(Duration::from_secs(3))
+        .initial_stream_window_size(Some(4 << 20))
+        .initial_connection_window_size(Some(16 << 20))
         .tcp_nodelay(true)
         .connect()
         .await
