@@ -31,21 +31,9 @@ pub enum Cmd {
     /// Train into a run directory: this process serves, N actor processes step the
     /// envs over shared memory (`--actors 0` or `actors = 0`: one per core).
     Train {
-        /// A TOML config file; every key is optional.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// The run directory (default: runs/<env>-<method>-<algo>-seed<N>).
-        #[arg(long)]
-        run_dir: Option<PathBuf>,
-        /// Override a config key, e.g. --set env.delay.max=4 (repeatable).
-        #[arg(long = "set", value_name = "KEY=VALUE")]
-        set: Vec<String>,
-        /// Continue from the run directory's latest checkpoint.
-        #[arg(long)]
-        resume: bool,
-        /// No progress bar even on a terminal.
-        #[arg(long)]
-        no_progress: bool,
+        /// Config, run directory, overrides.
+        #[command(flatten)]
+        run: RunArgs,
         /// Actor processes (overrides the `actors` key; 0: one per core).
         #[arg(long)]
         actors: Option<u32>,
@@ -69,21 +57,9 @@ pub enum Cmd {
         /// The run id (default: from the run directory's name and the process id).
         #[arg(long)]
         run_id: Option<String>,
-        /// A TOML config file; every key is optional.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// The run directory (default: runs/<env>-…).
-        #[arg(long)]
-        run_dir: Option<PathBuf>,
-        /// Override a config key (repeatable).
-        #[arg(long = "set", value_name = "KEY=VALUE")]
-        set: Vec<String>,
-        /// Continue from the run directory's latest checkpoint.
-        #[arg(long)]
-        resume: bool,
-        /// No progress bar even on a terminal.
-        #[arg(long)]
-        no_progress: bool,
+        /// Config, run directory, overrides.
+        #[command(flatten)]
+        run: RunArgs,
         /// Write every record taken (ingest.pb) and reconciled step (transitions.jsonl).
         #[arg(long)]
         dump: bool,
@@ -102,6 +78,52 @@ pub enum Cmd {
         #[arg(long, default_value_t = 12345)]
         seed: u64,
     },
+}
+
+/// What `train` and `serve` share: the config and where the run goes.
+#[derive(Debug, Clone, Args)]
+pub struct RunArgs {
+    /// A TOML config file; every key is optional.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The run directory (default: runs/<env>-<kind>-<delay>-<method>-seed<N>).
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Override a config key, e.g. --set env.delay.max=4 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Continue from the run directory's latest checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// No progress bar even on a terminal.
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+impl RunArgs {
+    /// The config (the run's own when resuming with no other), the run directory and
+    /// the progress/resume options.
+    fn resolve(&self) -> Result<(TrainConfig, PathBuf, TrainOptions), CliError> {
+        let cfg = if self.resume && self.config.is_none() && self.set.is_empty() {
+            // Resuming: the run's own resolved config.
+            let dir = self.run_dir.as_deref().ok_or_else(|| ConfigError {
+                key: "--run-dir".into(),
+                reason: "--resume needs the run directory".into(),
+            })?;
+            TrainConfig::load(Some(&dir.join("config.toml")), &[])?
+        } else {
+            TrainConfig::load(self.config.as_deref(), &self.set)?
+        };
+        let run_dir = self
+            .run_dir
+            .clone()
+            .unwrap_or_else(|| default_run_dir(&cfg));
+        let opts = TrainOptions {
+            progress: !self.no_progress && std::io::stderr().is_terminal(),
+            resume: self.resume,
+        };
+        Ok((cfg, run_dir, opts))
+    }
 }
 
 /// The actor process's arguments (`delayrl-learner actor`, `delayrl-actor`).
@@ -128,6 +150,18 @@ pub struct ActorArgs {
     /// Give up when no learner answers for this many seconds (default: never).
     #[arg(long)]
     pub give_up_after: Option<u64>,
+}
+
+/// Logs to stderr, `RUST_LOG` or the default filter (both binaries).
+pub fn init_tracing() {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+                tracing_subscriber::EnvFilter::new(delayrl_common::cli::DEFAULT_LOG_FILTER_INFO)
+            }),
+        )
+        .init();
 }
 
 /// A token cancelled by SIGINT or SIGTERM.
@@ -211,24 +245,6 @@ fn default_run_dir(cfg: &TrainConfig) -> PathBuf {
     ))
 }
 
-fn load_config(
-    config: Option<&std::path::Path>,
-    set: &[String],
-    resume: bool,
-    run_dir: Option<&std::path::Path>,
-) -> Result<TrainConfig, CliError> {
-    if resume && config.is_none() && set.is_empty() {
-        // Resuming: the run's own resolved config.
-        let dir = run_dir.ok_or_else(|| ConfigError {
-            key: "--run-dir".into(),
-            reason: "--resume needs the run directory".into(),
-        })?;
-        Ok(TrainConfig::load(Some(&dir.join("config.toml")), &[])?)
-    } else {
-        Ok(TrainConfig::load(config, set)?)
-    }
-}
-
 fn print_summary(cfg: &TrainConfig, summary: &train::TrainSummary) {
     let last = summary.rows.last();
     println!(
@@ -267,27 +283,18 @@ pub enum CliError {
 pub fn run(cli: Cli) -> Result<(), CliError> {
     match cli.command {
         Cmd::Train {
-            config,
-            run_dir,
-            set,
-            resume,
-            no_progress,
+            run,
             actors,
             listen,
             in_process,
         } => {
-            let mut cfg = load_config(config.as_deref(), &set, resume, run_dir.as_deref())?;
+            let (mut cfg, run_dir, opts) = run.resolve()?;
             if let Some(n) = actors {
                 cfg.actors = n;
                 cfg.validate()?;
             }
-            let run_dir = run_dir.unwrap_or_else(|| default_run_dir(&cfg));
             tracing::info!("config:\n{}", cfg.to_toml());
             eprintln!("run directory: {}", run_dir.display());
-            let opts = TrainOptions {
-                progress: !no_progress && std::io::stderr().is_terminal(),
-                resume,
-            };
             let summary = if in_process {
                 train::train(&cfg, &run_dir, &opts)?
             } else {
@@ -314,15 +321,10 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             listen,
             no_shm,
             run_id,
-            config,
-            run_dir,
-            set,
-            resume,
-            no_progress,
+            run,
             dump,
         } => {
-            let cfg = load_config(config.as_deref(), &set, resume, run_dir.as_deref())?;
-            let run_dir = run_dir.unwrap_or_else(|| default_run_dir(&cfg));
+            let (cfg, run_dir, train_opts) = run.resolve()?;
             let run_id = run_id.unwrap_or_else(|| launch::run_id_for(&run_dir));
             delayrl_common::transport::valid_run_id(&run_id).map_err(|reason| ConfigError {
                 key: "--run-id".into(),
@@ -336,10 +338,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                     listen: Some(listen),
                     shm: !no_shm,
                     run_id,
-                    train: TrainOptions {
-                        progress: !no_progress && std::io::stderr().is_terminal(),
-                        resume,
-                    },
+                    train: train_opts,
                     stop: shutdown_on_signals(),
                     on_ready: Some(Box::new(|r: &serve::Ready| {
                         use std::io::Write;

@@ -42,7 +42,7 @@ use tokio_util::sync::CancellationToken;
 use crate::agent::Losses;
 use crate::config::TrainConfig;
 use crate::reconcile::{ReconciledStep, Reconciler};
-use crate::replay::{Replay, ReplayConfig};
+use crate::replay::Replay;
 use crate::snapshot::{SnapshotMeta, SnapshotPolicy, snapshot};
 use crate::train::{RunLog, RunState, TrainError, TrainOptions, TrainSummary, build_agent};
 
@@ -412,16 +412,7 @@ pub fn serve(
     }
 
     let reconciler = Reconciler::new(obs_dim, action_dim, cfg.env.delay.max);
-    let capacity = cfg.replay_capacity.min(cfg.total_steps + 1024) as usize;
-    let replay = Replay::new(ReplayConfig {
-        capacity,
-        obs_dim,
-        action_dim,
-        history: cfg.history_len(),
-        action_delay: cfg.env.action_delay as usize,
-        window: cfg.window_len(),
-        start: cfg.env.start,
-    });
+    let replay = crate::train::replay_for(cfg, obs_dim, action_dim);
     let mut log = RunLog::open(cfg, run_dir, &opts.train, &state)?;
     let dump = if opts.dump {
         Some(Dump::open(run_dir)?)

@@ -190,6 +190,19 @@ pub fn evaluate(
     Ok((mean, std))
 }
 
+/// The replay buffer a run of `cfg` fills (capacity: at most the run's steps).
+pub fn replay_for(cfg: &TrainConfig, obs_dim: usize, action_dim: usize) -> Replay {
+    Replay::new(ReplayConfig {
+        capacity: cfg.replay_capacity.min(cfg.total_steps + 1024) as usize,
+        obs_dim,
+        action_dim,
+        history: cfg.history_len(),
+        action_delay: cfg.env.action_delay as usize,
+        window: cfg.window_len(),
+        start: cfg.env.start,
+    })
+}
+
 /// Builds the agent a config describes.
 pub fn build_agent(cfg: &TrainConfig) -> Result<Agent, EnvError> {
     let probe = cfg.env.build(0)?;
@@ -327,16 +340,8 @@ pub fn train(
         .action_space()
         .clone();
     let mut reconciler = Reconciler::new(obs_dim, action_dim, cfg.env.delay.max);
-    let capacity = cfg.replay_capacity.min(cfg.total_steps + 1024) as usize;
-    let mut replay = Replay::new(ReplayConfig {
-        capacity,
-        obs_dim,
-        action_dim,
-        history: cfg.history_len(),
-        action_delay: cfg.env.action_delay as usize,
-        window: cfg.window_len(),
-        start: cfg.env.start,
-    });
+    let mut replay = replay_for(cfg, obs_dim, action_dim);
+    let capacity = replay.config().capacity;
     tracing::info!(
         env = %cfg.env.id, delay = %cfg.env.delay, method = %cfg.method, algo = %cfg.algo,
         history = cfg.history_len(), replay_mib = capacity * Replay::bytes_per_step(obs_dim, action_dim) / (1 << 20),

@@ -77,8 +77,11 @@ fn bad_config_names_the_key() {
 fn a_tiny_run_and_its_evaluation() {
     let dir = scratch("tiny");
     let d = dir.to_str().expect("utf-8");
+    // One process: exact step counts (a distributed run ends within one batch of
+    // total_steps; learner/tests/distributed.rs covers it).
     let out = run(&[
         "train",
+        "--in-process",
         "--run-dir",
         d,
         "--no-progress",

@@ -320,14 +320,16 @@ fn a_refused_batch_is_counted_and_the_learner_goes_on(kind: Kind) {
 fn a_learner_that_stops_taking_records_stops_its_actors_without_loss(kind: Kind) {
     let s = setup(kind, 2);
     let run = s.hub.spec.run_id.clone();
-    let total = 200u64;
+    // 400 batches of ≈ 64 KB: 25 MB, far more than every buffer on the way (gRPC's
+    // HTTP/2 windows are 4 MiB per stream) can hold.
+    let total = 400u64;
     let sent = Arc::new(std::sync::atomic::AtomicU64::new(0));
     let mut link = (s.connect)(1);
     let counter = sent.clone();
     let sender = std::thread::spawn(move || {
         for seq in 0..total {
-            // 64 HalfCheetah-sized records: ≈ 16 KB per batch.
-            link.send(&batch(&run, 1, seq, 64)).expect("send");
+            // 256 HalfCheetah-sized records: ≈ 64 KB per batch.
+            link.send(&batch(&run, 1, seq, 256)).expect("send");
             counter.fetch_add(1, Ordering::Relaxed);
         }
     });

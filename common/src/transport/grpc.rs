@@ -418,7 +418,7 @@ impl GrpcActor {
             let mut client = LearnerClient::new(ch)
                 .max_decoding_message_size(MAX_SNAPSHOT_BYTES)
                 .max_encoding_message_size(MAX_SNAPSHOT_BYTES);
-            let mut watch_stream = client
+            let watch_stream = client
                 .watch_policy(v1::WatchPolicyRequest {
                     run_id: String::new(),
                     after_version: 0,
@@ -426,51 +426,15 @@ impl GrpcActor {
                 .await
                 .map_err(|s| status_error(&s))?
                 .into_inner();
-            let fail = failure.clone();
-            tokio::spawn(async move {
-                loop {
-                    match watch_stream.next().await {
-                        Some(Ok(s)) => {
-                            ptx.send_replace(Some(Arc::new(s)));
-                        }
-                        Some(Err(s)) => {
-                            set_failure(&fail, status_error(&s));
-                            return;
-                        }
-                        None => {
-                            set_failure(
-                                &fail,
-                                TransportError::Disconnected("the policy stream ended".into()),
-                            );
-                            return;
-                        }
-                    }
-                }
-            });
-            let mut acks = client
+            tokio::spawn(drain(watch_stream, failure.clone(), "policy", move |s| {
+                ptx.send_replace(Some(Arc::new(s)));
+            }));
+            let acks = client
                 .push_transitions(ReceiverStream::new(brx))
                 .await
                 .map_err(|s| status_error(&s))?
                 .into_inner();
-            let fail = failure.clone();
-            let acks_done = tokio::spawn(async move {
-                loop {
-                    match acks.next().await {
-                        Some(Ok(_ack)) => {}
-                        Some(Err(s)) => {
-                            set_failure(&fail, status_error(&s));
-                            return;
-                        }
-                        None => {
-                            set_failure(
-                                &fail,
-                                TransportError::Disconnected("the record stream ended".into()),
-                            );
-                            return;
-                        }
-                    }
-                }
-            });
+            let acks_done = tokio::spawn(drain(acks, failure.clone(), "record", |_ack| {}));
             Ok::<_, TransportError>(acks_done)
         })?;
         Ok(Self {
@@ -501,6 +465,28 @@ impl Drop for GrpcActor {
             let _ = self
                 ._runtime
                 .block_on(async { tokio::time::timeout(Duration::from_secs(10), done).await });
+        }
+    }
+}
+
+/// Reads a server stream to its end, handing each message to `each`; how it ended
+/// (a status, or the end of the stream) goes into `fail`.
+async fn drain<T>(
+    mut stream: Streaming<T>,
+    fail: Arc<Mutex<Option<TransportError>>>,
+    what: &'static str,
+    mut each: impl FnMut(T),
+) {
+    loop {
+        match stream.next().await {
+            Some(Ok(m)) => each(m),
+            Some(Err(s)) => return set_failure(&fail, status_error(&s)),
+            None => {
+                return set_failure(
+                    &fail,
+                    TransportError::Disconnected(format!("the {what} stream ended")),
+                );
+            }
         }
     }
 }

@@ -3,7 +3,6 @@
 //! policy snapshots, and streams records until the run ends or SIGINT/SIGTERM.
 //! The logic lives in [`delayrl_actor::run`] and [`delayrl_learner::cli::run_actor`].
 
-use std::io;
 use std::process::ExitCode;
 
 use clap::Parser;
@@ -19,14 +18,7 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_writer(io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-                tracing_subscriber::EnvFilter::new(delayrl_common::cli::DEFAULT_LOG_FILTER_INFO)
-            }),
-        )
-        .init();
+    cli::init_tracing();
     match cli::run_actor(cli.args) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
