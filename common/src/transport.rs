@@ -420,12 +420,12 @@ impl StreamCheck {
         // Check everything before remembering anything: a refused batch changes nothing.
         let mut seen: HashMap<(u32, u32), (u64, u64, bool)> = HashMap::new();
         for (i, r) in b.records.iter().enumerate() {
-            let field = format!("records[{i}]");
+            let field = || format!("records[{i}]");
             if let Some(a) = &r.action
                 && a.len() != spec.action_dim
             {
                 return Err(Rejection::Width {
-                    field: format!("{field}.action"),
+                    field: format!("{}.action", field()),
                     expected: spec.action_dim,
                     got: a.len(),
                 });
@@ -433,14 +433,14 @@ impl StreamCheck {
             for (j, p) in r.packets.iter().enumerate() {
                 if p.obs.len() != spec.obs_dim {
                     return Err(Rejection::Width {
-                        field: format!("{field}.packets[{j}].obs"),
+                        field: format!("{}.packets[{j}].obs", field()),
                         expected: spec.obs_dim,
                         got: p.obs.len(),
                     });
                 }
                 if p.origin_step > r.step {
                     return Err(WireError::Invalid {
-                        field: format!("{field}.packets[{j}].origin_step"),
+                        field: format!("{}.packets[{j}].origin_step", field()),
                         reason: format!("{} is after the record's step {}", p.origin_step, r.step),
                     }
                     .into());
@@ -448,7 +448,7 @@ impl StreamCheck {
             }
             if r.delay > spec.max_delay {
                 return Err(WireError::Invalid {
-                    field: format!("{field}.delay"),
+                    field: format!("{}.delay", field()),
                     reason: format!("{} exceeds the run's max delay {}", r.delay, spec.max_delay),
                 }
                 .into());
@@ -463,7 +463,7 @@ impl StreamCheck {
                 };
                 if !in_order {
                     return Err(Rejection::OutOfOrder {
-                        field: format!("{field}.step"),
+                        field: format!("{}.step", field()),
                         episode: r.key.episode_id,
                         last,
                         got: r.step,

@@ -49,10 +49,13 @@ fn invalid(field: impl Into<String>, reason: impl Into<String>) -> WireError {
     }
 }
 
-fn finite(field: &str, values: &[f64]) -> Result<(), WireError> {
+/// Field names are built only for an error: decoding is on the learner's hot path.
+type Name<'a> = &'a dyn Fn() -> String;
+
+fn finite(field: Name<'_>, part: &str, values: &[f64]) -> Result<(), WireError> {
     match values.iter().position(|v| !v.is_finite()) {
         Some(i) => Err(invalid(
-            format!("{field}[{i}]"),
+            format!("{}{part}[{i}]", field()),
             format!("{} is not finite", values[i]),
         )),
         None => Ok(()),
@@ -72,8 +75,12 @@ impl From<&Packet> for v1::Packet {
 
 /// Decodes a packet; `field` names it in errors.
 pub fn packet_from_wire(p: v1::Packet, field: &str) -> Result<Packet, WireError> {
-    finite(&format!("{field}.obs"), &p.obs)?;
-    finite(&format!("{field}.reward"), &[p.reward])?;
+    packet_at(p, &|| field.to_owned())
+}
+
+fn packet_at(p: v1::Packet, field: Name<'_>) -> Result<Packet, WireError> {
+    finite(field, ".obs", &p.obs)?;
+    finite(field, ".reward", &[p.reward])?;
     Ok(Packet {
         origin_step: p.origin_step,
         sensed_at: p.sensed_at_ns,
@@ -103,25 +110,29 @@ impl From<&StepRecord> for v1::StepRecord {
 
 /// Decodes a record; `field` names it in errors.
 pub fn record_from_wire(r: v1::StepRecord, field: &str) -> Result<StepRecord, WireError> {
+    record_at(r, &|| field.to_owned())
+}
+
+fn record_at(r: v1::StepRecord, field: Name<'_>) -> Result<StepRecord, WireError> {
     let key = r
         .key
-        .ok_or_else(|| invalid(format!("{field}.key"), "missing"))?;
+        .ok_or_else(|| invalid(format!("{}.key", field()), "missing"))?;
     let is_final = r.terminated || r.truncated;
     let action = match (r.action.is_empty(), is_final) {
         (true, true) => None,
         (false, false) => {
-            finite(&format!("{field}.action"), &r.action)?;
+            finite(field, ".action", &r.action)?;
             Some(r.action)
         }
         (true, false) => {
             return Err(invalid(
-                format!("{field}.action"),
+                format!("{}.action", field()),
                 "missing on a record that is not final",
             ));
         }
         (false, true) => {
             return Err(invalid(
-                format!("{field}.action"),
+                format!("{}.action", field()),
                 "present on a final record",
             ));
         }
@@ -130,7 +141,7 @@ pub fn record_from_wire(r: v1::StepRecord, field: &str) -> Result<StepRecord, Wi
         .packets
         .into_iter()
         .enumerate()
-        .map(|(i, p)| packet_from_wire(p, &format!("{field}.packets[{i}]")))
+        .map(|(i, p)| packet_at(p, &|| format!("{}.packets[{i}]", field())))
         .collect::<Result<Vec<_>, _>>()?;
     Ok(StepRecord {
         key: EpisodeKey {
@@ -184,11 +195,10 @@ pub fn batch_from_wire(b: v1::RecordBatch) -> Result<Batch, WireError> {
         .into_iter()
         .enumerate()
         .map(|(i, r)| {
-            let field = format!("records[{i}]");
-            let record = record_from_wire(r, &field)?;
+            let record = record_at(r, &|| format!("records[{i}]"))?;
             if record.key.actor_id != actor_id {
                 return Err(invalid(
-                    format!("{field}.key.actor_id"),
+                    format!("records[{i}].key.actor_id"),
                     format!("{} in a batch of actor {actor_id}", record.key.actor_id),
                 ));
             }

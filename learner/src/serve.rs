@@ -16,7 +16,8 @@
 //! `publish_every` updates, on every transport; the last has `run_finished` set.
 //!
 //! The run directory is the one-process trainer's (`config.toml`, `metrics.csv`,
-//! TensorBoard events, `learning_curve.png`, `checkpoints/`), evaluations included.
+//! TensorBoard events, `learning_curve.png`, `checkpoints/`), evaluations included;
+//! a run stopped by its token (SIGINT/SIGTERM) writes a checkpoint before it returns.
 
 use std::collections::{HashMap, HashSet};
 use std::io::Write;
@@ -542,6 +543,11 @@ pub fn serve(
                 break;
             }
         }
+    }
+    if opts.stop.is_cancelled() && state.env_steps > 0 {
+        // Stopped early (SIGINT/SIGTERM): keep what was learned; `--resume` continues.
+        let dir = crate::train::save_checkpoint(run_dir, &agent, &state)?;
+        tracing::info!(env_steps = state.env_steps, checkpoint = %dir.display(), "stopped; checkpoint written");
     }
     // The last snapshot tells actors the run is over.
     version += 1;

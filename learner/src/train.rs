@@ -233,7 +233,11 @@ pub fn latest_checkpoint(run_dir: &Path) -> Result<PathBuf, TrainError> {
     Ok(run_dir.join("checkpoints").join(name.trim()))
 }
 
-fn save_checkpoint(run_dir: &Path, agent: &Agent, state: &RunState) -> Result<PathBuf, TrainError> {
+pub(crate) fn save_checkpoint(
+    run_dir: &Path,
+    agent: &Agent,
+    state: &RunState,
+) -> Result<PathBuf, TrainError> {
     let root = run_dir.join("checkpoints");
     fs::create_dir_all(&root).map_err(io_err(&root))?;
     let name = format!("step-{}", state.env_steps);

@@ -474,9 +474,16 @@ fn clients_get_policies_and_actions_and_bad_input_is_refused() {
         assert_eq!(a["delay"], (t as u64).min(2));
     }
 
-    // SIGTERM: a clean exit.
+    // SIGTERM: a clean exit, with a checkpoint of where it stopped.
     learner.terminate();
     assert!(learner.wait_for(Duration::from_secs(60)).success());
+    let latest = std::fs::read_to_string(dir.join("checkpoints/latest")).expect("a checkpoint");
+    let at: u64 = latest
+        .trim()
+        .strip_prefix("step-")
+        .and_then(|n| n.parse().ok())
+        .expect("step-N");
+    assert!(at >= 600, "checkpoint at {at}");
 }
 
 #[test]
