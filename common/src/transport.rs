@@ -387,12 +387,27 @@ impl PolicyStore {
 pub struct StreamCheck {
     /// Last step seen per (actor, env): (episode id, step, ended).
     last: HashMap<(u32, u32), (u64, u64, bool)>,
+    /// Skip the order check (see [`StreamCheck::unordered`]).
+    unordered: bool,
 }
 
 impl StreamCheck {
-    /// A check for a new stream.
+    /// A check for one stream of one actor (gRPC: a refusal ends the stream, and the
+    /// actor reconnects and restarts its episodes).
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// A check without the order rule, for shared memory: every actor (and every
+    /// life of a restarted actor) feeds one subscriber and a refusal cannot reach the
+    /// sender, so refusing a batch for its order would refuse every later batch of that
+    /// episode too. Order faults are left to the reconciler, which counts them and
+    /// drops the broken episode.
+    pub fn unordered() -> Self {
+        Self {
+            unordered: true,
+            ..Self::default()
+        }
     }
 
     fn check(
@@ -455,7 +470,7 @@ impl StreamCheck {
             }
             let slot = (r.key.actor_id, r.key.env_id);
             let prev = seen.get(&slot).or_else(|| self.last.get(&slot)).copied();
-            if let Some((episode, last, ended)) = prev {
+            if let Some((episode, last, ended)) = prev.filter(|_| !self.unordered) {
                 let in_order = if r.key.episode_id == episode {
                     !ended && r.step == last + 1
                 } else {

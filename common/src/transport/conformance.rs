@@ -282,10 +282,13 @@ fn a_refused_batch_is_counted_and_the_learner_goes_on(kind: Kind) {
     let other_run = batch("another-run", 1, 0, 2);
     let mut out_of_order = batch(&run, 1, 0, 3);
     out_of_order.records.swap(1, 2);
-    for (i, bad) in [wrong_width, nan, other_run, out_of_order]
-        .iter()
-        .enumerate()
-    {
+    let mut bad = vec![wrong_width, nan, other_run];
+    if !matches!(kind, Kind::Shm) {
+        // Shared memory leaves step order to the reconciler (`StreamCheck::unordered`):
+        // checked below that such a batch is passed on.
+        bad.push(out_of_order.clone());
+    }
+    for (i, bad) in bad.iter().enumerate() {
         // A fresh link each time: over gRPC a refusal ends the stream.
         let mut link = (s.connect)(1);
         let first = link.send(bad);
@@ -305,7 +308,20 @@ fn a_refused_batch_is_counted_and_the_learner_goes_on(kind: Kind) {
         }
     }
     assert_eq!(counters.unknown_run.load(Ordering::Relaxed), 1);
-    assert_eq!(counters.malformed.load(Ordering::Relaxed), 3);
+    let malformed = if matches!(kind, Kind::Shm) { 2 } else { 3 };
+    assert_eq!(counters.malformed.load(Ordering::Relaxed), malformed);
+    if matches!(kind, Kind::Shm) {
+        let mut link = (s.connect)(3);
+        let mut disorder = out_of_order;
+        disorder.actor_id = 3;
+        for r in &mut disorder.records {
+            r.key.as_mut().expect("key").actor_id = 3;
+        }
+        link.send(&disorder).expect("send");
+        let got = recv_n(&s.rx, 1);
+        let steps: Vec<u64> = got[0].records.iter().map(|r| r.step).collect();
+        assert_eq!(steps, [0, 2, 1], "passed on for the reconciler to judge");
+    }
     // Good batches from a healthy actor still arrive.
     let mut good = (s.connect)(2);
     for seq in 0..3 {

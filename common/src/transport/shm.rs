@@ -11,6 +11,9 @@
 //!   a history of one, so an actor that joins late gets the newest at once; it
 //!   overflows (an actor that did not read an old snapshot has no use for it).
 //!
+//! Batches are checked like gRPC's (run id, widths, finite numbers, delays) except for
+//! step order, which the reconciler checks: see [`StreamCheck::unordered`].
+//!
 //! iceoryx2 keeps its state in `/dev/shm` and `/tmp/iceoryx2/`; every process of a run
 //! must run as the same user.
 
@@ -164,7 +167,7 @@ fn ingest_loop(
             return;
         }
     };
-    let mut check = StreamCheck::new();
+    let mut check = StreamCheck::unordered();
     let mut idle = 0u32;
     // Fairness: iceoryx2's `receive` takes from the first connection that has data,
     // so one busy actor would starve the others. Each sample is kept (borrowed) after
