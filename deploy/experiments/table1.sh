@@ -3,7 +3,7 @@
 # (runs whose folder holds a `done` file are skipped, so the script resumes a queue)
 # (one torch thread each), into runs/table1/. Usage:
 #   deploy/experiments/table1.sh [STEPS] [JOBS]
-# Each run: delayrl-learner train --set env.id=HalfCheetah-v4 --set env.delay.max=D
+# Each run (one process, reproducible): delayrl-learner train --in-process --set env.id=HalfCheetah-v4 --set env.delay.max=D
 #           --set method=M --set seed=S --set total_steps=STEPS --run-dir runs/table1/M-dD-sS
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
@@ -31,7 +31,7 @@ run() {
   local method=$1 delay=$2 seed=$3
   local dir="runs/table1/$method-d$delay-s$seed"
   [ -f "$dir/done" ] && return 0
-  "$bin" train --no-progress --run-dir "$dir" \
+  "$bin" train --in-process --no-progress --run-dir "$dir" \
     --set env.id=HalfCheetah-v4 --set env.delay.kind=fixed --set env.delay.max="$delay" \
     --set method="$method" --set seed="$seed" --set total_steps="$steps" \
     --set torch_threads=1 > "$dir.log" 2>&1 && touch "$dir/done"
