@@ -13,7 +13,7 @@ if [ ! -x .venv-sb3/bin/python ]; then
 fi
 cargo build --release -q -p delayrl-learner
 .venv-sb3/bin/python deploy/experiments/sb3_speed.py "$steps" 1000 &
-target/release/delayrl-learner train --no-progress --run-dir runs/speed-delayrl \
+target/release/delayrl-learner train --in-process --no-progress --run-dir runs/speed-delayrl \
   --set env.id=HalfCheetah-v4 --set method=vanilla --set total_steps=$((steps + 1000)) \
   --set warmup_steps=1000 --set eval_every=$((steps + 1000)) --set eval_episodes=1 \
   --set torch_threads=1 | tail -1
