@@ -122,13 +122,17 @@ impl Learner for Service {
                     }
                 };
                 let reply = match taken {
-                    Ok(true) => Ok(v1::PushAck {
-                        batch_seq: seq,
-                        accepted: n,
-                        rejected: 0,
-                        learner_env_steps: 0,
-                        policy_version: 0,
-                    }),
+                    Ok(true) => {
+                        let newest = hub.policies.latest();
+                        Ok(v1::PushAck {
+                            batch_seq: seq,
+                            accepted: n,
+                            rejected: 0,
+                            // As of the newest snapshot.
+                            learner_env_steps: newest.as_ref().map_or(0, |s| s.learner_env_steps),
+                            policy_version: newest.map_or(0, |s| s.version),
+                        })
+                    }
                     Ok(false) => Err(Status::unavailable("the learner is stopping")),
                     Err(r) => {
                         tracing::warn!("grpc: refused a batch: {r}");
