@@ -310,7 +310,7 @@ fn clients_get_policies_and_actions_and_bad_input_is_refused() {
     let dir = scratch("clients");
     let run_id = format!("dist-clients-{}", std::process::id());
     let (mut learner, addr) = serve(&dir, &run_id, 100_000_000, &[]);
-    let _trainer = actor(&format!("shm://{run_id}"), 1);
+    let mut trainer = actor(&format!("shm://{run_id}"), 1);
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     let mut client = rt
         .block_on(LearnerClient::connect(format!("http://{addr}")))
@@ -474,7 +474,15 @@ fn clients_get_policies_and_actions_and_bad_input_is_refused() {
         assert_eq!(a["delay"], (t as u64).min(2));
     }
 
-    // SIGTERM: a clean exit, with a checkpoint of where it stopped.
+    // SIGTERM: clean exits — the actor's with its report, the learner's with a
+    // checkpoint of where it stopped.
+    trainer.terminate();
+    let report = actor_report(&mut trainer);
+    assert!(
+        report["env_steps"].as_u64().expect("steps") >= 600,
+        "{report}"
+    );
+    assert_eq!(report["run_finished"], false);
     learner.terminate();
     assert!(learner.wait_for(Duration::from_secs(60)).success());
     let latest = std::fs::read_to_string(dir.join("checkpoints/latest")).expect("a checkpoint");
