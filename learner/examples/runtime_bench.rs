@@ -8,6 +8,8 @@
 //! 3. The learner's ingest ceiling: records/s its training thread can reconcile and
 //!    insert into the replay (no updates).
 //!
+//! 4. Throughput again with the sender in a second process (what actors are).
+//!
 //! `cargo run --release -p delayrl-learner --example runtime_bench [SECONDS]`
 
 use std::sync::Arc;
@@ -166,6 +168,64 @@ fn transport(name: &str, secs: f64, per_batch: u64) {
     );
 }
 
+/// The child side of [`cross_process`]: send batches to `addr` until killed.
+fn send_forever(transport: &str, addr: &str, run_id: &str, per_batch: u64) {
+    let mut link: Box<dyn ActorLink> = match transport {
+        "shm" => Box::new(ShmActor::connect(run_id, 1).expect("actor")),
+        _ => Box::new(GrpcActor::connect(addr, 1).expect("actor")),
+    };
+    let mut seq = 0;
+    while link.send(&batch(run_id, seq, per_batch)).is_ok() {
+        seq += 1;
+    }
+}
+
+fn cross_process(name: &str, secs: f64, per_batch: u64) {
+    let run_id = format!("bench-x{name}-{}-{per_batch}", std::process::id());
+    let (h, rx) = hub(&run_id, 64);
+    let (endpoint, addr): (Box<dyn LearnerEndpoint>, String) = match name {
+        "shm" => (
+            Box::new(ShmEndpoint::start(h, ShmLimits::default()).expect("shm")),
+            String::new(),
+        ),
+        _ => {
+            let e = GrpcEndpoint::start(
+                h,
+                "127.0.0.1:0".parse().expect("addr"),
+                Arc::new(NoServices),
+            )
+            .expect("grpc");
+            let addr = e.local_addr().to_string();
+            (Box::new(e), addr)
+        }
+    };
+    let exe = std::env::current_exe().expect("exe");
+    let mut child = std::process::Command::new(exe)
+        .args(["--send", name, &addr, &run_id, &per_batch.to_string()])
+        .spawn()
+        .expect("sender process");
+    // Warm up, then count.
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(500) {
+        let _ = rx.recv_timeout(Duration::from_millis(100));
+    }
+    let mut records = 0u64;
+    let t1 = Instant::now();
+    while t1.elapsed().as_secs_f64() < secs / 2.0 {
+        if let Ok(b) = rx.recv_timeout(Duration::from_millis(100)) {
+            records += b.records.len() as u64;
+        }
+    }
+    let dt = t1.elapsed().as_secs_f64();
+    let _ = child.kill();
+    let _ = child.wait();
+    drop(endpoint);
+    println!(
+        "{name:4} batch {per_batch:4}, sender in another process: {:>10.0} records/s",
+        records as f64 / dt
+    );
+}
+
 fn broadcast(n: usize) {
     let cfg = TrainConfig::from_toml(
         "method = \"augmented-mlp\"\nhidden = [256, 256]\n[env]\nid = \"HalfCheetah-v4\"\ndelay = { kind = \"fixed\", max = 4 }\n",
@@ -268,14 +328,21 @@ fn ingest_ceiling(secs: f64) {
 }
 
 fn main() {
-    let secs: f64 = std::env::args()
-        .nth(1)
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(4.0);
+    let args: Vec<String> = std::env::args().collect();
+    if args.get(1).map(String::as_str) == Some("--send") {
+        let per_batch = args[5].parse().expect("batch size");
+        send_forever(&args[2], &args[3], &args[4], per_batch);
+        return;
+    }
+    let secs: f64 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(4.0);
     tch::set_num_threads(1);
     for per_batch in [64, 256] {
         transport("shm", secs, per_batch);
         transport("grpc", secs, per_batch);
+    }
+    for per_batch in [64, 256] {
+        cross_process("shm", secs, per_batch);
+        cross_process("grpc", secs, per_batch);
     }
     broadcast(200);
     ingest_ceiling(secs);
