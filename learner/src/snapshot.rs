@@ -235,3 +235,88 @@ impl SnapshotLoader for Loader {
         policy.swap(s).map_err(|e| e.to_string())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::method::{Algo, Method};
+    use delayrl_actor::Actor;
+
+    fn cfg(method: Method, algo: Algo) -> TrainConfig {
+        let mut cfg = TrainConfig::from_toml(
+            "hidden = [16, 16]\nwindow = 3\n[env]\nid = \"InvertedPendulum-v4\"\ndelay = { kind = \"fixed\", max = 2 }\n",
+        )
+        .expect("config");
+        cfg.method = method;
+        cfg.algo = algo;
+        cfg
+    }
+
+    fn snap_of(agent: &Agent, cfg: &TrainConfig, version: u64) -> v1::PolicySnapshot {
+        let env = cfg.env.build(0).expect("env");
+        snapshot(
+            agent,
+            cfg,
+            SnapshotMeta {
+                run_id: "t",
+                version,
+                env_steps: 0,
+                warmup: false,
+                action_space: env.action_space(),
+                obs_dim: env.observation_space().dim(),
+            },
+        )
+    }
+
+    #[test]
+    fn every_method_acts_the_same_from_its_snapshot() {
+        for method in Method::ALL {
+            for algo in [Algo::Sac, Algo::Td3] {
+                let c = cfg(method, algo);
+                let mut learner = build_agent(&c).expect("agent");
+                let snap = snap_of(&learner, &c, 3);
+                // Another seed: other initial weights, until the snapshot's are swapped in.
+                let mut remote = SnapshotPolicy::from_snapshot(&snap, 99).expect("policy");
+                assert_eq!(remote.version(), 3);
+                let mut actor =
+                    Actor::new(0, &c.env, 2, 5, c.history_len(), c.window_len()).expect("actor");
+                for t in 0..20 {
+                    let inputs = actor.inputs();
+                    let want = learner.act(&inputs, true);
+                    let got = remote.act(&inputs, true);
+                    assert_eq!(got, want, "{method} {algo} at step {t}");
+                    actor.step(&want, 3).expect("step");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_bad_snapshot_is_refused_and_the_old_weights_stay() {
+        let c = cfg(Method::AugmentedMlp, Algo::Sac);
+        let agent = build_agent(&c).expect("agent");
+        let good = snap_of(&agent, &c, 1);
+        let mut policy = SnapshotPolicy::from_snapshot(&good, 1).expect("policy");
+        let actor = Actor::new(0, &c.env, 1, 5, c.history_len(), 0).expect("actor");
+        let before = policy.act(&actor.inputs(), true);
+        let mut cases: Vec<(v1::PolicySnapshot, &str)> = Vec::new();
+        let mut missing = snap_of(&agent, &c, 2);
+        let name = missing.tensors.remove(0).name;
+        cases.push((missing, "has no tensor"));
+        let mut shape = snap_of(&agent, &c, 2);
+        shape.tensors[0].shape.push(1);
+        cases.push((shape, "shape"));
+        let mut nan = snap_of(&agent, &c, 2);
+        nan.tensors[1].data[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+        cases.push((nan, "not finite"));
+        let mut short = snap_of(&agent, &c, 2);
+        short.tensors[0].data.pop();
+        cases.push((short, "bytes"));
+        for (bad, needle) in cases {
+            let e = policy.swap(&bad).expect_err(needle).to_string();
+            assert!(e.contains(needle), "{e} ({name})");
+            assert_eq!(policy.version(), 1);
+            assert_eq!(policy.act(&actor.inputs(), true), before);
+        }
+    }
+}

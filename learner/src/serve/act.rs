@@ -138,9 +138,11 @@ impl ActSession for Session {
             self.obs.clone_from(&p.obs);
             self.origin = Some(p.origin_step);
         }
+        // δ_t = t − origin of the newest packet; T before the first one (as the
+        // simulator reports it), never above T.
         let delay = self
             .origin
-            .map_or(o.step, |origin| o.step - origin)
+            .map_or(u64::from(self.max_delay), |origin| o.step - origin)
             .min(u64::from(self.max_delay)) as u32;
         if self.window > 0 {
             if self.seen.len() == self.window {
@@ -176,5 +178,94 @@ impl ActSession for Session {
             policy_version: self.policy.version(),
             delay,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::TrainConfig;
+    use crate::method::Method;
+    use crate::snapshot::{SnapshotMeta, snapshot};
+    use crate::train::build_agent;
+    use delayrl_actor::Actor;
+
+    /// A controller that sends an `Act` session the packets its env delivered gets the
+    /// actions the learner's own actor component would have taken.
+    #[test]
+    fn a_session_fed_the_packets_acts_like_the_actor() {
+        for method in Method::ALL {
+            if method == Method::DelayAware {
+                // Its input includes δ, which the session knows only from packets: it
+                // differs from the simulator's in the first T steps (before packet 0).
+                continue;
+            }
+            let mut cfg = TrainConfig::from_toml(
+                "hidden = [16, 16]\nwindow = 3\n[env]\nid = \"InvertedPendulum-v4\"\ndelay = { kind = \"fixed\", max = 2 }\n",
+            )
+            .expect("config");
+            cfg.method = method;
+            let mut agent = build_agent(&cfg).expect("agent");
+            let env = cfg.env.build(0).expect("env");
+            let snap = snapshot(
+                &agent,
+                &cfg,
+                SnapshotMeta {
+                    run_id: "t",
+                    version: 1,
+                    env_steps: 0,
+                    warmup: false,
+                    action_space: env.action_space(),
+                    obs_dim: env.observation_space().dim(),
+                },
+            );
+            let store = Arc::new(PolicyStore::default());
+            let policy = SnapshotPolicy::from_snapshot(&snap, 0).expect("policy");
+            let mut session = Session::new(policy, store, false, true);
+            let mut actor =
+                Actor::new(0, &cfg.env, 1, 3, cfg.history_len(), cfg.window_len()).expect("actor");
+            // The actor component acts; its records say what arrived at each step.
+            let mut records = Vec::new();
+            let mut starts = Vec::new();
+            for _ in 0..150 {
+                let inputs = actor.inputs();
+                // One env: one decision record per step, seen with these inputs.
+                starts.push(inputs.obs.clone());
+                let a = agent.act(&inputs, true);
+                let out = actor.step(&a, 1).expect("step");
+                records.extend(out.records.into_iter().filter(|r| !r.is_final()));
+            }
+            let mut episodes = 0;
+            for (r, start_view) in records.iter().zip(&starts) {
+                let mut wire: Vec<v1::Packet> = r.packets.iter().map(v1::Packet::from).collect();
+                if r.step == 0 {
+                    episodes += 1;
+                    if wire.is_empty() {
+                        // The start view the env shows before packet 0 arrives.
+                        wire.push(v1::Packet {
+                            origin_step: 0,
+                            sensed_at_ns: 0,
+                            obs: start_view.clone(),
+                            reward: 0.0,
+                        });
+                    }
+                }
+                let got = session
+                    .act(&v1::ActObservation {
+                        step: r.step,
+                        packets: wire,
+                        episode_start: r.step == 0,
+                    })
+                    .expect("act");
+                assert_eq!(
+                    Some(got.action),
+                    r.action.clone(),
+                    "{method} at step {}",
+                    r.step
+                );
+            }
+            assert_eq!(records.len(), 150);
+            assert!(episodes > 1, "{method}: the test crosses an episode start");
+        }
     }
 }
