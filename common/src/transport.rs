@@ -268,6 +268,9 @@ pub struct Hub {
     pub counters: Arc<Counters>,
     /// The latest snapshots published (newest last, a few kept).
     pub policies: Arc<PolicyStore>,
+    /// Cancelled when the learner stops taking records: an endpoint waiting for room
+    /// in the queue gives up instead of waiting forever.
+    pub closed: tokio_util::sync::CancellationToken,
 }
 
 impl Hub {
@@ -324,7 +327,25 @@ impl Hub {
         c.records
             .fetch_add(inbound.records.len() as u64, Ordering::Relaxed);
         c.bytes.fetch_add(size as u64, Ordering::Relaxed);
-        Ok(self.tx.send(inbound).is_ok())
+        Ok(self.deliver(inbound))
+    }
+
+    /// Waits for room in the queue; false when the learner is gone or closing.
+    fn deliver(&self, mut inbound: Inbound) -> bool {
+        use std::sync::mpsc::TrySendError;
+        loop {
+            match self.tx.try_send(inbound) {
+                Ok(()) => return true,
+                Err(TrySendError::Disconnected(_)) => return false,
+                Err(TrySendError::Full(back)) => {
+                    if self.closed.is_cancelled() {
+                        return false;
+                    }
+                    inbound = back;
+                    std::thread::sleep(Duration::from_micros(100));
+                }
+            }
+        }
     }
 }
 

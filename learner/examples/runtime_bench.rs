@@ -56,6 +56,7 @@ fn hub(run_id: &str, queue: usize) -> (Hub, std::sync::mpsc::Receiver<Inbound>) 
             tx,
             counters: Arc::default(),
             policies: Arc::default(),
+            closed: Default::default(),
         },
         rx,
     )

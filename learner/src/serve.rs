@@ -332,6 +332,7 @@ pub fn serve(
         tx,
         counters: counters.clone(),
         policies: store.clone(),
+        closed: CancellationToken::new(),
     };
     let board = Arc::new(Board {
         status: Mutex::new(v1::StatusResponse {
@@ -381,6 +382,7 @@ pub fn serve(
         grpc_addr = Some(e.local_addr());
         endpoints.push(Box::new(e));
     }
+    let closing = hub.closed.clone();
     drop(hub);
     let publish_all = |endpoints: &mut Vec<Box<dyn LearnerEndpoint>>,
                        snap: &Arc<v1::PolicySnapshot>| {
@@ -568,6 +570,8 @@ pub fn serve(
         while rx.try_recv().is_ok() {}
         std::thread::sleep(Duration::from_millis(5));
     }
+    // Nothing more is taken: ingest threads waiting for room in the queue give up.
+    closing.cancel();
     drop(endpoints);
     let (rows, elapsed) = log.finish();
     let learning_steps_per_s = learning_since.map_or(f64::NAN, |(t, at)| {

@@ -68,6 +68,7 @@ fn setup(kind: Kind, queue: usize) -> Setup {
         tx,
         counters: Arc::default(),
         policies: Arc::default(),
+        closed: Default::default(),
     };
     let (endpoint, connect): (Box<dyn LearnerEndpoint>, Connect) = match kind {
         Kind::InProc => {

@@ -79,6 +79,7 @@ pub struct ShmEndpoint {
     _policy_service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ()>,
     _node: Node<Svc>,
     stop: CancellationToken,
+    closed: CancellationToken,
     ingest: Option<JoinHandle<()>>,
 }
 
@@ -108,6 +109,7 @@ impl ShmEndpoint {
             .map_err(|e| shm_err("creating the policy publisher")(&e))?;
 
         let stop = CancellationToken::new();
+        let closed = hub.closed.clone();
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let token = stop.clone();
         let ingest = std::thread::Builder::new()
@@ -124,6 +126,7 @@ impl ShmEndpoint {
             _policy_service: policy_service,
             _node: node,
             stop,
+            closed,
             ingest: Some(ingest),
         })
     }
@@ -211,6 +214,8 @@ fn ingest_loop(
 impl Drop for ShmEndpoint {
     fn drop(&mut self) {
         self.stop.cancel();
+        // The ingest thread may be waiting for room in the learner's queue.
+        self.closed.cancel();
         if let Some(t) = self.ingest.take() {
             let _ = t.join();
         }
@@ -253,12 +258,27 @@ pub struct ShmActor {
     _node: Node<Svc>,
     run_id: String,
     seen: u64,
+    stall_limit: Duration,
 }
+
+/// How long an actor's `send` waits for a learner that takes nothing before it gives
+/// up on it ([`TransportError::Disconnected`]): a learner that crashed leaves its
+/// subscriber behind, and waiting for it would be waiting forever.
+pub const STALL_LIMIT: Duration = Duration::from_secs(60);
 
 impl ShmActor {
     /// Opens the run's services; [`TransportError::Unreachable`] when no learner runs
     /// `run_id` on this host.
-    pub fn connect(run_id: &str, _actor_id: u32) -> Result<Self, TransportError> {
+    pub fn connect(run_id: &str, actor_id: u32) -> Result<Self, TransportError> {
+        Self::connect_with(run_id, actor_id, STALL_LIMIT)
+    }
+
+    /// [`ShmActor::connect`] with another stall limit.
+    pub fn connect_with(
+        run_id: &str,
+        _actor_id: u32,
+        stall_limit: Duration,
+    ) -> Result<Self, TransportError> {
         let node = node()?;
         let unreachable = |what: &str, e: &dyn std::fmt::Debug| TransportError::Unreachable {
             addr: format!("shm://{run_id}"),
@@ -279,6 +299,17 @@ impl ShmActor {
             .initial_max_slice_len(64 << 10)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            // While the learner's buffer is full: retry, yielding the core after a
+            // short spin (the learner may need it), until the stall limit.
+            .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
+                if info.elapsed_time > stall_limit {
+                    return iceoryx2::port::BackpressureAction::DiscardDataAndFail;
+                }
+                if info.retries > 64 {
+                    std::thread::sleep(Duration::from_micros(50));
+                }
+                iceoryx2::port::BackpressureAction::Retry
+            })
             .max_loaned_samples(1)
             .create()
             .map_err(|e| unreachable("creating a record publisher (too many actors?)", &e))?;
@@ -296,6 +327,7 @@ impl ShmActor {
             _node: node,
             run_id: run_id.to_owned(),
             seen: 0,
+            stall_limit,
         })
     }
 
@@ -319,10 +351,12 @@ impl ActorLink for ShmActor {
             .publisher
             .loan_slice_uninit(bytes.len())
             .map_err(|e| shm_err("loaning a record sample")(&e))?;
-        let delivered = sample
-            .write_from_slice(&bytes)
-            .send()
-            .map_err(|e| TransportError::Disconnected(format!("sending records: {e:?}")))?;
+        let delivered = sample.write_from_slice(&bytes).send().map_err(|e| {
+            TransportError::Disconnected(format!(
+                "sending records: {e:?} (the learner took nothing for {:?})",
+                self.stall_limit
+            ))
+        })?;
         if delivered == 0 {
             return Err(TransportError::Disconnected(format!(
                 "the learner of shm://{} took nothing",
@@ -352,5 +386,56 @@ impl ActorLink for ShmActor {
             }
         }
         Ok(newest)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::mpsc::sync_channel;
+
+    use super::*;
+    use crate::transport::IngestSpec;
+
+    #[test]
+    fn an_actor_gives_up_on_a_learner_that_takes_nothing() {
+        let run_id = format!("stall-{}", std::process::id());
+        // A queue of one that nobody reads: the ingest thread blocks, the shared
+        // memory buffer fills, the actor's send waits — then gives up.
+        let (tx, _rx) = sync_channel(1);
+        let hub = Hub {
+            spec: Arc::new(IngestSpec {
+                run_id: run_id.clone(),
+                obs_dim: 1,
+                action_dim: 1,
+                max_delay: 0,
+                max_batch_bytes: 1 << 20,
+            }),
+            tx,
+            counters: Arc::default(),
+            policies: Arc::default(),
+            closed: Default::default(),
+        };
+        let _learner = ShmEndpoint::start(hub, ShmLimits::default()).expect("endpoint");
+        let mut actor =
+            ShmActor::connect_with(&run_id, 1, Duration::from_millis(300)).expect("actor");
+        let batch = v1::RecordBatch {
+            run_id,
+            actor_id: 1,
+            batch_seq: 0,
+            records: Vec::new(),
+        };
+        let started = std::time::Instant::now();
+        let mut sent = 0;
+        let err = loop {
+            match actor.send(&batch) {
+                Ok(()) => sent += 1,
+                Err(e) => break e,
+            }
+            assert!(sent < 1000, "the buffer never filled");
+        };
+        assert!(matches!(err, TransportError::Disconnected(_)), "{err}");
+        assert!(err.to_string().contains("took nothing"), "{err}");
+        assert!(sent >= 16, "the buffer holds {sent}");
+        assert!(started.elapsed() >= Duration::from_millis(300));
     }
 }
