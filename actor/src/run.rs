@@ -74,6 +74,8 @@ pub struct ActorOptions {
     pub max_steps: Option<u64>,
     /// Give up when no learner answers for this long (default: never).
     pub give_up_after: Option<Duration>,
+    /// The bearer token a gRPC learner requires.
+    pub token: Option<String>,
     /// Cancel to stop.
     pub stop: CancellationToken,
 }
@@ -156,8 +158,11 @@ pub fn run<L: SnapshotLoader>(
     let mut away_since = Instant::now();
     let mut batch_seq = 0u64;
     'connect: while !opts.stop.is_cancelled() {
-        let mut link: Box<dyn ActorLink> = match transport::connect(&opts.learner, opts.actor_id) {
+        let connected = transport::connect(&opts.learner, opts.actor_id, opts.token.as_deref());
+        let mut link: Box<dyn ActorLink> = match connected {
             Ok(l) => l,
+            // Refused (e.g. a wrong token): retrying will not help.
+            Err(e @ TransportError::Rejected(_)) => return Err(ActorError::Rejected(e)),
             Err(e) => {
                 if let Some(limit) = opts.give_up_after
                     && away_since.elapsed() >= limit

@@ -518,10 +518,17 @@ impl StreamCheck {
     }
 }
 
-/// Connects an actor to the learner at `addr`.
-pub fn connect(addr: &LearnerAddr, actor_id: u32) -> Result<Box<dyn ActorLink>, TransportError> {
+/// Connects an actor to the learner at `addr`; `token`: the bearer token a gRPC
+/// learner requires (shared memory needs none: only the same user can open it).
+pub fn connect(
+    addr: &LearnerAddr,
+    actor_id: u32,
+    token: Option<&str>,
+) -> Result<Box<dyn ActorLink>, TransportError> {
     Ok(match addr {
-        LearnerAddr::Grpc(hp) => Box::new(grpc::GrpcActor::connect(hp, actor_id)?),
+        LearnerAddr::Grpc(hp) => {
+            Box::new(grpc::GrpcActor::connect_with_token(hp, actor_id, token)?)
+        }
         LearnerAddr::Shm(run) => Box::new(shm::ShmActor::connect(run, actor_id)?),
     })
 }

@@ -37,7 +37,8 @@ pub enum Cmd {
         /// Actor processes (overrides the `actors` key; 0: one per core).
         #[arg(long)]
         actors: Option<u32>,
-        /// Also serve gRPC on HOST:PORT (remote actors and clients may join).
+        /// Also serve gRPC on HOST:PORT (remote actors and clients may join); beyond
+        /// loopback only with a bearer token in $DELAYRL_TOKEN.
         #[arg(long)]
         listen: Option<SocketAddr>,
         /// One process, no transports: the actor as a component of the learner
@@ -63,6 +64,13 @@ pub enum Cmd {
         /// Write every record taken (ingest.pb) and reconciled step (transitions.jsonl).
         #[arg(long)]
         dump: bool,
+        /// A file holding the bearer token every gRPC call must carry (default:
+        /// $DELAYRL_TOKEN). Required unless --listen is a loopback address or --insecure.
+        #[arg(long)]
+        token_file: Option<PathBuf>,
+        /// Serve gRPC beyond loopback without a token.
+        #[arg(long)]
+        insecure: bool,
     },
     /// Run an actor process against a learner.
     Actor(ActorArgs),
@@ -150,6 +158,28 @@ pub struct ActorArgs {
     /// Give up when no learner answers for this many seconds (default: never).
     #[arg(long)]
     pub give_up_after: Option<u64>,
+    /// A file holding the learner's bearer token (gRPC; default: $DELAYRL_TOKEN).
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+}
+
+/// The bearer token from `--token-file`, else `$DELAYRL_TOKEN`, else none.
+fn token(file: Option<&std::path::Path>) -> Result<Option<String>, CliError> {
+    let token = match file {
+        Some(f) => Some(std::fs::read_to_string(f).map_err(|e| ConfigError {
+            key: "--token-file".into(),
+            reason: format!("{}: {e}", f.display()),
+        })?),
+        None => std::env::var("DELAYRL_TOKEN").ok(),
+    };
+    match token.map(|t| t.trim().to_owned()) {
+        Some(t) if t.is_empty() => Err(ConfigError {
+            key: "--token-file".into(),
+            reason: "the token is empty".into(),
+        }
+        .into()),
+        t => Ok(t),
+    }
 }
 
 /// Logs to stderr, `RUST_LOG` or the default filter (both binaries).
@@ -214,6 +244,7 @@ pub fn run_actor(args: ActorArgs) -> Result<(), CliError> {
         seed: args.seed,
         max_steps: args.max_steps,
         give_up_after: args.give_up_after.map(Duration::from_secs),
+        token: token(args.token_file.as_deref())?,
         stop: shutdown_on_signals(),
     };
     let started = std::time::Instant::now();
@@ -295,6 +326,17 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             }
             tracing::info!("config:\n{}", cfg.to_toml());
             eprintln!("run directory: {}", run_dir.display());
+            let token = token(None)?;
+            if let Some(l) = listen
+                && token.is_none()
+                && !l.ip().is_loopback()
+            {
+                return Err(ConfigError {
+                    key: "--listen".into(),
+                    reason: format!("{l} is reachable beyond this host: set $DELAYRL_TOKEN"),
+                }
+                .into());
+            }
             let summary = if in_process {
                 train::train(&cfg, &run_dir, &opts)?
             } else {
@@ -304,6 +346,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                     LaunchOptions {
                         actors: cfg.actors as usize,
                         listen,
+                        token,
                         train: opts,
                         stop: shutdown_on_signals(),
                     },
@@ -323,8 +366,20 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             run_id,
             run,
             dump,
+            token_file,
+            insecure,
         } => {
             let (cfg, run_dir, train_opts) = run.resolve()?;
+            let token = token(token_file.as_deref())?;
+            if token.is_none() && !listen.ip().is_loopback() && !insecure {
+                return Err(ConfigError {
+                    key: "--listen".into(),
+                    reason: format!(
+                        "{listen} is reachable beyond this host: give a bearer token (--token-file or $DELAYRL_TOKEN), or --insecure"
+                    ),
+                }
+                .into());
+            }
             let run_id = run_id.unwrap_or_else(|| launch::run_id_for(&run_dir));
             delayrl_common::transport::valid_run_id(&run_id).map_err(|reason| ConfigError {
                 key: "--run-id".into(),
@@ -352,6 +407,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                         let _ = out.flush();
                     })),
                     dump,
+                    token,
                 },
             )?;
             print_summary(&cfg, &summary);

@@ -25,6 +25,8 @@ pub struct LaunchOptions {
     pub actors: usize,
     /// Also serve gRPC here.
     pub listen: Option<SocketAddr>,
+    /// The bearer token gRPC calls must carry.
+    pub token: Option<String>,
     /// Progress bar, resume.
     pub train: TrainOptions,
     /// Cancel to stop the run.
@@ -202,6 +204,7 @@ pub fn launch(
                 let _ = ready_tx.send(r.clone());
             })),
             dump: false,
+            token: opts.token,
         },
     );
     done.cancel();

@@ -75,6 +75,8 @@ pub struct ServeOptions {
     /// Debugging and tests: write every record taken (`ingest.pb`, length-delimited
     /// `RecordBatch`es) and every reconciled step (`transitions.jsonl`) to the run dir.
     pub dump: bool,
+    /// The bearer token every gRPC call must carry (none: no check).
+    pub token: Option<String>,
 }
 
 impl std::fmt::Debug for ServeOptions {
@@ -378,7 +380,13 @@ pub fn serve(
     }
     let mut grpc_addr = None;
     if let Some(listen) = opts.listen {
-        let e = GrpcEndpoint::start(hub.clone(), listen, board.clone()).map_err(transport_err)?;
+        let e = GrpcEndpoint::start_with_token(
+            hub.clone(),
+            listen,
+            board.clone(),
+            opts.token.as_deref(),
+        )
+        .map_err(transport_err)?;
         grpc_addr = Some(e.local_addr());
         endpoints.push(Box::new(e));
     }

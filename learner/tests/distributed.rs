@@ -519,3 +519,79 @@ fn train_launches_supervised_actor_processes() {
         assert!(log.contains("\"run_finished\":true"), "actor {id}: {log}");
     }
 }
+
+#[test]
+fn a_bearer_token_guards_the_learner() {
+    let dir = scratch("token");
+    let token_file = dir.with_extension("token");
+    std::fs::write(&token_file, "s3cret-token\n").expect("token file");
+    let run_id = format!("dist-token-{}", std::process::id());
+    let tf = token_file.to_str().expect("utf-8");
+    let (mut learner, addr) = serve(&dir, &run_id, 1200, &["--token-file", tf, "--no-shm"]);
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    let get = |token: Option<&str>| {
+        rt.block_on(async {
+            let mut client = LearnerClient::connect(format!("http://{addr}"))
+                .await
+                .expect("connect")
+                .max_decoding_message_size(256 << 20);
+            let mut req = tonic::Request::new(v1::GetPolicyRequest::default());
+            if let Some(t) = token {
+                req.metadata_mut().insert(
+                    "authorization",
+                    format!("Bearer {t}").parse().expect("ascii"),
+                );
+            }
+            client.get_policy(req).await.map(|r| r.into_inner().version)
+        })
+    };
+    assert_eq!(
+        get(None).expect_err("no token").code(),
+        tonic::Code::Unauthenticated
+    );
+    assert_eq!(
+        get(Some("guess")).expect_err("wrong token").code(),
+        tonic::Code::Unauthenticated
+    );
+    assert!(get(Some("s3cret-token")).expect("the token") >= 1);
+
+    // An actor without the token is refused at once (no retrying); with it, it trains.
+    let url = format!("grpc://{addr}");
+    let out = Command::new(ACTOR)
+        .args(["--learner", &url, "--actor-id", "1"])
+        .output()
+        .expect("actor");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("Unauthenticated"), "{err}");
+    let mut a = Proc(
+        Command::new(ACTOR)
+            .args(["--learner", &url, "--actor-id", "2", "--token-file", tf])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("actor"),
+    );
+    let report = actor_report(&mut a);
+    assert_eq!(report["run_finished"], true, "{report}");
+    assert!(learner.wait_for(Duration::from_secs(120)).success());
+
+    // Beyond loopback, serve refuses to start without a token.
+    let out = Command::new(LEARNER)
+        .args(["serve", "--listen", "0.0.0.0:0", "--run-dir"])
+        .arg(dir.join("open"))
+        .env_remove("DELAYRL_TOKEN")
+        .output()
+        .expect("serve");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--listen") && err.contains("token"), "{err}");
+    assert_eq!(
+        err.trim()
+            .lines()
+            .filter(|l| l.starts_with("error:"))
+            .count(),
+        1,
+        "{err}"
+    );
+}

@@ -257,6 +257,59 @@ impl Learner for Service {
     }
 }
 
+/// Checks `authorization: Bearer <token>` on every call when a token is set.
+#[derive(Clone)]
+struct RequireToken(Option<Arc<str>>);
+
+/// Compares without stopping at the first difference.
+fn same_secret(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+impl tonic::service::Interceptor for RequireToken {
+    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
+        let Some(token) = &self.0 else {
+            return Ok(req);
+        };
+        let given = req
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "));
+        match given {
+            Some(g) if same_secret(g.as_bytes(), token.as_bytes()) => Ok(req),
+            Some(_) => Err(Status::unauthenticated("wrong bearer token")),
+            None => Err(Status::unauthenticated(
+                "this learner requires `authorization: Bearer <token>`",
+            )),
+        }
+    }
+}
+
+/// Adds `authorization: Bearer <token>` to every call when a token is set.
+#[derive(Clone)]
+struct SendToken(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+impl tonic::service::Interceptor for SendToken {
+    fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, Status> {
+        if let Some(v) = &self.0 {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(req)
+    }
+}
+
+fn bearer(
+    token: &str,
+) -> Result<tonic::metadata::MetadataValue<tonic::metadata::Ascii>, TransportError> {
+    format!("Bearer {token}")
+        .parse()
+        .map_err(|_| TransportError::Address {
+            addr: "token".into(),
+            reason: "the token must be printable ASCII".into(),
+        })
+}
+
 /// The learner's gRPC server.
 #[derive(Debug)]
 pub struct GrpcEndpoint {
@@ -268,11 +321,22 @@ pub struct GrpcEndpoint {
 }
 
 impl GrpcEndpoint {
-    /// Binds `listen` (port 0: any free port) and serves until dropped.
+    /// Binds `listen` (port 0: any free port) and serves until dropped, to anyone.
     pub fn start(
         hub: Hub,
         listen: SocketAddr,
         services: Arc<dyn LearnerServices>,
+    ) -> Result<Self, TransportError> {
+        Self::start_with_token(hub, listen, services, None)
+    }
+
+    /// As [`GrpcEndpoint::start`]; with a token, every call must carry
+    /// `authorization: Bearer <token>` (else `UNAUTHENTICATED`).
+    pub fn start_with_token(
+        hub: Hub,
+        listen: SocketAddr,
+        services: Arc<dyn LearnerServices>,
+        token: Option<&str>,
     ) -> Result<Self, TransportError> {
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
@@ -304,6 +368,10 @@ impl GrpcEndpoint {
         })
         .max_decoding_message_size(max_decode)
         .max_encoding_message_size(MAX_SNAPSHOT_BYTES);
+        let service = tonic::service::interceptor::InterceptedService::new(
+            service,
+            RequireToken(token.map(Arc::from)),
+        );
         let stop = CancellationToken::new();
         let token = stop.clone();
         let server = runtime.spawn(async move {
@@ -395,7 +463,7 @@ pub async fn channel(host_port: &str) -> Result<tonic::transport::Channel, Trans
 
 fn status_error(s: &Status) -> TransportError {
     match s.code() {
-        tonic::Code::InvalidArgument | tonic::Code::NotFound => {
+        tonic::Code::InvalidArgument | tonic::Code::NotFound | tonic::Code::Unauthenticated => {
             TransportError::Rejected(format!("{:?}: {}", s.code(), s.message()))
         }
         _ => TransportError::Disconnected(format!("{:?}: {}", s.code(), s.message())),
@@ -404,7 +472,17 @@ fn status_error(s: &Status) -> TransportError {
 
 impl GrpcActor {
     /// Opens the record and policy streams to the learner at `host_port`.
-    pub fn connect(host_port: &str, _actor_id: u32) -> Result<Self, TransportError> {
+    pub fn connect(host_port: &str, actor_id: u32) -> Result<Self, TransportError> {
+        Self::connect_with_token(host_port, actor_id, None)
+    }
+
+    /// As [`GrpcActor::connect`], sending `authorization: Bearer <token>`.
+    pub fn connect_with_token(
+        host_port: &str,
+        _actor_id: u32,
+        token: Option<&str>,
+    ) -> Result<Self, TransportError> {
+        let auth = SendToken(token.map(bearer).transpose()?);
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .thread_name("grpc-actor")
@@ -419,7 +497,7 @@ impl GrpcActor {
         let (ptx, policies) = watch::channel(None);
         let runtime_acks = runtime.block_on(async {
             let ch = channel(host_port).await?;
-            let mut client = LearnerClient::new(ch)
+            let mut client = LearnerClient::with_interceptor(ch, auth)
                 .max_decoding_message_size(MAX_SNAPSHOT_BYTES)
                 .max_encoding_message_size(MAX_SNAPSHOT_BYTES);
             let watch_stream = client
