@@ -17,7 +17,6 @@
 use std::collections::HashMap;
 use std::fmt;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::SyncSender;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -263,7 +262,7 @@ pub struct Hub {
     /// What is accepted.
     pub spec: Arc<IngestSpec>,
     /// The bounded queue into the learner.
-    pub tx: SyncSender<Inbound>,
+    pub tx: crossbeam_channel::Sender<Inbound>,
     /// Counters.
     pub counters: Arc<Counters>,
     /// The latest snapshots published (newest last, a few kept).
@@ -330,19 +329,19 @@ impl Hub {
         Ok(self.deliver(inbound))
     }
 
-    /// Waits for room in the queue; false when the learner is gone or closing.
+    /// Waits for room in the queue (senders served in turn); false when the learner
+    /// is gone or closing.
     fn deliver(&self, mut inbound: Inbound) -> bool {
-        use std::sync::mpsc::TrySendError;
+        use crossbeam_channel::SendTimeoutError;
         loop {
-            match self.tx.try_send(inbound) {
+            match self.tx.send_timeout(inbound, Duration::from_millis(50)) {
                 Ok(()) => return true,
-                Err(TrySendError::Disconnected(_)) => return false,
-                Err(TrySendError::Full(back)) => {
+                Err(SendTimeoutError::Disconnected(_)) => return false,
+                Err(SendTimeoutError::Timeout(back)) => {
                     if self.closed.is_cancelled() {
                         return false;
                     }
                     inbound = back;
-                    std::thread::sleep(Duration::from_micros(100));
                 }
             }
         }

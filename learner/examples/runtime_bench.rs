@@ -13,7 +13,6 @@
 //! `cargo run --release -p delayrl-learner --example runtime_bench [SECONDS]`
 
 use std::sync::Arc;
-use std::sync::mpsc::sync_channel;
 use std::time::{Duration, Instant};
 
 use delayrl_actor::Actor;
@@ -42,8 +41,8 @@ impl LearnerServices for NoServices {
     }
 }
 
-fn hub(run_id: &str, queue: usize) -> (Hub, std::sync::mpsc::Receiver<Inbound>) {
-    let (tx, rx) = sync_channel(queue);
+fn hub(run_id: &str, queue: usize) -> (Hub, crossbeam_channel::Receiver<Inbound>) {
+    let (tx, rx) = crossbeam_channel::bounded(queue);
     (
         Hub {
             spec: Arc::new(IngestSpec {

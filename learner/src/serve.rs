@@ -24,7 +24,6 @@ use std::io::Write;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{RecvTimeoutError, sync_channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -320,7 +319,7 @@ pub fn serve(
     let action_dim = action_space.dim();
     drop(probe);
 
-    let (tx, rx) = sync_channel::<Inbound>(INGEST_QUEUE);
+    let (tx, rx) = crossbeam_channel::bounded::<Inbound>(INGEST_QUEUE);
     let counters = Arc::new(Counters::default());
     let store = Arc::new(PolicyStore::default());
     let hub = Hub {
@@ -526,8 +525,8 @@ pub fn serve(
         } else {
             match rx.recv_timeout(Duration::from_millis(5)) {
                 Ok(b) => intake.take(b, &mut state, version)?,
-                Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => break,
+                Err(crossbeam_channel::RecvTimeoutError::Timeout) => {}
+                Err(crossbeam_channel::RecvTimeoutError::Disconnected) => break,
             }
         }
         log.progress(state.env_steps);

@@ -1,9 +1,9 @@
 //! The transport conformance suite: every case runs against the in-process, the
 //! shared-memory and the gRPC implementation.
 
+use crossbeam_channel::Receiver;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, Ordering};
-use std::sync::mpsc::{Receiver, sync_channel};
 use std::time::{Duration, Instant};
 
 use delayrl_proto::v1;
@@ -56,7 +56,7 @@ fn run_id() -> String {
 }
 
 fn setup(kind: Kind, queue: usize) -> Setup {
-    let (tx, rx) = sync_channel(queue);
+    let (tx, rx) = crossbeam_channel::bounded(queue);
     let hub = Hub {
         spec: Arc::new(IngestSpec {
             run_id: run_id(),

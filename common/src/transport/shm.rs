@@ -391,8 +391,6 @@ impl ActorLink for ShmActor {
 
 #[cfg(test)]
 mod tests {
-    use std::sync::mpsc::sync_channel;
-
     use super::*;
     use crate::transport::IngestSpec;
 
@@ -401,7 +399,7 @@ mod tests {
         let run_id = format!("stall-{}", std::process::id());
         // A queue of one that nobody reads: the ingest thread blocks, the shared
         // memory buffer fills, the actor's send waits — then gives up.
-        let (tx, _rx) = sync_channel(1);
+        let (tx, _rx) = crossbeam_channel::bounded(1);
         let hub = Hub {
             spec: Arc::new(IngestSpec {
                 run_id: run_id.clone(),
