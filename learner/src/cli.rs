@@ -71,6 +71,9 @@ pub enum Cmd {
         /// Serve gRPC beyond loopback without a token.
         #[arg(long)]
         insecure: bool,
+        /// Serve Prometheus text metrics (`GET /metrics`) on HOST:PORT.
+        #[arg(long)]
+        metrics: Option<SocketAddr>,
     },
     /// Run an actor process against a learner.
     Actor(ActorArgs),
@@ -368,6 +371,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             dump,
             token_file,
             insecure,
+            metrics,
         } => {
             let (cfg, run_dir, train_opts) = run.resolve()?;
             let token = token(token_file.as_deref())?;
@@ -404,10 +408,14 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                         if r.shm {
                             let _ = writeln!(out, "listening on shm://{}", r.run_id);
                         }
+                        if let Some(addr) = r.metrics {
+                            let _ = writeln!(out, "metrics on http://{addr}/metrics");
+                        }
                         let _ = out.flush();
                     })),
                     dump,
                     token,
+                    metrics,
                 },
             )?;
             print_summary(&cfg, &summary);

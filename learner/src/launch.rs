@@ -205,6 +205,7 @@ pub fn launch(
             })),
             dump: false,
             token: opts.token,
+            metrics: None,
         },
     );
     done.cancel();

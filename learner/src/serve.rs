@@ -47,6 +47,7 @@ use crate::snapshot::{SnapshotMeta, SnapshotPolicy, snapshot};
 use crate::train::{RunLog, RunState, TrainError, TrainOptions, TrainSummary, build_agent};
 
 pub mod act;
+pub mod metrics;
 
 /// The largest record batch taken, in bytes.
 pub const MAX_BATCH_BYTES: usize = 16 << 20;
@@ -76,6 +77,8 @@ pub struct ServeOptions {
     pub dump: bool,
     /// The bearer token every gRPC call must carry (none: no check).
     pub token: Option<String>,
+    /// Serve Prometheus text (`GET /metrics`) here.
+    pub metrics: Option<SocketAddr>,
 }
 
 impl std::fmt::Debug for ServeOptions {
@@ -96,6 +99,8 @@ pub struct Ready {
     pub run_id: String,
     /// The gRPC address bound, if any.
     pub grpc: Option<SocketAddr>,
+    /// The metrics address bound, if any.
+    pub metrics: Option<SocketAddr>,
     /// Shared memory is served.
     pub shm: bool,
 }
@@ -405,9 +410,23 @@ pub fn serve(
     };
     let first = store.latest().expect("invariant: snapshot 1 was put");
     publish_all(&mut endpoints, &first);
+    let metrics_stop = CancellationToken::new();
+    let metrics_addr = match opts.metrics {
+        Some(listen) => Some(
+            metrics::start(listen, board.clone(), metrics_stop.clone()).map_err(|source| {
+                TrainError::Io {
+                    path: PathBuf::from(format!("metrics listener {listen}")),
+                    source,
+                }
+            })?,
+        ),
+        None => None,
+    };
+    let _metrics_guard = metrics_stop.drop_guard();
     let ready = Ready {
         run_id: opts.run_id.clone(),
         grpc: grpc_addr,
+        metrics: metrics_addr,
         shm: opts.shm,
     };
     tracing::info!(

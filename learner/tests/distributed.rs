@@ -95,6 +95,17 @@ fn run_args(total_steps: u64) -> Vec<String> {
 
 /// Starts `serve` and waits for its "listening on grpc://…" line.
 fn serve(dir: &Path, run_id: &str, total_steps: u64, extra: &[&str]) -> (Proc, String) {
+    let (p, grpc, _) = serve_metrics(dir, run_id, total_steps, extra);
+    (p, grpc)
+}
+
+/// As [`serve`], also waiting for "metrics on http://…/metrics" when `--metrics` is given.
+fn serve_metrics(
+    dir: &Path,
+    run_id: &str,
+    total_steps: u64,
+    extra: &[&str],
+) -> (Proc, String, Option<String>) {
     let mut cmd = Command::new(LEARNER);
     cmd.args([
         "serve",
@@ -115,20 +126,28 @@ fn serve(dir: &Path, run_id: &str, total_steps: u64, extra: &[&str]) -> (Proc, S
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
         for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if let Some(addr) = line.strip_prefix("listening on grpc://") {
-                let _ = tx.send(addr.to_owned());
-            }
+            let _ = tx.send(line);
         }
     });
-    let addr = rx
-        .recv_timeout(Duration::from_secs(60))
-        .unwrap_or_else(|_| {
-            panic!(
-                "serve did not start; see {}",
-                dir.with_extension("learner.log").display()
-            )
-        });
-    (proc, addr)
+    let want_metrics = extra.contains(&"--metrics");
+    let (mut grpc, mut metrics) = (None, None);
+    while grpc.is_none() || (want_metrics && metrics.is_none()) {
+        let line = rx
+            .recv_timeout(Duration::from_secs(60))
+            .unwrap_or_else(|_| {
+                panic!(
+                    "serve did not start; see {}",
+                    dir.with_extension("learner.log").display()
+                )
+            });
+        if let Some(addr) = line.strip_prefix("listening on grpc://") {
+            grpc = Some(addr.to_owned());
+        }
+        if let Some(rest) = line.strip_prefix("metrics on http://") {
+            metrics = Some(rest.trim_end_matches("/metrics").to_owned());
+        }
+    }
+    (proc, grpc.expect("grpc"), metrics)
 }
 
 fn actor(url: &str, id: u32) -> Proc {
@@ -309,7 +328,8 @@ fn push_one(
 fn clients_get_policies_and_actions_and_bad_input_is_refused() {
     let dir = scratch("clients");
     let run_id = format!("dist-clients-{}", std::process::id());
-    let (mut learner, addr) = serve(&dir, &run_id, 100_000_000, &[]);
+    let (mut learner, addr, metrics) =
+        serve_metrics(&dir, &run_id, 100_000_000, &["--metrics", "127.0.0.1:0"]);
     let mut trainer = actor(&format!("shm://{run_id}"), 1);
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     let mut client = rt
@@ -439,6 +459,25 @@ fn clients_get_policies_and_actions_and_bad_input_is_refused() {
         );
         std::thread::sleep(Duration::from_millis(100));
     }
+
+    // Prometheus text, from the same counters.
+    let metrics = metrics.expect("metrics address");
+    let mut conn = std::net::TcpStream::connect(&metrics).expect("metrics");
+    std::io::Write::write_all(&mut conn, b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n").expect("get");
+    let mut text = String::new();
+    conn.read_to_string(&mut text).expect("read");
+    assert!(text.starts_with("HTTP/1.1 200 OK"), "{text}");
+    let value = |name: &str| -> f64 {
+        let prefix = format!("delayrl_{name}{{run_id=\"{run_id}\"}} ");
+        text.lines()
+            .find_map(|l| l.strip_prefix(&prefix))
+            .unwrap_or_else(|| panic!("{name} missing: {text}"))
+            .parse()
+            .expect("a number")
+    };
+    assert!(value("env_steps_total") >= 600.0);
+    assert!(value("batches_rejected_total") >= 5.0);
+    assert!(value("policy_version") >= 2.0);
 
     // A client written against the .proto file alone (Python grpcio).
     let python = std::env::var("DELAYRL_PYTHON").unwrap_or_else(|_| ".venv/bin/python".into());
