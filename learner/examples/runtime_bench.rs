@@ -96,17 +96,13 @@ fn pct(v: &mut [f64], p: f64) -> f64 {
     v[((v.len() - 1) as f64 * p).round() as usize]
 }
 
-fn transport(name: &str, secs: f64, per_batch: u64) {
-    let run_id = format!("bench-{name}-{}-{per_batch}", std::process::id());
-    let (h, rx) = hub(&run_id, 64);
-    let (endpoint, mut link): (Box<dyn LearnerEndpoint>, Box<dyn ActorLink>) = match name {
-        "shm" => {
-            let e = ShmEndpoint::start(h, ShmLimits::default()).expect("shm");
-            (
-                Box::new(e),
-                Box::new(ShmActor::connect(&run_id, 1).expect("actor")),
-            )
-        }
+/// The learner side of `name` (`shm` or `grpc`) and, for gRPC, its address.
+fn learner_endpoint(name: &str, h: Hub) -> (Box<dyn LearnerEndpoint>, String) {
+    match name {
+        "shm" => (
+            Box::new(ShmEndpoint::start(h, ShmLimits::default()).expect("shm")),
+            String::new(),
+        ),
         _ => {
             let e = GrpcEndpoint::start(
                 h,
@@ -115,11 +111,18 @@ fn transport(name: &str, secs: f64, per_batch: u64) {
             )
             .expect("grpc");
             let addr = e.local_addr().to_string();
-            (
-                Box::new(e),
-                Box::new(GrpcActor::connect(&addr, 1).expect("actor")),
-            )
+            (Box::new(e), addr)
         }
+    }
+}
+
+fn transport(name: &str, secs: f64, per_batch: u64) {
+    let run_id = format!("bench-{name}-{}-{per_batch}", std::process::id());
+    let (h, rx) = hub(&run_id, 64);
+    let (endpoint, addr) = learner_endpoint(name, h);
+    let mut link: Box<dyn ActorLink> = match name {
+        "shm" => Box::new(ShmActor::connect(&run_id, 1).expect("actor")),
+        _ => Box::new(GrpcActor::connect(&addr, 1).expect("actor")),
     };
     // Latency: one batch in flight at a time.
     let mut lat = Vec::new();
@@ -183,22 +186,7 @@ fn send_forever(transport: &str, addr: &str, run_id: &str, per_batch: u64) {
 fn cross_process(name: &str, secs: f64, per_batch: u64) {
     let run_id = format!("bench-x{name}-{}-{per_batch}", std::process::id());
     let (h, rx) = hub(&run_id, 64);
-    let (endpoint, addr): (Box<dyn LearnerEndpoint>, String) = match name {
-        "shm" => (
-            Box::new(ShmEndpoint::start(h, ShmLimits::default()).expect("shm")),
-            String::new(),
-        ),
-        _ => {
-            let e = GrpcEndpoint::start(
-                h,
-                "127.0.0.1:0".parse().expect("addr"),
-                Arc::new(NoServices),
-            )
-            .expect("grpc");
-            let addr = e.local_addr().to_string();
-            (Box::new(e), addr)
-        }
-    };
+    let (endpoint, addr) = learner_endpoint(name, h);
     let exe = std::env::current_exe().expect("exe");
     let mut child = std::process::Command::new(exe)
         .args(["--send", name, &addr, &run_id, &per_batch.to_string()])
