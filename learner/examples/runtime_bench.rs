@@ -96,6 +96,18 @@ fn pct(v: &mut [f64], p: f64) -> f64 {
     v[((v.len() - 1) as f64 * p).round() as usize]
 }
 
+/// Records/s arriving at the learner's queue over `secs` seconds.
+fn records_per_s(rx: &crossbeam_channel::Receiver<Inbound>, secs: f64) -> f64 {
+    let mut records = 0u64;
+    let t = Instant::now();
+    while t.elapsed().as_secs_f64() < secs {
+        if let Ok(b) = rx.recv_timeout(Duration::from_millis(100)) {
+            records += b.records.len() as u64;
+        }
+    }
+    records as f64 / t.elapsed().as_secs_f64()
+}
+
 /// The learner side of `name` (`shm` or `grpc`) and, for gRPC, its address.
 fn learner_endpoint(name: &str, h: Hub) -> (Box<dyn LearnerEndpoint>, String) {
     match name {
@@ -150,21 +162,14 @@ fn transport(name: &str, secs: f64, per_batch: u64) {
         }
         drop(link);
     });
-    let mut records = 0u64;
-    let t1 = Instant::now();
-    while t1.elapsed().as_secs_f64() < secs / 2.0 {
-        if let Ok(b) = rx.recv_timeout(Duration::from_millis(100)) {
-            records += b.records.len() as u64;
-        }
-    }
-    let dt = t1.elapsed().as_secs_f64();
+    let rate = records_per_s(&rx, secs / 2.0);
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     while rx.recv_timeout(Duration::from_millis(200)).is_ok() {}
     let _ = sender.join();
     drop(endpoint);
     println!(
         "{name:4} batch {per_batch:4}: {:>10.0} records/s   latency (1 batch in flight) p50 {:>7.1} µs  p99 {:>7.1} µs  ({} samples)",
-        records as f64 / dt,
+        rate,
         pct(&mut lat, 0.5),
         pct(&mut lat, 0.99),
         lat.len()
@@ -197,21 +202,11 @@ fn cross_process(name: &str, secs: f64, per_batch: u64) {
     while t0.elapsed() < Duration::from_millis(500) {
         let _ = rx.recv_timeout(Duration::from_millis(100));
     }
-    let mut records = 0u64;
-    let t1 = Instant::now();
-    while t1.elapsed().as_secs_f64() < secs / 2.0 {
-        if let Ok(b) = rx.recv_timeout(Duration::from_millis(100)) {
-            records += b.records.len() as u64;
-        }
-    }
-    let dt = t1.elapsed().as_secs_f64();
+    let rate = records_per_s(&rx, secs / 2.0);
     let _ = child.kill();
     let _ = child.wait();
     drop(endpoint);
-    println!(
-        "{name:4} batch {per_batch:4}, sender in another process: {:>10.0} records/s",
-        records as f64 / dt
-    );
+    println!("{name:4} batch {per_batch:4}, sender in another process: {rate:>10.0} records/s");
 }
 
 fn broadcast(n: usize) {
