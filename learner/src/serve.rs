@@ -370,8 +370,6 @@ pub fn serve(
             },
         ))
     };
-    store.put(make_snapshot(&agent, version, state.env_steps));
-
     let mut endpoints: Vec<Box<dyn LearnerEndpoint>> = Vec::new();
     if opts.shm {
         let limits = ShmLimits {
@@ -396,8 +394,10 @@ pub fn serve(
     }
     let closing = hub.closed.clone();
     drop(hub);
+    // Into the store (GetPolicy, Act, late gRPC watchers), then out on every transport.
     let publish_all = |endpoints: &mut Vec<Box<dyn LearnerEndpoint>>,
                        snap: &Arc<v1::PolicySnapshot>| {
+        store.put(snap.clone());
         for e in endpoints.iter_mut() {
             if let Err(err) = e.publish(snap) {
                 tracing::warn!(
@@ -408,8 +408,10 @@ pub fn serve(
             }
         }
     };
-    let first = store.latest().expect("invariant: snapshot 1 was put");
-    publish_all(&mut endpoints, &first);
+    publish_all(
+        &mut endpoints,
+        &make_snapshot(&agent, version, state.env_steps),
+    );
     let metrics_stop = CancellationToken::new();
     let metrics_addr = match opts.metrics {
         Some(listen) => Some(
@@ -508,16 +510,16 @@ pub fn serve(
             learning_since = Some((Instant::now(), state.env_steps));
             version += 1;
             let snap = make_snapshot(&agent, version, state.env_steps);
-            store.put(snap.clone());
             publish_all(&mut endpoints, &snap);
             last_publish_updates = agent.updates();
         }
-        let due = if state.env_steps >= warmup_end {
-            updates_at_start
-                + ((state.env_steps - warmup_end.max(start_steps)) as f64 * cfg.update_ratio) as u64
-        } else {
-            agent.updates()
-        };
+        let due = crate::train::updates_due(
+            cfg.update_ratio,
+            updates_at_start,
+            state.env_steps,
+            warmup_end.max(start_steps),
+        )
+        .unwrap_or(agent.updates());
         let owed = due.saturating_sub(agent.updates());
         let full = state.env_steps >= cfg.total_steps;
         let mut updated = false;
@@ -530,7 +532,6 @@ pub fn serve(
                 last_publish_updates = agent.updates();
                 version += 1;
                 let snap = make_snapshot(&agent, version, state.env_steps);
-                store.put(snap.clone());
                 publish_all(&mut endpoints, &snap);
             }
         }
@@ -582,7 +583,6 @@ pub fn serve(
     let mut last = (*make_snapshot(&agent, version, state.env_steps)).clone();
     last.run_finished = true;
     let last = Arc::new(last);
-    store.put(last.clone());
     publish_all(&mut endpoints, &last);
     if let Some(d) = intake.dump.as_mut() {
         d.flush()?;

@@ -190,6 +190,19 @@ pub fn evaluate(
     Ok((mean, std))
 }
 
+/// The gradient updates a run owes after `env_steps` inserted steps: `ratio` per step
+/// since `learning_from` (the end of the warm-up, or the step a resumed run started
+/// at), on top of `updates_at_start`; none during the warm-up.
+pub(crate) fn updates_due(
+    ratio: f64,
+    updates_at_start: u64,
+    env_steps: u64,
+    learning_from: u64,
+) -> Option<u64> {
+    (env_steps >= learning_from)
+        .then(|| updates_at_start + ((env_steps - learning_from) as f64 * ratio) as u64)
+}
+
 /// The replay buffer a run of `cfg` fills (capacity: at most the run's steps).
 pub fn replay_for(cfg: &TrainConfig, obs_dim: usize, action_dim: usize) -> Replay {
     Replay::new(ReplayConfig {
@@ -388,10 +401,12 @@ pub fn train(
         state.episodes += out.finished.len() as u64;
         state.env_steps += num_envs as u64;
 
-        if state.env_steps >= warmup_end {
-            let due = updates_at_start
-                + ((state.env_steps - warmup_end.max(start_steps)) as f64 * cfg.update_ratio)
-                    as u64;
+        if let Some(due) = updates_due(
+            cfg.update_ratio,
+            updates_at_start,
+            state.env_steps,
+            warmup_end.max(start_steps),
+        ) {
             while agent.updates() < due {
                 match replay.sample(cfg.batch_size as usize, &mut rng) {
                     Some(batch) => losses = agent.update(&batch),
