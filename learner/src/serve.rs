@@ -52,8 +52,14 @@ pub mod metrics;
 /// The largest record batch taken, in bytes.
 pub const MAX_BATCH_BYTES: usize = 16 << 20;
 
-/// Batches the ingest queue holds before actors wait.
-pub const INGEST_QUEUE: usize = 16;
+/// Batches the ingest queue holds before actors wait. Small on purpose: every batch
+/// waiting anywhere between an actor and the trainer was chosen by an older policy
+/// (with 16 here and 16 per actor in shared memory, a 2-actor InvertedPendulum run
+/// trained on data ≈ 1 500 updates old and learned visibly slower).
+pub const INGEST_QUEUE: usize = 4;
+
+/// Batches each actor may have in the shared-memory buffer (same reason).
+pub const SHM_BUFFER: usize = 2;
 
 /// Called once the transports are up.
 pub type OnReady = Box<dyn FnOnce(&Ready) + Send>;
@@ -227,6 +233,8 @@ struct Intake {
     abandoned: HashSet<EpisodeKey>,
     last_seen: HashMap<u32, Instant>,
     stale: u64,
+    /// Sum and count of the policy lag of the records taken since the last evaluation.
+    lag: (u64, u64),
 }
 
 impl Intake {
@@ -253,7 +261,8 @@ impl Intake {
                 }
                 continue;
             }
-            if version.saturating_sub(r.policy_version) > self.max_policy_lag {
+            let lag = version.saturating_sub(r.policy_version);
+            if lag > self.max_policy_lag {
                 self.stale += 1;
                 self.reconciler.abandon(&r.key);
                 self.episode_returns.remove(&r.key);
@@ -264,6 +273,8 @@ impl Intake {
             }
             if r.action.is_some() {
                 state.env_steps += 1;
+                self.lag.0 += lag;
+                self.lag.1 += 1;
             }
             kept.records.push(r);
         }
@@ -374,7 +385,7 @@ pub fn serve(
     if opts.shm {
         let limits = ShmLimits {
             max_actors: (cfg.actors as usize).max(num_cores()).max(8) + 8,
-            ..ShmLimits::default()
+            buffer: SHM_BUFFER,
         };
         endpoints.push(Box::new(
             ShmEndpoint::start(hub.clone(), limits).map_err(transport_err)?,
@@ -462,6 +473,7 @@ pub fn serve(
         abandoned: HashSet::new(),
         last_seen: HashMap::new(),
         stale: 0,
+        lag: (0, 0),
     };
     let mut losses = Losses::default();
     let start_steps = state.env_steps;
@@ -565,6 +577,14 @@ pub fn serve(
             )?;
             log.scalar("charts/policy_version", state.env_steps, version as f64)?;
             log.scalar("charts/stale_records", state.env_steps, intake.stale as f64)?;
+            let (sum, n) = std::mem::take(&mut intake.lag);
+            let mean_lag = sum as f64 / n.max(1) as f64;
+            log.scalar("charts/policy_lag", state.env_steps, mean_lag)?;
+            tracing::info!(
+                policy_lag = format!("{mean_lag:.1}"),
+                version,
+                "policy lag (versions, mean since the last evaluation)"
+            );
             if let Some(d) = intake.dump.as_mut() {
                 d.flush()?;
             }
