@@ -335,7 +335,14 @@ impl Hub {
         use crossbeam_channel::SendTimeoutError;
         loop {
             match self.tx.send_timeout(inbound, Duration::from_millis(50)) {
-                Ok(()) => return true,
+                Ok(()) => {
+                    // A sender that just got in must not take the next free slot too
+                    // before the senders already waiting (they are woken one by one).
+                    if self.tx.is_full() {
+                        std::thread::yield_now();
+                    }
+                    return true;
+                }
                 Err(SendTimeoutError::Disconnected(_)) => return false,
                 Err(SendTimeoutError::Timeout(back)) => {
                     if self.closed.is_cancelled() {
