@@ -359,7 +359,6 @@ impl Hub {
 #[derive(Debug, Default)]
 pub struct PolicyStore {
     kept: Mutex<Vec<Arc<v1::PolicySnapshot>>>,
-    changed: std::sync::Condvar,
 }
 
 /// How many past versions a [`PolicyStore`] answers for.
@@ -373,7 +372,6 @@ impl PolicyStore {
         if kept.len() > POLICY_VERSIONS_KEPT {
             kept.remove(0);
         }
-        self.changed.notify_all();
     }
 
     /// The newest snapshot.
@@ -392,18 +390,6 @@ impl PolicyStore {
             return kept.last().cloned();
         }
         kept.iter().find(|s| s.version == version).cloned()
-    }
-
-    /// The newest snapshot newer than `after`, waiting up to `timeout` for one.
-    pub fn newer_than(&self, after: u64, timeout: Duration) -> Option<Arc<v1::PolicySnapshot>> {
-        let kept = self.kept.lock().unwrap_or_else(|p| p.into_inner());
-        let (kept, _) = self
-            .changed
-            .wait_timeout_while(kept, timeout, |k| {
-                k.last().is_none_or(|s| s.version <= after)
-            })
-            .unwrap_or_else(|p| p.into_inner());
-        kept.last().filter(|s| s.version > after).cloned()
     }
 }
 
@@ -566,7 +552,7 @@ mod tests {
     }
 
     #[test]
-    fn the_store_answers_by_version_and_waits_for_newer() {
+    fn the_store_answers_by_version() {
         let store = PolicyStore::default();
         assert!(store.latest().is_none());
         for v in 1..=10 {
@@ -578,12 +564,5 @@ mod tests {
         assert_eq!(store.get(0).map(|s| s.version), Some(10));
         assert_eq!(store.get(3).map(|s| s.version), Some(3));
         assert!(store.get(2).is_none(), "only the newest 8 are kept");
-        assert_eq!(
-            store
-                .newer_than(9, Duration::from_millis(1))
-                .map(|s| s.version),
-            Some(10)
-        );
-        assert!(store.newer_than(10, Duration::from_millis(5)).is_none());
     }
 }
