@@ -3,12 +3,21 @@
 //! The [`Method`] decides what each network reads (through [`Trunk`]) and whether a
 //! predictor or encoder sits in front of the actor's head; the [`Algo`] decides the
 //! losses (SAC, TD3, DDPG). Actions are normalised to [−1, 1] inside the networks
-//! (`a = mid + half · tanh(·)`), in env units outside. Variables are named by path:
+//! (`a = mid + half · tanh(·)`), in env units outside. Parameters are named by path:
 //! `actor/…`, `critic/q0/…`, `critic/q1/…`, `alpha/log_alpha`.
+//!
+//! Speed (see `docs/benchmarks.md`): each network group's parameters live in one flat
+//! buffer ([`crate::params`]), so Adam, the soft update and the bf16 refresh are one
+//! fused pass each; the twin critics (and their targets) are one [`EnsembleMlp`] with a
+//! batched matmul per layer; a batch goes to the device as one tensor; losses stay on the
+//! device until [`Agent::losses`] reads them. The device and precision come from the
+//! config; acting reads the exact `f32` weights on the CPU, as a policy rebuilt from a
+//! snapshot does.
 
 use std::cell::RefCell;
 use std::collections::HashMap;
 use std::path::Path;
+use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
@@ -16,12 +25,12 @@ use rand_pcg::Pcg64;
 
 use delayrl_actor::{Policy, PolicyInputs};
 use delayrl_common::env::BoxSpace;
-use tch::nn::{self, VarStore};
+use tch::nn::Init;
 use tch::{Device, Kind, Tensor};
 
-use crate::adam::Adam;
 use crate::method::{Algo, Aux, Method};
-use crate::nets::{Dims, Inputs, Mlp, Trunk};
+use crate::nets::{Dims, EnsembleMlp, Inputs, Mlp, Trunk};
+use crate::params::{Adam, ParamBuilder, ParamError, ParamId, ParamSet, Precision, Weights};
 use crate::replay::Batch;
 
 /// Hyperparameters of the agent (defaults: the paper's official code).
@@ -57,6 +66,10 @@ pub struct AgentConfig {
     pub policy_delay: u64,
     /// `T`, to normalise the packet age input.
     pub max_delay: u32,
+    /// Where the networks, optimiser state, batches and losses live.
+    pub device: Device,
+    /// The matmuls' arithmetic (see [`crate::params`]).
+    pub precision: Precision,
 }
 
 /// Losses of one update (0 where not computed).
@@ -74,6 +87,53 @@ pub struct Losses {
     pub q: f64,
 }
 
+mod fast;
+
+/// A loss value: computed on the host, or a device scalar read only when asked for.
+#[derive(Debug)]
+enum Scalar {
+    Host(f64),
+    Device(Tensor),
+}
+
+impl Scalar {
+    fn value(&self) -> f64 {
+        match self {
+            Scalar::Host(v) => *v,
+            Scalar::Device(t) => t.double_value(&[]),
+        }
+    }
+}
+
+/// The last update's losses.
+#[derive(Debug, Default)]
+struct LossTensors {
+    critic: Option<Scalar>,
+    actor: Option<Scalar>,
+    aux: Option<Scalar>,
+    alpha: Option<Scalar>,
+    q: Option<Scalar>,
+}
+
+/// Time spent in each part of [`Agent::update`], summed over the updates since
+/// profiling was switched on (the device is synchronised at each boundary).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct UpdateProfile {
+    /// `(part, seconds)` in the order the parts run.
+    pub parts: Vec<(&'static str, f64)>,
+    /// Updates measured.
+    pub updates: u64,
+}
+
+impl UpdateProfile {
+    fn add(&mut self, part: &'static str, seconds: f64) {
+        match self.parts.iter_mut().find(|(p, _)| *p == part) {
+            Some((_, s)) => *s += seconds,
+            None => self.parts.push((part, seconds)),
+        }
+    }
+}
+
 #[derive(Debug)]
 enum AuxNet {
     None,
@@ -81,6 +141,7 @@ enum AuxNet {
     Encoder { enc: Mlp, dec: Mlp },
 }
 
+/// The actor network's structure (its parameters live in a [`ParamSet`]).
 #[derive(Debug)]
 struct ActorNet {
     trunk: Trunk,
@@ -90,10 +151,11 @@ struct ActorNet {
 }
 
 impl ActorNet {
-    fn new(p: &nn::Path, cfg: &AgentConfig, dims: Dims) -> Self {
+    fn new(b: &mut ParamBuilder, cfg: &AgentConfig, dims: Dims) -> Self {
         let method = cfg.method;
         let trunk = Trunk::new(
-            &(p / "trunk"),
+            b,
+            "actor/trunk",
             method.actor_input(),
             method.sequence_model(),
             dims,
@@ -103,18 +165,27 @@ impl ActorNet {
             Aux::None => (AuxNet::None, false, trunk.features()),
             Aux::Prediction { detached } => (
                 AuxNet::Predictor(Mlp::new(
-                    &(p / "predictor"),
+                    b,
+                    "actor/predictor",
                     trunk.features(),
                     &cfg.hidden,
                     dims.obs,
+                    true,
                 )),
                 detached,
                 dims.obs,
             ),
             Aux::Encoding { detached } => (
                 AuxNet::Encoder {
-                    enc: Mlp::new(&(p / "encoder"), trunk.features(), &cfg.hidden, latent),
-                    dec: Mlp::new(&(p / "decoder"), latent, &cfg.hidden, dims.obs),
+                    enc: Mlp::new(
+                        b,
+                        "actor/encoder",
+                        trunk.features(),
+                        &cfg.hidden,
+                        latent,
+                        true,
+                    ),
+                    dec: Mlp::new(b, "actor/decoder", latent, &cfg.hidden, dims.obs, true),
                 },
                 detached,
                 latent,
@@ -124,7 +195,7 @@ impl ActorNet {
             Algo::Sac => 2 * dims.action,
             Algo::Td3 | Algo::Ddpg => dims.action,
         };
-        let head = Mlp::new(&(p / "head"), head_in, &cfg.hidden, out);
+        let head = Mlp::new(b, "actor/head", head_in, &cfg.hidden, out, true);
         Self {
             trunk,
             aux,
@@ -135,17 +206,17 @@ impl ActorNet {
 
     /// The head's raw output and, for the auxiliary methods, the reconstruction of
     /// the true state its loss compares with `s`.
-    fn forward(&self, x: &Inputs) -> (Tensor, Option<Tensor>) {
-        let features = self.trunk.forward(x);
+    fn forward(&self, w: Weights<'_>, x: &Inputs) -> (Tensor, Option<Tensor>) {
+        let features = self.trunk.forward(w, x);
         let (head_in, recon) = match &self.aux {
             AuxNet::None => (features, None),
             AuxNet::Predictor(f) => {
-                let s_hat = f.forward(&features);
+                let s_hat = f.forward(w, &features);
                 (s_hat.shallow_clone(), Some(s_hat))
             }
             AuxNet::Encoder { enc, dec } => {
-                let z = enc.forward(&features).relu();
-                let recon = dec.forward(&z);
+                let z = enc.forward(w, &features).relu();
+                let recon = dec.forward(w, &z);
                 (z, Some(recon))
             }
         };
@@ -154,74 +225,87 @@ impl ActorNet {
         } else {
             head_in
         };
-        (self.head.forward(&head_in), recon)
+        (self.head.forward(w, &head_in), recon)
     }
 }
 
+/// The critics' structure: `K` members (2 for SAC and TD3, 1 for DDPG) as one
+/// ensemble; a flat trunk (input selection) is shared, a sequence trunk is per member.
 #[derive(Debug)]
-struct Critic {
-    trunk: Trunk,
-    q: Mlp,
+struct CriticNet {
+    trunks: Vec<Trunk>,
+    q: EnsembleMlp,
 }
 
-impl Critic {
-    fn new(p: &nn::Path, cfg: &AgentConfig, dims: Dims) -> Self {
-        let trunk = Trunk::new(
-            &(p / "trunk"),
-            cfg.method.critic_input(),
-            cfg.method.sequence_model(),
-            dims,
+impl CriticNet {
+    fn new(b: &mut ParamBuilder, cfg: &AgentConfig, dims: Dims, members: usize) -> Self {
+        let input = cfg.method.critic_input();
+        let seq = cfg.method.sequence_model();
+        let probe = Trunk::new(&mut ParamBuilder::new(), "", input, seq, dims);
+        let trunks = if probe.has_params() {
+            (0..members)
+                .map(|k| Trunk::new(b, &format!("critic/q{k}/trunk"), input, seq, dims))
+                .collect()
+        } else {
+            vec![probe]
+        };
+        let paths: Vec<String> = (0..members).map(|k| format!("critic/q{k}/q")).collect();
+        let q = EnsembleMlp::new(
+            b,
+            &paths,
+            trunks[0].features() + dims.action,
+            &cfg.hidden,
+            1,
+            true,
         );
-        let q = Mlp::new(&(p / "q"), trunk.features() + dims.action, &cfg.hidden, 1);
-        Self { trunk, q }
+        Self { trunks, q }
     }
 
-    fn forward(&self, x: &Inputs, action: &Tensor) -> Tensor {
-        self.q
-            .forward(&Tensor::cat(&[&self.trunk.forward(x), action], 1))
-    }
-}
-
-/// Pairs of (target, source) variables with the same name.
-fn pairs(target: &VarStore, source: &VarStore) -> Vec<(Tensor, Tensor)> {
-    let src = source.variables();
-    let mut out: Vec<(String, Tensor, Tensor)> = target
-        .variables()
-        .into_iter()
-        .map(|(name, t)| {
-            let s = src
-                .get(&name)
-                .expect("invariant: target and source have the same structure")
-                .shallow_clone();
-            (name, t, s)
-        })
-        .collect();
-    out.sort_by(|a, b| a.0.cmp(&b.0));
-    out.into_iter().map(|(_, t, s)| (t, s)).collect()
-}
-
-fn soft_update(pairs: &mut [(Tensor, Tensor)], tau: f64) {
-    tch::no_grad(|| {
-        for (t, s) in pairs.iter_mut() {
-            let _ = t.lerp_(s, tau);
+    fn input(&self, w: Weights<'_>, x: &Inputs, action: &Tensor) -> Tensor {
+        if self.trunks.len() == 1 {
+            Tensor::cat(&[&self.trunks[0].forward(w, x), action], 1)
+        } else {
+            let k = self.trunks.len() as i64;
+            let features = Tensor::stack(
+                &self
+                    .trunks
+                    .iter()
+                    .map(|t| t.forward(w, x))
+                    .collect::<Vec<_>>(),
+                0,
+            );
+            let action = action.unsqueeze(0).expand([k, -1, -1], false);
+            Tensor::cat(&[&features, &action], 2)
         }
-    });
+    }
+
+    /// Every member's Q: `[K, B, 1]`.
+    fn forward(&self, w: Weights<'_>, x: &Inputs, action: &Tensor) -> Tensor {
+        self.q.forward(w, &self.input(w, x, action))
+    }
+
+    /// The first member's Q: `[B, 1]`.
+    fn first(&self, w: Weights<'_>, x: &Inputs, action: &Tensor) -> Tensor {
+        if self.trunks.len() == 1 {
+            self.q.forward_member(w, &self.input(w, x, action), 0)
+        } else {
+            let input = Tensor::cat(&[&self.trunks[0].forward(w, x), action], 1);
+            self.q.forward_member(w, &input, 0)
+        }
+    }
 }
 
-/// Trainable variables in name order (a stable order for optimiser state).
-fn params(vs: &VarStore) -> Vec<Tensor> {
-    let mut named: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-    named.sort_by(|a, b| a.0.cmp(&b.0));
-    named
-        .into_iter()
-        .filter(|(_, t)| t.requires_grad())
-        .map(|(_, t)| t)
-        .collect()
+/// One update's inputs.
+#[derive(Debug, Clone, Copy)]
+struct Step<'a> {
+    cur: &'a Inputs,
+    nxt: &'a Inputs,
+    action: &'a Tensor,
+    reward: &'a Tensor,
+    not_done: &'a Tensor,
+    alpha: Option<&'a Tensor>,
+    actor_due: bool,
 }
-
-/// The target actor of TD3 / DDPG: its store, its network, and its (target, source)
-/// variable pairs for the soft update.
-type TargetActor = (VarStore, ActorNet, Vec<(Tensor, Tensor)>);
 
 /// The agent: networks, targets, optimisers, counters.
 #[derive(Debug)]
@@ -230,16 +314,14 @@ pub struct Agent {
     dims: Dims,
     mid: Vec<f32>,
     half: Vec<f32>,
-    actor_vs: VarStore,
-    actor: ActorNet,
-    actor_target: Option<TargetActor>,
-    critic_vs: VarStore,
-    critics: Vec<Critic>,
-    critic_target_vs: VarStore,
-    critic_targets: Vec<Critic>,
-    critic_pairs: Vec<(Tensor, Tensor)>,
-    alpha_vs: VarStore,
-    log_alpha: Tensor,
+    actor_net: ActorNet,
+    actor: ParamSet,
+    actor_target: Option<ParamSet>,
+    critic_net: CriticNet,
+    critic: ParamSet,
+    critic_target: ParamSet,
+    alpha: ParamSet,
+    log_alpha: ParamId,
     actor_opt: Adam,
     critic_opt: Adam,
     alpha_opt: Adam,
@@ -247,109 +329,143 @@ pub struct Agent {
     updates: u64,
     version: u64,
     rng: RefCell<Pcg64>,
+    /// Host staging for batches and policy inputs (reused).
+    staging: Vec<f32>,
+    last: LossTensors,
+    /// A CPU copy of the actor for acting when the agent lives elsewhere, and the
+    /// version it holds.
+    mirror: Option<(u64, ParamSet)>,
+    actor_builder: ParamBuilder,
+    profile: Option<(UpdateProfile, Instant)>,
+    /// The fast CPU update, where it applies (see [`fast`]).
+    fast: Option<fast::FastPath>,
+    /// The fast CPU path's buffers for acting.
+    act_work: Option<Box<fast::Work<f32>>>,
 }
 
-/// Row-major parts of a batch of network inputs.
-#[derive(Debug, Clone, Copy)]
-struct RawInputs<'a> {
-    rows: usize,
-    state: &'a [f32],
-    seen: &'a [f32],
-    history: &'a [f32],
-    delay: &'a [f32],
-    window_seen: &'a [f32],
-    window_actions: &'a [f32],
+/// Appends `src` to `out`, each value mapped by `f`.
+fn push_mapped(out: &mut Vec<f32>, src: &[f32], f: impl Fn(usize, f32) -> f32) {
+    out.extend(src.iter().enumerate().map(|(i, v)| f(i, *v)));
 }
 
-fn tensor(v: &[f32], shape: &[i64]) -> Tensor {
-    Tensor::from_slice(v).view(shape)
+/// Cuts a flat tensor into `[rows, …]` views, in the order the parts were packed.
+struct Cutter<'a> {
+    flat: &'a Tensor,
+    at: i64,
+}
+
+impl Cutter<'_> {
+    fn take(&mut self, shape: &[i64]) -> Tensor {
+        let n: i64 = shape.iter().product();
+        let t = self.flat.narrow(0, self.at, n).view(shape);
+        self.at += n;
+        t
+    }
 }
 
 impl Agent {
-    /// Builds the networks for `dims` and an action space; seeds libtorch with `seed`.
+    /// Builds the networks for `dims` and an action space on the config's device;
+    /// seeds libtorch with `seed` (the initial weights are drawn on the CPU, so they
+    /// are the same on every device and in every precision).
     pub fn new(cfg: AgentConfig, dims: Dims, action_space: &BoxSpace, seed: u64) -> Self {
         // libtorch's generator is global: hold it while the weights are drawn, so
         // agents built on other threads at the same time do not interleave draws.
         static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
         let _guard = INIT.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
         tch::manual_seed(seed as i64);
-        let device = Device::Cpu;
-        let actor_vs = VarStore::new(device);
-        let actor = ActorNet::new(&(actor_vs.root() / "actor"), &cfg, dims);
+        let (device, precision) = (cfg.device, cfg.precision);
+
+        let mut ab = ParamBuilder::new();
+        let actor_net = ActorNet::new(&mut ab, &cfg, dims);
+        let actor_builder = ab.clone();
+        let actor = ab.build(device, precision, true);
         let actor_target = match cfg.algo {
             Algo::Sac => None,
             Algo::Td3 | Algo::Ddpg => {
-                let mut vs = VarStore::new(device);
-                let net = ActorNet::new(&(vs.root() / "actor"), &cfg, dims);
-                vs.copy(&actor_vs).expect("invariant: same structure");
-                let p = pairs(&vs, &actor_vs);
-                Some((vs, net, p))
+                let mut t = actor_builder.clone().build(device, precision, false);
+                t.copy_from(&actor);
+                Some(t)
             }
         };
-        let n_critics = if cfg.algo == Algo::Ddpg { 1 } else { 2 };
-        let critic_vs = VarStore::new(device);
-        let critics: Vec<Critic> = (0..n_critics)
-            .map(|i| Critic::new(&(critic_vs.root() / "critic" / format!("q{i}")), &cfg, dims))
-            .collect();
-        let mut critic_target_vs = VarStore::new(device);
-        let critic_targets: Vec<Critic> = (0..n_critics)
-            .map(|i| {
-                Critic::new(
-                    &(critic_target_vs.root() / "critic" / format!("q{i}")),
-                    &cfg,
-                    dims,
-                )
-            })
-            .collect();
-        critic_target_vs
-            .copy(&critic_vs)
-            .expect("invariant: same structure");
-        let critic_pairs = pairs(&critic_target_vs, &critic_vs);
-        let alpha_vs = VarStore::new(device);
-        let log_alpha = alpha_vs.root().sub("alpha").var(
-            "log_alpha",
+        let members = if cfg.algo == Algo::Ddpg { 1 } else { 2 };
+        let mut cb = ParamBuilder::new();
+        let critic_net = CriticNet::new(&mut cb, &cfg, dims, members);
+        let critic_target_builder = cb.clone();
+        let critic = cb.build(device, precision, true);
+        let mut critic_target = critic_target_builder.build(device, precision, false);
+        critic_target.copy_from(&critic);
+
+        let mut alpha_b = ParamBuilder::new();
+        let log_alpha = alpha_b.add(
+            "alpha/log_alpha",
             &[1],
-            nn::Init::Const(cfg.init_alpha.ln()),
+            Init::Const(cfg.init_alpha.ln()),
+            false,
         );
+        let alpha = alpha_b.build(device, Precision::F32, true);
+
         let (mid, half) = action_space
             .low()
             .iter()
             .zip(action_space.high())
             .map(|(l, h)| (((l + h) / 2.0) as f32, ((h - l) / 2.0) as f32))
             .unzip();
-        Self {
-            actor_opt: Adam::new(params(&actor_vs), cfg.actor_lr),
-            critic_opt: Adam::new(params(&critic_vs), cfg.critic_lr),
-            alpha_opt: Adam::new(vec![log_alpha.shallow_clone()], cfg.alpha_lr),
+        let mut agent = Self {
+            actor_opt: Adam::new(&actor, cfg.actor_lr),
+            critic_opt: Adam::new(&critic, cfg.critic_lr),
+            alpha_opt: Adam::new(&alpha, cfg.alpha_lr),
             target_entropy: -(dims.action as f64),
             cfg,
             dims,
             mid,
             half,
-            actor_vs,
+            actor_net,
             actor,
             actor_target,
-            critic_vs,
-            critics,
-            critic_target_vs,
-            critic_targets,
-            critic_pairs,
-            alpha_vs,
+            critic_net,
+            critic,
+            critic_target,
+            alpha,
             log_alpha,
             updates: 0,
             version: 0,
             rng: RefCell::new(Pcg64::seed_from_u64(seed ^ 0xA6E7)),
-        }
+            staging: Vec::new(),
+            last: LossTensors::default(),
+            mirror: None,
+            fast: None,
+            act_work: None,
+            actor_builder,
+            profile: None,
+        };
+        agent.fast = agent.fast_path();
+        agent.act_work = agent.fast_act();
+        agent
+    }
+
+    /// Whether updates take the fast CPU path (else autograd).
+    pub fn fast(&self) -> bool {
+        self.fast.is_some()
+    }
+
+    /// Switches the fast CPU path off (updates and actions go through autograd;
+    /// tests compare).
+    pub fn use_autograd(&mut self) {
+        self.fast = None;
+        self.act_work = None;
     }
 
     /// Standard normal noise shaped like `t`, from the agent's own generator (so
-    /// concurrent agents stay reproducible and the stream is checkpointed).
+    /// concurrent agents stay reproducible and the stream is checkpointed), on `t`'s
+    /// device.
     fn randn_like(&self, t: &Tensor) -> Tensor {
         let shape = t.size();
         let n: i64 = shape.iter().product();
         let mut rng = self.rng.borrow_mut();
         let noise: Vec<f32> = (0..n).map(|_| rng.sample(StandardNormal)).collect();
-        Tensor::from_slice(&noise).view(shape.as_slice())
+        Tensor::from_slice(&noise)
+            .view(shape.as_slice())
+            .to_device(t.device())
     }
 
     /// The configuration.
@@ -357,138 +473,207 @@ impl Agent {
         &self.cfg
     }
 
+    /// The device the agent trains on.
+    pub fn device(&self) -> Device {
+        self.cfg.device
+    }
+
     /// Gradient updates done.
     pub fn updates(&self) -> u64 {
         self.updates
     }
 
-    /// The policy's variables by name (what a policy snapshot carries).
-    pub fn policy_variables(&self) -> HashMap<String, Tensor> {
-        self.actor_vs.variables()
+    /// Switches the per-part timing of [`Agent::update`] on (resetting it) or off.
+    pub fn set_profiling(&mut self, on: bool) {
+        self.profile = on.then(|| (UpdateProfile::default(), Instant::now()));
     }
 
-    /// Copies the policy's variables in by name (what a snapshot carries). Every
-    /// variable of the actor network must be there with its shape; on an error
-    /// nothing is changed.
-    pub fn load_policy(&mut self, tensors: &HashMap<String, Tensor>) -> Result<(), String> {
-        let mut vars: Vec<(String, Tensor)> = self.actor_vs.variables().into_iter().collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
-        for (name, var) in &vars {
-            let src = tensors
-                .get(name)
-                .ok_or_else(|| format!("the snapshot has no tensor {name:?}"))?;
-            if src.size() != var.size() {
-                return Err(format!(
-                    "tensor {name:?} has shape {:?}, the network needs {:?}",
-                    src.size(),
-                    var.size()
-                ));
+    /// The per-part timing so far (empty when profiling is off).
+    pub fn profile(&self) -> UpdateProfile {
+        self.profile
+            .as_ref()
+            .map(|(p, _)| p.clone())
+            .unwrap_or_default()
+    }
+
+    /// Closes the current part of the profile (synchronising the device first).
+    fn mark(&mut self, part: &'static str) {
+        if let Some((profile, since)) = &mut self.profile {
+            if let Device::Cuda(i) = self.cfg.device {
+                tch::Cuda::synchronize(i as i64);
             }
+            let now = Instant::now();
+            profile.add(part, (now - *since).as_secs_f64());
+            *since = now;
         }
-        if let Some(extra) = tensors.keys().find(|k| !vars.iter().any(|(n, _)| n == *k)) {
-            return Err(format!("the network has no variable {extra:?}"));
-        }
-        tch::no_grad(|| {
-            for (name, var) in &mut vars {
-                var.copy_(&tensors[name.as_str()]);
-            }
-        });
+    }
+
+    /// The policy's parameters by name, as CPU `f32` tensors (what a policy snapshot
+    /// carries, whatever the device and precision of training).
+    pub fn policy_variables(&self) -> HashMap<String, Tensor> {
+        self.actor
+            .named()
+            .into_iter()
+            .map(|(n, t)| (n, t.to_device(Device::Cpu)))
+            .collect()
+    }
+
+    /// Copies the policy's parameters in by name (what a snapshot carries). Every
+    /// parameter of the actor network must be there with its shape, nothing else;
+    /// on an error nothing is changed.
+    pub fn load_policy(&mut self, tensors: &HashMap<String, Tensor>) -> Result<(), ParamError> {
+        self.actor.load_named(tensors)?;
+        self.mirror = None;
         Ok(())
     }
 
     /// The current entropy temperature α.
     pub fn alpha(&self) -> f64 {
-        self.log_alpha.exp().double_value(&[0])
+        self.alpha
+            .exact()
+            .get(self.log_alpha)
+            .exp()
+            .double_value(&[0])
     }
 
-    fn normalise(&self, actions: &[f32]) -> Vec<f32> {
-        let a = self.dims.action as usize;
-        actions
-            .iter()
-            .enumerate()
-            .map(|(i, v)| (v - self.mid[i % a]) / self.half[i % a])
-            .collect()
+    /// The last update's losses (reads them from the device).
+    pub fn losses(&self) -> Losses {
+        let v = |t: &Option<Scalar>| t.as_ref().map_or(0.0, Scalar::value);
+        Losses {
+            critic: v(&self.last.critic),
+            actor: v(&self.last.actor),
+            aux: v(&self.last.aux),
+            alpha: v(&self.last.alpha),
+            q: v(&self.last.q),
+        }
     }
 
     fn delay_scale(&self) -> f32 {
         self.cfg.max_delay.max(1) as f32
     }
 
-    /// Tensors from row-major `f32` parts (env-unit actions, raw delays).
-    fn inputs(&self, raw: RawInputs<'_>) -> Inputs {
-        let n = raw.rows as i64;
+    /// Packs a batch into one host buffer (actions normalised, delays scaled), moves
+    /// it to the device as one tensor, and cuts it into the inputs of the current and
+    /// next decisions, the action, the reward and `1 − terminated`.
+    fn batch_tensors(&mut self, b: &Batch) -> (Inputs, Inputs, Tensor, Tensor, Tensor) {
+        let n = b.size as i64;
         let Dims {
             obs,
             action,
             history,
             window,
         } = self.dims;
-        let w = if raw.window_seen.is_empty() {
-            0
-        } else {
-            window
+        let w = if b.window_seen.is_empty() { 0 } else { window };
+        let (mid, half, a) = (&self.mid, &self.half, action as usize);
+        let norm = |i: usize, v: f32| (v - mid[i % a]) / half[i % a];
+        let scale = self.delay_scale();
+        let mut s = std::mem::take(&mut self.staging);
+        s.clear();
+        for (cur, nxt) in [(&b.state, &b.next_state), (&b.seen, &b.next_seen)] {
+            s.extend_from_slice(cur);
+            s.extend_from_slice(nxt);
+        }
+        push_mapped(&mut s, &b.history, norm);
+        push_mapped(&mut s, &b.next_history, norm);
+        push_mapped(&mut s, &b.delay, |_, d| d / scale);
+        push_mapped(&mut s, &b.next_delay, |_, d| d / scale);
+        push_mapped(&mut s, &b.action, norm);
+        s.extend_from_slice(&b.reward);
+        push_mapped(&mut s, &b.terminated, |_, t| 1.0 - t);
+        s.extend_from_slice(&b.window_seen);
+        push_mapped(&mut s, &b.window_actions, norm);
+        s.extend_from_slice(&b.next_window_seen);
+        push_mapped(&mut s, &b.next_window_actions, norm);
+        let flat = Tensor::from_slice(&s).to_device(self.cfg.device);
+        self.staging = s;
+        let mut c = Cutter { flat: &flat, at: 0 };
+        let (state, next_state) = (c.take(&[n, obs]), c.take(&[n, obs]));
+        let (seen, next_seen) = (c.take(&[n, obs]), c.take(&[n, obs]));
+        let (hist, next_hist) = (
+            c.take(&[n, history * action]),
+            c.take(&[n, history * action]),
+        );
+        let (delay, next_delay) = (c.take(&[n, 1]), c.take(&[n, 1]));
+        let act = c.take(&[n, action]);
+        let reward = c.take(&[n, 1]);
+        let not_done = c.take(&[n, 1]);
+        let (ws, wa) = (c.take(&[n, w, obs]), c.take(&[n, w, action]));
+        let (nws, nwa) = (c.take(&[n, w, obs]), c.take(&[n, w, action]));
+        let cur = Inputs {
+            state,
+            seen,
+            history: hist,
+            delay,
+            window_seen: ws,
+            window_actions: wa,
         };
-        let delay: Vec<f32> = raw.delay.iter().map(|d| d / self.delay_scale()).collect();
+        let nxt = Inputs {
+            state: next_state,
+            seen: next_seen,
+            history: next_hist,
+            delay: next_delay,
+            window_seen: nws,
+            window_actions: nwa,
+        };
+        (cur, nxt, act, reward, not_done)
+    }
+
+    /// Policy inputs as CPU tensors (actions normalised, delays scaled).
+    fn policy_inputs(&mut self, x: &PolicyInputs) -> Inputs {
+        let n = x.num_envs as i64;
+        let Dims {
+            obs,
+            action,
+            history,
+            window,
+        } = self.dims;
+        let w = if x.window_seen.is_empty() { 0 } else { window };
+        let (mid, half, a) = (&self.mid, &self.half, action as usize);
+        let norm = |i: usize, v: f64| (v as f32 - mid[i % a]) / half[i % a];
+        let scale = self.delay_scale();
+        let mut s = std::mem::take(&mut self.staging);
+        s.clear();
+        s.extend(x.obs.iter().map(|v| *v as f32));
+        s.extend(x.history.iter().enumerate().map(|(i, v)| norm(i, *v)));
+        s.extend(x.delay.iter().map(|d| *d as f32 / scale));
+        s.extend(x.window_seen.iter().map(|v| *v as f32));
+        s.extend(
+            x.window_actions
+                .iter()
+                .enumerate()
+                .map(|(i, v)| norm(i, *v)),
+        );
+        let flat = Tensor::from_slice(&s);
+        self.staging = s;
+        let mut c = Cutter { flat: &flat, at: 0 };
+        let seen = c.take(&[n, obs]);
         Inputs {
-            state: tensor(raw.state, &[n, obs]),
-            seen: tensor(raw.seen, &[n, obs]),
-            history: tensor(&self.normalise(raw.history), &[n, history * action]),
-            delay: tensor(&delay, &[n, 1]),
-            window_seen: tensor(raw.window_seen, &[n, w, obs]),
-            window_actions: tensor(&self.normalise(raw.window_actions), &[n, w, action]),
-        }
-    }
-
-    /// Inputs of the current (`next = false`) or next decision of a batch.
-    fn batch_inputs(&self, b: &Batch, next: bool) -> Inputs {
-        fn pick<'a>(next: bool, cur: &'a [f32], nxt: &'a [f32]) -> &'a [f32] {
-            if next { nxt } else { cur }
-        }
-        self.inputs(RawInputs {
-            rows: b.size,
-            state: pick(next, &b.state, &b.next_state),
-            seen: pick(next, &b.seen, &b.next_seen),
-            history: pick(next, &b.history, &b.next_history),
-            delay: pick(next, &b.delay, &b.next_delay),
-            window_seen: pick(next, &b.window_seen, &b.next_window_seen),
-            window_actions: pick(next, &b.window_actions, &b.next_window_actions),
-        })
-    }
-
-    fn policy_inputs(&self, x: &PolicyInputs) -> Inputs {
-        let f = |v: &[f64]| v.iter().map(|x| *x as f32).collect::<Vec<f32>>();
-        let seen = f(&x.obs);
-        let delay: Vec<f32> = x.delay.iter().map(|d| *d as f32).collect();
-        self.inputs(RawInputs {
-            rows: x.num_envs,
             // The true state is never an actor input; the slot holds õ for the shapes.
-            state: &seen,
-            seen: &seen,
-            history: &f(&x.history),
-            delay: &delay,
-            window_seen: &f(&x.window_seen),
-            window_actions: &f(&x.window_actions),
-        })
+            state: seen.shallow_clone(),
+            seen,
+            history: c.take(&[n, history * action]),
+            delay: c.take(&[n, 1]),
+            window_seen: c.take(&[n, w, obs]),
+            window_actions: c.take(&[n, w, action]),
+        }
     }
 
     /// Normalised action, its log-probability (SAC) and the auxiliary reconstruction.
     fn sample(
         &self,
-        net: &ActorNet,
+        w: Weights<'_>,
         x: &Inputs,
         deterministic: bool,
     ) -> (Tensor, Tensor, Option<Tensor>) {
-        let (out, recon) = net.forward(x);
+        let (out, recon) = self.actor_net.forward(w, x);
+        let rows = x.seen.size()[0];
+        let zeros = || Tensor::zeros([rows, 1], (Kind::Float, out.device()));
         match self.cfg.algo {
             Algo::Sac => {
                 let parts = out.chunk(2, 1);
                 let (mean, log_std) = (&parts[0], parts[1].clamp(-20.0, 2.0));
                 if deterministic {
-                    return (
-                        mean.tanh(),
-                        Tensor::zeros([x.seen.size()[0], 1], (Kind::Float, Device::Cpu)),
-                        recon,
-                    );
+                    return (mean.tanh(), zeros(), recon);
                 }
                 let eps = self.randn_like(mean);
                 let u = mean + log_std.exp() * &eps;
@@ -500,199 +685,292 @@ impl Agent {
             }
             Algo::Td3 | Algo::Ddpg => {
                 let a = out.tanh();
-                let zeros = Tensor::zeros([x.seen.size()[0], 1], (Kind::Float, Device::Cpu));
                 if deterministic {
-                    (a, zeros, recon)
+                    (a, zeros(), recon)
                 } else {
                     let noise = self.randn_like(&a) * self.cfg.exploration_noise;
-                    ((a + noise).clamp(-1.0, 1.0), zeros, recon)
+                    ((a + noise).clamp(-1.0, 1.0), zeros(), recon)
                 }
             }
         }
     }
 
-    fn min_q(critics: &[Critic], x: &Inputs, a: &Tensor) -> Tensor {
-        let mut q = critics[0].forward(x, a);
-        for c in &critics[1..] {
-            q = q.minimum(&c.forward(x, a));
+    /// One gradient update from a batch.
+    pub fn update(&mut self, b: &Batch) {
+        if let Some((_, since)) = &mut self.profile {
+            *since = Instant::now();
         }
-        q
+        self.updates += 1;
+        let actor_due =
+            self.cfg.algo != Algo::Td3 || self.updates.is_multiple_of(self.cfg.policy_delay.max(1));
+        let sac = self.cfg.algo == Algo::Sac;
+        // Losses of this update only (0 where it computes none); α as it uses it.
+        self.last = LossTensors::default();
+        self.last.alpha = sac.then(|| Scalar::Host(self.alpha()));
+        match self.fast.take() {
+            Some(fast::FastPath::F32(mut w)) => {
+                self.update_fast(&mut w, b, actor_due);
+                self.fast = Some(fast::FastPath::F32(w));
+            }
+            Some(fast::FastPath::Bf16(mut w)) => {
+                self.update_fast(&mut w, b, actor_due);
+                self.fast = Some(fast::FastPath::Bf16(w));
+            }
+            None => {
+                let (cur, nxt, action, reward, not_done) = self.batch_tensors(b);
+                let alpha = sac.then(|| self.alpha.exact().get(self.log_alpha).exp().detach());
+                self.mark("batch to device");
+                let step = Step {
+                    cur: &cur,
+                    nxt: &nxt,
+                    action: &action,
+                    reward: &reward,
+                    not_done: &not_done,
+                    alpha: alpha.as_ref(),
+                    actor_due,
+                };
+                self.update_autograd(&step);
+            }
+        }
+        if actor_due {
+            if let Some(t) = &mut self.actor_target {
+                t.soft_update_from(&self.actor, self.cfg.tau);
+            }
+            self.version += 1;
+        }
+        if actor_due || self.cfg.algo != Algo::Td3 {
+            self.critic_target
+                .soft_update_from(&self.critic, self.cfg.tau);
+        }
+        self.mark("soft update");
+        if let Some((p, _)) = &mut self.profile {
+            p.updates += 1;
+        }
     }
 
-    /// One gradient update from a batch.
-    pub fn update(&mut self, b: &Batch) -> Losses {
-        let cur = self.batch_inputs(b, false);
-        let nxt = self.batch_inputs(b, true);
-        let n = b.size as i64;
-        let action = tensor(&self.normalise(&b.action), &[n, self.dims.action]);
-        let reward = tensor(&b.reward, &[n, 1]);
-        let not_done = 1.0 - tensor(&b.terminated, &[n, 1]);
-        let alpha = if self.cfg.algo == Algo::Sac {
-            self.alpha()
-        } else {
-            0.0
-        };
-        self.updates += 1;
+    /// The update through autograd: every method (the sequence models need it), and
+    /// the reference the fused path is tested against.
+    fn update_autograd(&mut self, st: &Step<'_>) {
+        let Step {
+            cur,
+            nxt,
+            action,
+            reward,
+            not_done,
+            alpha,
+            actor_due,
+        } = *st;
+        let sac = self.cfg.algo == Algo::Sac;
 
         let target = tch::no_grad(|| {
             let next_q = match self.cfg.algo {
                 Algo::Sac => {
-                    let (a2, logp2, _) = self.sample(&self.actor, &nxt, false);
-                    Self::min_q(&self.critic_targets, &nxt, &a2) - logp2 * alpha
+                    let (a2, logp2, _) = self.sample(self.actor.compute(), nxt, false);
+                    let q = self
+                        .critic_net
+                        .forward(self.critic_target.compute(), nxt, &a2)
+                        .amin(0, false);
+                    q - logp2 * alpha.expect("invariant: SAC has α")
                 }
                 Algo::Td3 => {
-                    let (_, net, _) = self
+                    let t = self
                         .actor_target
                         .as_ref()
                         .expect("invariant: TD3 has a target actor");
-                    let (a2, _, _) = self.sample(net, &nxt, true);
+                    let (a2, _, _) = self.sample(t.compute(), nxt, true);
                     let noise = (self.randn_like(&a2) * self.cfg.target_noise)
                         .clamp(-self.cfg.noise_clip, self.cfg.noise_clip);
                     let a2 = (a2 + noise).clamp(-1.0, 1.0);
-                    Self::min_q(&self.critic_targets, &nxt, &a2)
+                    self.critic_net
+                        .forward(self.critic_target.compute(), nxt, &a2)
+                        .amin(0, false)
                 }
                 Algo::Ddpg => {
-                    let (_, net, _) = self
+                    let t = self
                         .actor_target
                         .as_ref()
                         .expect("invariant: DDPG has a target actor");
-                    let (a2, _, _) = self.sample(net, &nxt, true);
-                    self.critic_targets[0].forward(&nxt, &a2)
+                    let (a2, _, _) = self.sample(t.compute(), nxt, true);
+                    self.critic_net
+                        .first(self.critic_target.compute(), nxt, &a2)
                 }
             };
-            &reward + not_done * next_q * self.cfg.gamma
+            reward + not_done * next_q * self.cfg.gamma
         });
-        let qs: Vec<Tensor> = self
-            .critics
-            .iter()
-            .map(|c| c.forward(&cur, &action))
-            .collect();
-        let critic_loss = qs
-            .iter()
-            .map(|q| (q - &target).square().mean(Kind::Float))
-            .reduce(|a, b| a + b)
-            .expect("invariant: at least one critic");
-        self.critic_opt.backward_step(&critic_loss);
-        let mut losses = Losses {
-            critic: critic_loss.double_value(&[]),
-            q: qs[0].mean(Kind::Float).double_value(&[]),
-            alpha,
-            ..Losses::default()
-        };
 
-        let actor_due =
-            self.cfg.algo != Algo::Td3 || self.updates.is_multiple_of(self.cfg.policy_delay.max(1));
+        self.mark("target (actor + target critics, forward)");
+
+        let q = self.critic_net.forward(self.critic.compute(), cur, action);
+        let members = self.critic_net.q.members() as f64;
+        // Σ_k mean_b (Q_k − y)² = K · mean over all.
+        let critic_loss = (&q - target.unsqueeze(0)).square().mean(Kind::Float) * members;
+        self.mark("critics forward");
+        let grads = self.critic.grads(&critic_loss);
+        self.mark("critics backward");
+        self.critic_opt.step(&mut self.critic, &grads);
+        self.mark("critics Adam");
+        self.last.critic = Some(Scalar::Device(critic_loss.detach()));
+        self.last.q = Some(Scalar::Device(q.select(0, 0).mean(Kind::Float).detach()));
+
         if actor_due {
-            // The actor's loss needs gradients through the critics to the action, not
-            // into the critics' weights: freeze them for this backward pass.
-            self.critic_opt.set_frozen(true);
-            let (a_new, logp, recon) = self.sample(&self.actor, &cur, self.cfg.algo != Algo::Sac);
-            let q_new = match self.cfg.algo {
-                Algo::Sac => Self::min_q(&self.critics, &cur, &a_new),
-                Algo::Td3 | Algo::Ddpg => self.critics[0].forward(&cur, &a_new),
-            };
-            let actor_loss = match self.cfg.algo {
-                Algo::Sac => (&logp * alpha - q_new).mean(Kind::Float),
-                Algo::Td3 | Algo::Ddpg => (-q_new).mean(Kind::Float),
+            let (a_new, logp, recon) = self.sample(self.actor.compute(), cur, !sac);
+            // Gradients flow through the critics to the action only: the backward
+            // pass asks for the actor's leaves, so no critic weight gradient is made.
+            let actor_loss = if sac {
+                let q_new = self
+                    .critic_net
+                    .forward(self.critic.compute(), cur, &a_new)
+                    .amin(0, false);
+                (&logp * alpha.expect("invariant: SAC has α") - q_new).mean(Kind::Float)
+            } else {
+                (-self.critic_net.first(self.critic.compute(), cur, &a_new)).mean(Kind::Float)
             };
             let aux_loss = recon.map(|r| (r - &cur.state).square().mean(Kind::Float));
             let total = match &aux_loss {
                 Some(aux) => &actor_loss + aux * self.cfg.aux_weight,
                 None => actor_loss.shallow_clone(),
             };
-            self.actor_opt.backward_step(&total);
-            self.critic_opt.set_frozen(false);
-            losses.actor = actor_loss.double_value(&[]);
-            losses.aux = aux_loss.map_or(0.0, |a| a.double_value(&[]));
-            if self.cfg.algo == Algo::Sac {
+            self.mark("actor forward (actor + critics)");
+            let grads = self.actor.grads(&total);
+            self.mark("actor backward");
+            self.actor_opt.step(&mut self.actor, &grads);
+            self.mark("actor Adam");
+            self.last.actor = Some(Scalar::Device(actor_loss.detach()));
+            self.last.aux = aux_loss.map(|a| Scalar::Device(a.detach()));
+            if sac {
                 self.update_alpha(&logp);
+                self.mark("alpha");
             }
-            if let Some((_, _, pairs)) = &mut self.actor_target {
-                soft_update(pairs, self.cfg.tau);
-            }
-            self.version += 1;
         }
-        if actor_due || self.cfg.algo != Algo::Td3 {
-            soft_update(&mut self.critic_pairs, self.cfg.tau);
-        }
-        losses
     }
 
-    /// SAC's temperature step: minimise `−log α · (log π + H̄)` with `H̄ = −|A|`.
+    /// SAC's temperature step: minimise `−log α · (log π + H̄)` with `H̄ = −|A|`; its
+    /// gradient with respect to `log α` is `−mean(log π + H̄)`.
     fn update_alpha(&mut self, logp: &Tensor) {
-        let alpha_loss =
-            -(&self.log_alpha * (logp.detach() + self.target_entropy)).mean(Kind::Float);
-        self.alpha_opt.backward_step(&alpha_loss);
+        let grad = -(logp.detach().mean(Kind::Float) + self.target_entropy);
+        self.alpha_opt.step(&mut self.alpha, &[grad.view([1])]);
     }
 
     /// Writes the agent into `dir` (which must exist): weights, targets, α and every
-    /// optimiser's state as safetensors, counters as JSON.
+    /// optimiser's state as safetensors (CPU `f32`, by parameter name, so any device
+    /// and precision can load them), counters as JSON.
     pub fn save(&self, dir: &Path) -> Result<(), tch::TchError> {
-        self.actor_vs.save(dir.join("actor.safetensors"))?;
-        self.critic_vs.save(dir.join("critic.safetensors"))?;
-        self.critic_target_vs
-            .save(dir.join("critic_target.safetensors"))?;
-        if let Some((vs, _, _)) = &self.actor_target {
-            vs.save(dir.join("actor_target.safetensors"))?;
+        let write = |named: Vec<(String, Tensor)>, file: &str| {
+            let cpu: Vec<(String, Tensor)> = named
+                .into_iter()
+                .map(|(n, t)| (n, t.to_device(Device::Cpu).contiguous()))
+                .collect();
+            let refs: Vec<(&str, &Tensor)> = cpu.iter().map(|(n, t)| (n.as_str(), t)).collect();
+            Tensor::write_safetensors(&refs, dir.join(file))
+        };
+        write(self.actor.named(), "actor.safetensors")?;
+        write(self.critic.named(), "critic.safetensors")?;
+        write(self.critic_target.named(), "critic_target.safetensors")?;
+        if let Some(t) = &self.actor_target {
+            write(t.named(), "actor_target.safetensors")?;
         }
-        self.alpha_vs.save(dir.join("alpha.safetensors"))?;
-        let mut state = self.actor_opt.state("actor_opt");
-        state.extend(self.critic_opt.state("critic_opt"));
-        state.extend(self.alpha_opt.state("alpha_opt"));
+        write(self.alpha.named(), "alpha.safetensors")?;
+        let mut state = self.actor_opt.state(&self.actor, "actor_opt");
+        state.extend(self.critic_opt.state(&self.critic, "critic_opt"));
+        state.extend(self.alpha_opt.state(&self.alpha, "alpha_opt"));
         state.push(("updates".into(), Tensor::from(self.updates as i64)));
         state.push(("version".into(), Tensor::from(self.version as i64)));
-        let refs: Vec<(&str, &Tensor)> = state.iter().map(|(n, t)| (n.as_str(), t)).collect();
-        Tensor::write_safetensors(&refs, dir.join("optim.safetensors"))?;
+        write(state, "optim.safetensors")?;
         let rng = serde_json::to_string(&*self.rng.borrow())
             .expect("invariant: the generator serialises");
         std::fs::write(dir.join("rng.json"), rng)?;
         Ok(())
     }
 
-    /// Restores what [`Agent::save`] wrote.
+    /// Restores what [`Agent::save`] wrote (on this agent's device and precision).
     pub fn load(&mut self, dir: &Path) -> Result<(), tch::TchError> {
-        self.actor_vs.load(dir.join("actor.safetensors"))?;
-        self.critic_vs.load(dir.join("critic.safetensors"))?;
-        self.critic_target_vs
-            .load(dir.join("critic_target.safetensors"))?;
-        if let Some((vs, _, _)) = &mut self.actor_target {
-            vs.load(dir.join("actor_target.safetensors"))?;
-        }
-        self.alpha_vs.load(dir.join("alpha.safetensors"))?;
-        let state: HashMap<String, Tensor> =
-            Tensor::read_safetensors(dir.join("optim.safetensors"))?
+        let read = |file: &str| -> Result<HashMap<String, Tensor>, tch::TchError> {
+            Ok(Tensor::read_safetensors(dir.join(file))?
                 .into_iter()
-                .collect();
-        let bad =
-            || tch::TchError::FileFormat("optim.safetensors does not match this agent".into());
+                .collect())
+        };
+        let bad = |file: &str, e: ParamError| tch::TchError::FileFormat(format!("{file}: {e}"));
+        let file = "actor.safetensors";
+        self.actor
+            .load_named(&read(file)?)
+            .map_err(|e| bad(file, e))?;
+        let file = "critic.safetensors";
+        self.critic
+            .load_named(&read(file)?)
+            .map_err(|e| bad(file, e))?;
+        let file = "critic_target.safetensors";
+        self.critic_target
+            .load_named(&read(file)?)
+            .map_err(|e| bad(file, e))?;
+        if let Some(t) = &mut self.actor_target {
+            let file = "actor_target.safetensors";
+            t.load_named(&read(file)?).map_err(|e| bad(file, e))?;
+        }
+        let file = "alpha.safetensors";
+        self.alpha
+            .load_named(&read(file)?)
+            .map_err(|e| bad(file, e))?;
+        let file = "optim.safetensors";
+        let state = read(file)?;
         self.actor_opt
-            .load_state("actor_opt", &state)
-            .ok_or_else(bad)?;
+            .load_state(&self.actor, "actor_opt", &state)
+            .map_err(|e| bad(file, e))?;
         self.critic_opt
-            .load_state("critic_opt", &state)
-            .ok_or_else(bad)?;
+            .load_state(&self.critic, "critic_opt", &state)
+            .map_err(|e| bad(file, e))?;
         self.alpha_opt
-            .load_state("alpha_opt", &state)
-            .ok_or_else(bad)?;
+            .load_state(&self.alpha, "alpha_opt", &state)
+            .map_err(|e| bad(file, e))?;
         let count = |name: &str| {
             state
                 .get(name)
                 .map(|t| t.int64_value(&[]) as u64)
-                .ok_or_else(bad)
+                .ok_or_else(|| bad(file, ParamError::Missing(name.into())))
         };
         self.updates = count("updates")?;
         self.version = count("version")?;
         let rng = std::fs::read_to_string(dir.join("rng.json"))?;
         *self.rng.borrow_mut() = serde_json::from_str(&rng)
             .map_err(|e| tch::TchError::FileFormat(format!("rng.json: {e}")))?;
+        self.mirror = None;
         Ok(())
+    }
+
+    /// Brings the CPU copy of the actor up to the current version (agents off the CPU).
+    fn refresh_mirror(&mut self) {
+        let fresh = matches!(&self.mirror, Some((v, _)) if *v == self.version);
+        if !fresh {
+            let mut m = match self.mirror.take() {
+                Some((_, m)) => m,
+                None => {
+                    self.actor_builder
+                        .clone()
+                        .build(Device::Cpu, self.actor.precision(), false)
+                }
+            };
+            m.copy_from(&self.actor);
+            self.mirror = Some((self.version, m));
+        }
     }
 }
 
 impl Policy for Agent {
     fn act(&mut self, inputs: &PolicyInputs, deterministic: bool) -> Vec<f64> {
+        if let Some(mut w) = self.act_work.take() {
+            let a = self.act_fast(&mut w, inputs, deterministic);
+            self.act_work = Some(w);
+            return a;
+        }
         let x = self.policy_inputs(inputs);
-        let a = tch::no_grad(|| self.sample(&self.actor, &x, deterministic).0);
+        let on_cpu = self.actor.device() == Device::Cpu;
+        if !on_cpu {
+            self.refresh_mirror();
+        }
+        let weights = match (&self.mirror, on_cpu) {
+            (Some((_, m)), false) => m.exact(),
+            _ => self.actor.exact(),
+        };
+        let a = tch::no_grad(|| self.sample(weights, &x, deterministic).0);
         let flat: Vec<f32> =
             Vec::<f32>::try_from(a.flatten(0, -1)).expect("invariant: float tensor");
         let dim = self.dims.action as usize;
@@ -728,6 +1006,8 @@ mod tests {
             noise_clip: 0.5,
             policy_delay: 2,
             max_delay: 2,
+            device: Device::Cpu,
+            precision: Precision::F32,
         }
     }
 
@@ -742,19 +1022,6 @@ mod tests {
 
     fn space() -> BoxSpace {
         BoxSpace::new(vec![-1.0, -2.0], vec![1.0, 2.0])
-    }
-
-    #[test]
-    fn soft_update_moves_targets_by_tau() {
-        let target = Tensor::from_slice(&[0.0f32, 10.0]);
-        let source = Tensor::from_slice(&[1.0f32, 20.0]);
-        let mut pairs = vec![(target.shallow_clone(), source)];
-        soft_update(&mut pairs, 0.1);
-        let got = Vec::<f32>::try_from(&target).expect("floats");
-        assert!(
-            (got[0] - 0.1).abs() < 1e-6 && (got[1] - 11.0).abs() < 1e-5,
-            "{got:?}"
-        );
     }
 
     #[test]
@@ -817,10 +1084,10 @@ mod tests {
             for algo in [Algo::Sac, Algo::Td3, Algo::Ddpg] {
                 let mut agent = Agent::new(cfg(method, algo), dims(), &space(), 3);
                 let b = batch(8, dims());
-                let mut last = Losses::default();
                 for _ in 0..4 {
-                    last = agent.update(&b);
+                    agent.update(&b);
                 }
+                let last = agent.losses();
                 assert!(
                     last.critic.is_finite() && last.actor.is_finite(),
                     "{method} {algo}: {last:?}"
@@ -863,11 +1130,300 @@ mod tests {
                 assert_eq!(other.updates(), 4);
                 // Training continues identically after a load (optimiser and noise
                 // generator states included).
-                let l1 = agent.update(&b);
-                let l2 = other.update(&b);
+                agent.update(&b);
+                other.update(&b);
+                let (l1, l2) = (agent.losses(), other.losses());
                 assert_eq!(l1, l2, "{method} {algo}: resumed update differs");
             }
         }
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Largest absolute difference between two sets' master weights.
+    fn max_diff(a: &ParamSet, b: &ParamSet) -> f64 {
+        (a.flat() - b.flat()).abs().max().double_value(&[])
+    }
+
+    fn rel(a: f64, b: f64) -> f64 {
+        (a - b).abs() / a.abs().max(b.abs()).max(1e-3)
+    }
+
+    fn fast_methods() -> impl Iterator<Item = Method> {
+        Method::ALL
+            .into_iter()
+            .filter(|m| m.sequence_model().is_none())
+    }
+
+    #[test]
+    fn the_fast_path_computes_what_autograd_computes() {
+        // Same seed, same batches: the fast CPU update and the autograd update give
+        // the same losses and weights (f32; the products are the same MKL sgemm, only
+        // summation orders and libm's tanh against libtorch's differ). The batch is
+        // scaled down so no squashed action saturates: at |u| ≳ 8, 1 − tanh²(u) is
+        // below f32's resolution and log(1 − a² + 1e-6) amplifies a 1-ulp difference
+        // in tanh into 0.1 of log-probability.
+        let mut b = batch(32, dims());
+        for v in [
+            &mut b.state,
+            &mut b.next_state,
+            &mut b.seen,
+            &mut b.next_seen,
+            &mut b.history,
+            &mut b.next_history,
+        ] {
+            v.iter_mut().for_each(|x| *x *= 0.3);
+        }
+        for method in fast_methods() {
+            for algo in [Algo::Sac, Algo::Td3, Algo::Ddpg] {
+                let mut fast = Agent::new(cfg(method, algo), dims(), &space(), 5);
+                let mut slow = Agent::new(cfg(method, algo), dims(), &space(), 5);
+                assert!(fast.fast(), "{method} {algo}: the fast path applies");
+                slow.use_autograd();
+                for step in 0..6 {
+                    fast.update(&b);
+                    slow.update(&b);
+                    let (l1, l2) = (fast.losses(), slow.losses());
+                    for (name, x, y) in [
+                        ("critic", l1.critic, l2.critic),
+                        ("actor", l1.actor, l2.actor),
+                        ("aux", l1.aux, l2.aux),
+                        ("q", l1.q, l2.q),
+                        ("alpha", l1.alpha, l2.alpha),
+                    ] {
+                        assert!(
+                            rel(x, y) < 1e-4,
+                            "{method} {algo} step {step}: {name} {x} vs {y}"
+                        );
+                    }
+                }
+                let da = max_diff(&fast.actor, &slow.actor);
+                let dc = max_diff(&fast.critic, &slow.critic);
+                let dt = max_diff(&fast.critic_target, &slow.critic_target);
+                // Measured: ≤ 1.2e-7 (a few f32 ulps) for every method and algorithm.
+                assert!(
+                    da < 1e-6 && dc < 1e-6 && dt < 1e-6,
+                    "{method} {algo}: weights differ by {da:e} / {dc:e} / {dt:e}"
+                );
+                // Acting: the same actions, deterministic and sampled (same noise).
+                let inputs = PolicyInputs {
+                    num_envs: 3,
+                    obs: (0..9).map(|i| (f64::from(i) * 0.7).sin() * 0.3).collect(),
+                    delay: vec![0, 1, 2],
+                    history: (0..12).map(|i| (f64::from(i) * 0.3).cos()).collect(),
+                    window_seen: vec![],
+                    window_actions: vec![],
+                };
+                for deterministic in [true, false] {
+                    let (x, y) = (
+                        fast.act(&inputs, deterministic),
+                        slow.act(&inputs, deterministic),
+                    );
+                    for (p, q) in x.iter().zip(&y) {
+                        assert!((p - q).abs() < 1e-5, "{method} {algo} act: {x:?} vs {y:?}");
+                    }
+                }
+                let moved = max_diff(
+                    &fast.actor,
+                    &Agent::new(cfg(method, algo), dims(), &space(), 5).actor,
+                );
+                assert!(
+                    moved > 1e-3,
+                    "{method} {algo}: the actor trained ({moved:e})"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_tensor_operation_path_matches_the_fused_cpu_loops() {
+        // What a GPU runs (whole-buffer tensor ops for Adam, the soft update and the
+        // bf16 refresh) against the fused CPU loops, both through autograd.
+        let b = batch(16, dims());
+        for precision in [Precision::F32, Precision::Bf16] {
+            let c = AgentConfig {
+                precision,
+                ..cfg(Method::EncodingDetached, Algo::Sac)
+            };
+            let mut fused = Agent::new(c.clone(), dims(), &space(), 2);
+            let mut ops = Agent::new(c, dims(), &space(), 2);
+            fused.use_autograd();
+            ops.use_autograd();
+            for set in [
+                &mut ops.actor,
+                &mut ops.critic,
+                &mut ops.critic_target,
+                &mut ops.alpha,
+            ] {
+                set.use_tensor_ops();
+            }
+            for _ in 0..4 {
+                fused.update(&b);
+                ops.update(&b);
+            }
+            let d = max_diff(&fused.actor, &ops.actor).max(max_diff(&fused.critic, &ops.critic));
+            assert!(d < 1e-5, "{precision}: {d:e}");
+            assert!(max_diff(&fused.critic_target, &ops.critic_target) < 1e-6);
+        }
+    }
+
+    #[test]
+    fn bf16_updates_track_f32_updates() {
+        // Same seed, same batches, bf16 against f32: the first update's losses agree
+        // to bf16's resolution (8 bits of mantissa in the products' inputs, f32 sums),
+        // and after 20 updates the policies still act alike.
+        let b = batch(64, dims());
+        for method in [Method::AugmentedMlp, Method::Prediction, Method::Vanilla] {
+            let mut f = Agent::new(cfg(method, Algo::Sac), dims(), &space(), 8);
+            let mut h = Agent::new(
+                AgentConfig {
+                    precision: Precision::Bf16,
+                    ..cfg(method, Algo::Sac)
+                },
+                dims(),
+                &space(),
+                8,
+            );
+            assert!(h.fast(), "bf16 takes the fast path");
+            f.update(&b);
+            h.update(&b);
+            let (lf, lh) = (f.losses(), h.losses());
+            assert!(
+                rel(lf.critic, lh.critic) < 2e-2,
+                "{method}: critic {} vs {}",
+                lf.critic,
+                lh.critic
+            );
+            assert!(
+                rel(lf.actor, lh.actor) < 2e-2,
+                "{method}: actor {} vs {}",
+                lf.actor,
+                lh.actor
+            );
+            for _ in 0..19 {
+                f.update(&b);
+                h.update(&b);
+            }
+            // Adam moves a weight by at most lr = 1e-3 a step; bf16's rounding flips the
+            // sign of near-zero gradient components, so some weights drift by a few lr.
+            let d = max_diff(&f.actor, &h.actor);
+            assert!(d < 1e-2, "{method}: weights {d:e} apart after 20 updates");
+            let inputs = PolicyInputs {
+                num_envs: 2,
+                obs: vec![0.1, 0.2, 0.3, -0.1, -0.2, -0.3],
+                delay: vec![1, 2],
+                history: vec![0.5; 2 * 2 * 2],
+                window_seen: vec![],
+                window_actions: vec![],
+            };
+            let (af, ah) = (f.act(&inputs, true), h.act(&inputs, true));
+            for (x, y) in af.iter().zip(&ah) {
+                assert!((x - y).abs() < 2e-2, "{method}: actions {af:?} vs {ah:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn checkpoints_move_between_precisions() {
+        let dir = std::env::temp_dir().join(format!("delayrl-prec-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let b = batch(16, dims());
+        let inputs = PolicyInputs {
+            num_envs: 1,
+            obs: vec![0.1, 0.2, 0.3],
+            delay: vec![1],
+            history: vec![0.5; 2 * 2],
+            window_seen: vec![],
+            window_actions: vec![],
+        };
+        for (from, to) in [
+            (Precision::Bf16, Precision::F32),
+            (Precision::F32, Precision::Bf16),
+        ] {
+            let mk = |p| {
+                Agent::new(
+                    AgentConfig {
+                        precision: p,
+                        ..cfg(Method::AugmentedMlp, Algo::Sac)
+                    },
+                    dims(),
+                    &space(),
+                    4,
+                )
+            };
+            let mut a = mk(from);
+            for _ in 0..5 {
+                a.update(&b);
+            }
+            a.save(&dir).expect("save");
+            let mut other = mk(to);
+            other.load(&dir).expect("load");
+            assert_eq!(
+                max_diff(&a.actor, &other.actor),
+                0.0,
+                "{from} → {to}: master weights"
+            );
+            assert_eq!(max_diff(&a.critic_target, &other.critic_target), 0.0);
+            assert_eq!(other.updates(), 5);
+            // Acting reads the f32 masters in every precision: the same actions.
+            assert_eq!(
+                a.act(&inputs, true),
+                other.act(&inputs, true),
+                "{from} → {to}"
+            );
+            other.update(&b);
+            assert!(other.losses().critic.is_finite());
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    #[ignore = "needs a CUDA device and the CUDA libtorch (deploy/bootstrap.sh --cuda); run by deploy/experiments/gpu_check.sh"]
+    fn cuda_updates_match_the_cpu() {
+        assert!(tch::Cuda::is_available(), "no CUDA device");
+        let b = batch(64, dims());
+        for precision in [Precision::F32, Precision::Bf16] {
+            for method in [
+                Method::AugmentedMlp,
+                Method::EncodingDetached,
+                Method::AugmentedRnn,
+            ] {
+                let c = AgentConfig {
+                    precision,
+                    ..cfg(method, Algo::Sac)
+                };
+                let mut cpu = Agent::new(c.clone(), dims(), &space(), 6);
+                let mut gpu = Agent::new(
+                    AgentConfig {
+                        device: Device::Cuda(0),
+                        ..c
+                    },
+                    dims(),
+                    &space(),
+                    6,
+                );
+                assert!(!gpu.fast());
+                for _ in 0..5 {
+                    cpu.update(&b);
+                    gpu.update(&b);
+                }
+                let (lc, lg) = (cpu.losses(), gpu.losses());
+                let tol = if precision == Precision::F32 {
+                    1e-3
+                } else {
+                    5e-2
+                };
+                assert!(
+                    rel(lc.critic, lg.critic) < tol,
+                    "{method} {precision}: {lc:?} vs {lg:?}"
+                );
+                let on_cpu = gpu.policy_variables();
+                assert!(on_cpu.values().all(|t| t.device() == Device::Cpu));
+                let dir = std::env::temp_dir().join(format!("delayrl-cuda-{}", std::process::id()));
+                std::fs::create_dir_all(&dir).expect("dir");
+                gpu.save(&dir).expect("save");
+                cpu.load(&dir).expect("a GPU checkpoint loads on the CPU");
+                let _ = std::fs::remove_dir_all(&dir);
+            }
+        }
     }
 }

@@ -416,6 +416,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                     dump,
                     token,
                     metrics,
+                    local_actors: 0,
                 },
             )?;
             print_summary(&cfg, &summary);
@@ -428,7 +429,13 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             seed,
         } => {
             let cfg = TrainConfig::load(Some(&run.join("config.toml")), &[])?;
-            tch::set_num_threads(cfg.torch_threads);
+            // Evaluation only acts, which runs on the CPU: a GPU run's checkpoint
+            // evaluates on any machine.
+            let cfg = TrainConfig {
+                device: crate::hardware::DeviceChoice::Cpu,
+                ..cfg
+            };
+            tch::set_num_threads(cfg.threads());
             let mut agent = train::build_agent(&cfg)?;
             let state = train::load_checkpoint(&run, &mut agent)?;
             let n = episodes.unwrap_or(cfg.eval_episodes);

@@ -30,7 +30,11 @@
 //! target_noise = 0.2         # TD3
 //! noise_clip = 0.5           # TD3
 //! policy_delay = 2           # TD3
-//! torch_threads = 1
+//! device = "auto"           # auto | cpu | cuda | cuda:N  (auto: cuda:0 if usable, else cpu)
+//! precision = "auto"         # auto | f32 | bf16  (auto: bf16 on CUDA and on CPUs with AMX or
+//!                            # AVX-512 BF16, f32 elsewhere); bf16 = mixed precision, f32 masters
+//! torch_threads = "auto"     # or a number; auto: 1 on the CPU fast path and on GPUs, else the
+//!                            # cores less one per local actor process
 //! # checkpoint_every = eval_every
 //! num_envs = 1               # M: envs per actor (per actor process in distributed runs)
 //! # Distributed runs (`delayrl-learner train` with actor processes, `serve`):
@@ -56,7 +60,9 @@ use delayrl_common::spec::EnvSpec;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::AgentConfig;
+use crate::hardware::{DeviceChoice, HardwareError, PrecisionChoice, ThreadsChoice};
 use crate::method::{Algo, Method};
+use crate::params::Precision;
 
 /// A configuration error: the key and what is wrong with it.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -133,8 +139,12 @@ pub struct TrainConfig {
     pub noise_clip: f64,
     /// TD3 policy delay.
     pub policy_delay: u64,
-    /// libtorch intra-op threads.
-    pub torch_threads: i32,
+    /// Where the learner trains (networks, optimiser state, batches, losses).
+    pub device: DeviceChoice,
+    /// The matmuls' arithmetic.
+    pub precision: PrecisionChoice,
+    /// libtorch intra-op threads of the learner.
+    pub torch_threads: ThreadsChoice,
     /// Env steps between checkpoints; default `eval_every`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub checkpoint_every: Option<u64>,
@@ -181,7 +191,9 @@ impl Default for TrainConfig {
             target_noise: 0.2,
             noise_clip: 0.5,
             policy_delay: 2,
-            torch_threads: 1,
+            device: DeviceChoice::Auto,
+            precision: PrecisionChoice::Auto,
+            torch_threads: ThreadsChoice::Auto,
             checkpoint_every: None,
             actors: 0,
             actor_batch: 32,
@@ -360,9 +372,6 @@ impl TrainConfig {
         if self.policy_delay == 0 {
             return Err(err("policy_delay", "must be > 0"));
         }
-        if self.torch_threads < 1 {
-            return Err(err("torch_threads", "must be ≥ 1"));
-        }
         if self.actor_batch == 0 || self.actor_batch > 65_536 {
             return Err(err("actor_batch", "must be between 1 and 65536"));
         }
@@ -401,8 +410,39 @@ impl TrainConfig {
         }
     }
 
-    /// The agent's part.
-    pub fn agent(&self) -> AgentConfig {
+    /// The same config with `device`, `precision` and `torch_threads` made concrete for
+    /// this machine (`local_actors`: actor processes sharing the host with the
+    /// learner); an error when a CUDA device is asked for and missing.
+    pub fn resolved(&self, local_actors: usize) -> Result<Self, HardwareError> {
+        let device = self.device.resolve()?;
+        Ok(Self {
+            device: DeviceChoice::of(device),
+            precision: PrecisionChoice::of(self.precision.resolve(device)),
+            torch_threads: ThreadsChoice::Fixed(self.torch_threads.resolve(
+                device,
+                local_actors,
+                self.fast_path(device),
+            )),
+            ..self.clone()
+        })
+    }
+
+    /// Whether the agent would train on the CPU fast path on `device`.
+    fn fast_path(&self, device: tch::Device) -> bool {
+        device == tch::Device::Cpu
+            && self.method.sequence_model().is_none()
+            && crate::blas::Blas::get().is_some()
+    }
+
+    /// The learner's intra-op threads (`auto` resolved for a learner alone on its host).
+    pub fn threads(&self) -> i32 {
+        let device = self.device.resolve().unwrap_or(tch::Device::Cpu);
+        self.torch_threads
+            .resolve(device, 0, self.fast_path(device))
+    }
+
+    /// The agent's part, on `device` in `precision`.
+    pub fn agent(&self, device: tch::Device, precision: Precision) -> AgentConfig {
         AgentConfig {
             method: self.method,
             algo: self.algo,
@@ -419,6 +459,8 @@ impl TrainConfig {
             noise_clip: self.noise_clip,
             policy_delay: self.policy_delay,
             max_delay: self.env.delay.max,
+            device,
+            precision,
         }
     }
 

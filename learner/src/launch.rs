@@ -206,6 +206,7 @@ pub fn launch(
             dump: false,
             token: opts.token,
             metrics: None,
+            local_actors: n,
         },
     );
     done.cancel();

@@ -2,20 +2,25 @@
 //!
 //! - [`reconcile`]: time reconciliation of actor records into true-state steps (pure).
 //! - [`replay`]: ring storage of reconciled steps; augmented inputs rebuilt at sampling (pure).
-//! - [`method`], [`nets`], [`agent`], [`adam`]: every method row as a configuration of one
-//!   actor-critic trainer (SAC, TD3, DDPG) on tch.
+//! - [`method`], [`nets`], [`agent`], [`params`]: every method row as a configuration of one
+//!   actor-critic trainer (SAC, TD3, DDPG) on tch; parameters in flat buffers with fused
+//!   Adam, bf16 compute copies and batched twin critics.
+//! - [`hardware`]: the `device`, `precision` and `torch_threads` keys and their `auto`.
 //! - [`config`], [`train`]: the training run (config file + `--set` overrides, run directory,
 //!   metrics, checkpoints), with [`tensorboard`] event files and the [`plot`] of the curve.
 //!
 //! Later: the learner process, transports and policy serving.
 
-pub mod adam;
 pub mod agent;
+pub(crate) mod blas;
 pub mod cli;
 pub mod config;
+pub mod hardware;
+pub(crate) mod kernels;
 pub mod launch;
 pub mod method;
 pub mod nets;
+pub mod params;
 pub mod plot;
 pub mod reconcile;
 pub mod replay;

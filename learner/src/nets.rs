@@ -1,94 +1,259 @@
-//! Networks on tch, every variable named by path (`actor/trunk/l0/weight`, …) so
-//! weights can be exported, saved and loaded by name.
+//! Networks over a [`ParamSet`], every parameter named by path (`actor/head/l0/weight`,
+//! …, the names `tch::nn` would give) so weights can be exported, saved and loaded by
+//! name. A network holds only [`ParamId`]s; its forward pass takes the [`Weights`] to
+//! read, so one structure serves a network, its target and a CPU copy alike.
 //!
-//! - [`Mlp`]: linear layers with ReLU between them (`[256, 256]` by default).
+//! - [`Mlp`]: linear layers with ReLU between them (`[256, 256]` by default). Under
+//!   bf16 precision every layer's matmul reads bf16 copies of the weights (one cast of
+//!   the input); on the CPU fast path ([`fast`]) the products accumulate and return f32,
+//!   so Q values, action means and log-stds reach the losses in full precision.
+//! - [`EnsembleMlp`]: `K` MLPs of the same shape as stacked `[K, …]` parameters, one
+//!   batched matmul per layer for all members (the twin critics and their targets).
 //! - [`SeqEncoder`]: a window of per-step features → one feature vector: two GRU layers
-//!   of 256, or two single-head self-attention blocks of 256 with learned positions.
+//!   of 256, or two single-head self-attention blocks of 256 with learned positions
+//!   (always f32).
 //! - [`Trunk`]: what turns an [`Inputs`] into features for a head: the method's input
 //!   selection, then optionally a sequence encoder.
 
-use tch::nn::{self, Module, RNN};
+pub(crate) mod fast;
+
+use tch::nn::Init;
 use tch::{Kind, Tensor};
 
 use crate::method::{Input, SequenceModel};
+use crate::params::{ParamBuilder, ParamId, Weights, linear_inits};
 
-/// ReLU MLP; no activation after the last layer.
+/// Casts `x` to `kind` unless it has it already.
+fn as_kind(x: &Tensor, kind: Kind) -> Tensor {
+    if x.kind() == kind {
+        x.shallow_clone()
+    } else {
+        x.to_kind(kind)
+    }
+}
+
+/// A fully connected layer: `weight [out, in]`, `bias [out]`.
+#[derive(Debug, Clone, Copy)]
+pub struct Linear {
+    weight: ParamId,
+    bias: ParamId,
+}
+
+impl Linear {
+    /// `<path>/weight`, `<path>/bias`; `low`: may compute in bf16.
+    pub fn new(b: &mut ParamBuilder, path: &str, input: i64, output: i64, low: bool) -> Self {
+        let (w, bias) = linear_inits(input);
+        Self {
+            weight: b.add(format!("{path}/weight"), &[output, input], w, low),
+            bias: b.add(format!("{path}/bias"), &[output], bias, low),
+        }
+    }
+
+    /// `x Wᵀ + b`, in the weight's kind.
+    pub fn forward(&self, w: Weights<'_>, x: &Tensor) -> Tensor {
+        let weight = w.get(self.weight);
+        as_kind(x, weight.kind()).linear(weight, Some(w.get(self.bias)))
+    }
+}
+
+/// ReLU MLP; no activation after the last layer. `f32` in, `f32` out.
 #[derive(Debug)]
 pub struct Mlp {
-    layers: Vec<nn::Linear>,
+    layers: Vec<Linear>,
 }
 
 impl Mlp {
-    /// `input → hidden… → output`, layers named `l0`, `l1`, ….
-    pub fn new(p: &nn::Path, input: i64, hidden: &[i64], output: i64) -> Self {
+    /// `input → hidden… → output`, layers named `<path>/l0`, `<path>/l1`, …; `low`:
+    /// the layers may compute in bf16.
+    pub fn new(
+        b: &mut ParamBuilder,
+        path: &str,
+        input: i64,
+        hidden: &[i64],
+        output: i64,
+        low: bool,
+    ) -> Self {
         let mut dims = vec![input];
         dims.extend_from_slice(hidden);
         dims.push(output);
         let layers = dims
             .windows(2)
             .enumerate()
-            .map(|(i, w)| nn::linear(p / format!("l{i}"), w[0], w[1], Default::default()))
+            .map(|(i, d)| Linear::new(b, &format!("{path}/l{i}"), d[0], d[1], low))
             .collect();
         Self { layers }
     }
 
     /// The forward pass.
-    pub fn forward(&self, x: &Tensor) -> Tensor {
-        let mut x = x.shallow_clone();
+    pub fn forward(&self, w: Weights<'_>, x: &Tensor) -> Tensor {
         let last = self.layers.len() - 1;
+        let mut x = x.shallow_clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward(&x);
+            x = layer.forward(w, &x);
             if i < last {
                 x = x.relu();
             }
         }
-        x
+        as_kind(&x, Kind::Float)
+    }
+}
+
+/// One stacked layer of an [`EnsembleMlp`]: `weight [K, out, in]`, `bias [K, out]`.
+#[derive(Debug, Clone, Copy)]
+struct StackedLinear {
+    weight: ParamId,
+    bias: ParamId,
+    input: i64,
+    output: i64,
+}
+
+/// `K` ReLU MLPs of one shape whose layers are stacked parameters: member `k`'s layer
+/// `i` is exported as `<paths[k]>/l<i>/weight|bias`, exactly as `K` separate [`Mlp`]s.
+#[derive(Debug)]
+pub struct EnsembleMlp {
+    members: i64,
+    layers: Vec<StackedLinear>,
+}
+
+impl EnsembleMlp {
+    /// One member per path.
+    pub fn new(
+        b: &mut ParamBuilder,
+        paths: &[String],
+        input: i64,
+        hidden: &[i64],
+        output: i64,
+        low: bool,
+    ) -> Self {
+        let mut dims = vec![input];
+        dims.extend_from_slice(hidden);
+        dims.push(output);
+        let layers = dims
+            .windows(2)
+            .enumerate()
+            .map(|(i, d)| {
+                let (w, bias) = linear_inits(d[0]);
+                let names = |part: &str| -> Vec<String> {
+                    paths.iter().map(|p| format!("{p}/l{i}/{part}")).collect()
+                };
+                StackedLinear {
+                    weight: b.add_stacked(names("weight"), &[d[1], d[0]], w, low),
+                    bias: b.add_stacked(names("bias"), &[d[1]], bias, low),
+                    input: d[0],
+                    output: d[1],
+                }
+            })
+            .collect();
+        Self {
+            members: paths.len() as i64,
+            layers,
+        }
+    }
+
+    /// Members.
+    pub fn members(&self) -> i64 {
+        self.members
+    }
+
+    /// All members: `x` is `[B, in]` (the same input for every member) or
+    /// `[K, B, in]`; the result is `[K, B, out]`, `f32`.
+    pub fn forward(&self, w: Weights<'_>, x: &Tensor) -> Tensor {
+        let k = self.members;
+        let last = self.layers.len() - 1;
+        let mut h = x.shallow_clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            let weight = w.get(l.weight);
+            let bias = w.get(l.bias);
+            h = as_kind(&h, weight.kind());
+            h = if h.dim() == 2 {
+                // One matmul for all members: [B, in] × [in, K·out].
+                let rows = h.size()[0];
+                h.linear(
+                    &weight.view([k * l.output, l.input]),
+                    Some(&bias.view([k * l.output])),
+                )
+                .view([rows, k, l.output])
+                .transpose(0, 1)
+            } else {
+                bias.unsqueeze(1).baddbmm(&h, &weight.transpose(1, 2), 1, 1)
+            };
+            if i < last {
+                h = h.relu();
+            }
+        }
+        as_kind(&h, Kind::Float)
+    }
+
+    /// Member `k` alone: `x [B, in]` → `[B, out]`, `f32` (TD3's and DDPG's actor loss
+    /// reads only the first critic).
+    pub fn forward_member(&self, w: Weights<'_>, x: &Tensor, member: i64) -> Tensor {
+        let last = self.layers.len() - 1;
+        let mut h = x.shallow_clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            let weight = w.get(l.weight).select(0, member);
+            h = as_kind(&h, weight.kind()).linear(&weight, Some(&w.get(l.bias).select(0, member)));
+            if i < last {
+                h = h.relu();
+            }
+        }
+        as_kind(&h, Kind::Float)
     }
 }
 
 /// One single-head self-attention block (post-norm, ReLU feed-forward).
 #[derive(Debug)]
 struct AttentionBlock {
-    qkv: nn::Linear,
-    out: nn::Linear,
-    norm1: nn::LayerNorm,
+    qkv: Linear,
+    out: Linear,
+    norm1: (ParamId, ParamId),
     ff: Mlp,
-    norm2: nn::LayerNorm,
+    norm2: (ParamId, ParamId),
     dim: i64,
 }
 
+fn layer_norm(b: &mut ParamBuilder, path: &str, dim: i64) -> (ParamId, ParamId) {
+    (
+        b.add(format!("{path}/weight"), &[dim], Init::Const(1.0), false),
+        b.add(format!("{path}/bias"), &[dim], Init::Const(0.0), false),
+    )
+}
+
 impl AttentionBlock {
-    fn new(p: &nn::Path, dim: i64) -> Self {
+    fn new(b: &mut ParamBuilder, p: &str, dim: i64) -> Self {
         Self {
-            qkv: nn::linear(p / "qkv", dim, 3 * dim, Default::default()),
-            out: nn::linear(p / "out", dim, dim, Default::default()),
-            norm1: nn::layer_norm(p / "norm1", vec![dim], Default::default()),
-            ff: Mlp::new(&(p / "ff"), dim, &[dim], dim),
-            norm2: nn::layer_norm(p / "norm2", vec![dim], Default::default()),
+            qkv: Linear::new(b, &format!("{p}/qkv"), dim, 3 * dim, false),
+            out: Linear::new(b, &format!("{p}/out"), dim, dim, false),
+            norm1: layer_norm(b, &format!("{p}/norm1"), dim),
+            ff: Mlp::new(b, &format!("{p}/ff"), dim, &[dim], dim, false),
+            norm2: layer_norm(b, &format!("{p}/norm2"), dim),
             dim,
         }
     }
 
-    fn forward(&self, x: &Tensor) -> Tensor {
-        let qkv = self.qkv.forward(x).chunk(3, -1);
+    fn forward(&self, w: Weights<'_>, x: &Tensor) -> Tensor {
+        let norm = |x: &Tensor, (g, b): (ParamId, ParamId)| {
+            x.layer_norm([self.dim], Some(w.get(g)), Some(w.get(b)), 1e-5, true)
+        };
+        let qkv = self.qkv.forward(w, x).chunk(3, -1);
         let scores = qkv[0].matmul(&qkv[1].transpose(-2, -1)) / (self.dim as f64).sqrt();
         let att = scores.softmax(-1, Kind::Float).matmul(&qkv[2]);
-        let x = self.norm1.forward(&(x + self.out.forward(&att)));
-        self.norm2.forward(&(&x + self.ff.forward(&x)))
+        let x = norm(&(x + self.out.forward(w, &att)), self.norm1);
+        norm(&(&x + self.ff.forward(w, &x)), self.norm2)
     }
 }
 
 /// A sequence network: `[batch, window, features]` → `[batch, 256]`.
 #[derive(Debug)]
 pub enum SeqEncoder {
-    /// Two GRU layers; the last step's output.
-    Gru(nn::GRU),
+    /// Two GRU layers; the last step's output. Parameters in libtorch's order
+    /// (`weight_ih_l0`, `weight_hh_l0`, `bias_ih_l0`, `bias_hh_l0`, then layer 1).
+    Gru(Vec<ParamId>),
     /// An embedding, learned positions, two attention blocks; the last position.
     Attention {
         /// Per-step embedding.
-        embed: nn::Linear,
+        embed: Linear,
         /// Learned position embeddings, `[window, 256]`.
-        positions: Tensor,
+        positions: ParamId,
         /// The blocks.
         blocks: Vec<AttentionBlockBox>,
     },
@@ -100,33 +265,48 @@ pub struct AttentionBlockBox(Box<AttentionBlock>);
 
 /// Width of the sequence models.
 pub const SEQ_DIM: i64 = 256;
+const GRU_LAYERS: i64 = 2;
 
 impl SeqEncoder {
     /// A sequence model over windows of `window` steps of `input` features.
-    pub fn new(p: &nn::Path, kind: SequenceModel, input: i64, window: i64) -> Self {
+    pub fn new(
+        b: &mut ParamBuilder,
+        p: &str,
+        kind: SequenceModel,
+        input: i64,
+        window: i64,
+    ) -> Self {
         match kind {
             SequenceModel::Gru => {
-                let cfg = nn::RNNConfig {
-                    num_layers: 2,
-                    batch_first: true,
-                    ..Default::default()
-                };
-                SeqEncoder::Gru(nn::gru(p / "gru", input, SEQ_DIM, cfg))
+                let gate = 3 * SEQ_DIM;
+                let kaiming = tch::nn::init::DEFAULT_KAIMING_UNIFORM;
+                let mut ids = Vec::new();
+                for layer in 0..GRU_LAYERS {
+                    let inp = if layer == 0 { input } else { SEQ_DIM };
+                    let name = |part: &str| format!("{p}/gru/{part}_l{layer}");
+                    ids.push(b.add(name("weight_ih"), &[gate, inp], kaiming, false));
+                    ids.push(b.add(name("weight_hh"), &[gate, SEQ_DIM], kaiming, false));
+                    ids.push(b.add(name("bias_ih"), &[gate], Init::Const(0.0), false));
+                    ids.push(b.add(name("bias_hh"), &[gate], Init::Const(0.0), false));
+                }
+                SeqEncoder::Gru(ids)
             }
             SequenceModel::Attention => SeqEncoder::Attention {
-                embed: nn::linear(p / "embed", input, SEQ_DIM, Default::default()),
-                positions: p.var(
-                    "positions",
+                embed: Linear::new(b, &format!("{p}/embed"), input, SEQ_DIM, false),
+                positions: b.add(
+                    format!("{p}/positions"),
                     &[window, SEQ_DIM],
-                    nn::Init::Randn {
+                    Init::Randn {
                         mean: 0.0,
                         stdev: 0.02,
                     },
+                    false,
                 ),
                 blocks: (0..2)
                     .map(|i| {
                         AttentionBlockBox(Box::new(AttentionBlock::new(
-                            &(p / format!("block{i}")),
+                            b,
+                            &format!("{p}/block{i}"),
                             SEQ_DIM,
                         )))
                     })
@@ -136,10 +316,15 @@ impl SeqEncoder {
     }
 
     /// `[batch, window, input]` → `[batch, 256]`.
-    pub fn forward(&self, x: &Tensor) -> Tensor {
+    pub fn forward(&self, w: Weights<'_>, x: &Tensor) -> Tensor {
         match self {
-            SeqEncoder::Gru(gru) => {
-                let (out, _) = gru.seq(x);
+            SeqEncoder::Gru(ids) => {
+                let params: Vec<&Tensor> = ids.iter().map(|id| w.get(*id)).collect();
+                let h0 = Tensor::zeros(
+                    [GRU_LAYERS, x.size()[0], SEQ_DIM],
+                    (Kind::Float, x.device()),
+                );
+                let (out, _) = x.gru(&h0, &params, true, GRU_LAYERS, 0.0, true, false, true);
                 out.select(1, -1)
             }
             SeqEncoder::Attention {
@@ -147,9 +332,9 @@ impl SeqEncoder {
                 positions,
                 blocks,
             } => {
-                let mut h = embed.forward(x) + positions;
+                let mut h = embed.forward(w, x) + w.get(*positions);
                 for block in blocks {
-                    h = block.0.forward(&h);
+                    h = block.0.forward(w, &h);
                 }
                 h.select(1, -1)
             }
@@ -184,7 +369,13 @@ pub struct Trunk {
 
 impl Trunk {
     /// The trunk reading `input`; `seq` is required for the window inputs.
-    pub fn new(p: &nn::Path, input: Input, seq: Option<SequenceModel>, dims: Dims) -> Self {
+    pub fn new(
+        b: &mut ParamBuilder,
+        p: &str,
+        input: Input,
+        seq: Option<SequenceModel>,
+        dims: Dims,
+    ) -> Self {
         let flat = match input {
             Input::Seen | Input::State => dims.obs,
             Input::Augmented => dims.obs + dims.history * dims.action,
@@ -198,7 +389,8 @@ impl Trunk {
                 Self {
                     input,
                     seq: Some(SeqEncoder::new(
-                        &(p / "seq"),
+                        b,
+                        &format!("{p}/seq"),
                         kind,
                         flat,
                         dims.window.max(1),
@@ -219,8 +411,13 @@ impl Trunk {
         self.features
     }
 
+    /// True when the trunk has parameters (a sequence encoder).
+    pub fn has_params(&self) -> bool {
+        self.seq.is_some()
+    }
+
     /// The features of `x`.
-    pub fn forward(&self, x: &Inputs) -> Tensor {
+    pub fn forward(&self, w: Weights<'_>, x: &Inputs) -> Tensor {
         match self.input {
             Input::Seen => x.seen.shallow_clone(),
             Input::State => x.state.shallow_clone(),
@@ -228,9 +425,9 @@ impl Trunk {
             Input::AugmentedDelay => Tensor::cat(&[&x.seen, &x.history, &x.delay], 1),
             Input::Window => {
                 let seq = Tensor::cat(&[&x.window_seen, &x.window_actions], 2);
-                self.encoder().forward(&seq)
+                self.encoder().forward(w, &seq)
             }
-            Input::SeenWindow => self.encoder().forward(&x.window_seen),
+            Input::SeenWindow => self.encoder().forward(w, &x.window_seen),
         }
     }
 

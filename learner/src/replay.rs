@@ -409,22 +409,34 @@ impl Replay {
     /// Samples `size` decisions uniformly among the sampleable ones; `None` when
     /// fewer than one is sampleable after many tries (the buffer is nearly empty).
     pub fn sample<R: Rng + ?Sized>(&self, size: usize, rng: &mut R) -> Option<Batch> {
+        let mut batch = Batch::default();
+        self.sample_into(size, rng, &mut batch).then_some(batch)
+    }
+
+    /// As [`Replay::sample`], into `batch` (cleared first, its allocations reused);
+    /// false when nothing could be sampled.
+    pub fn sample_into<R: Rng + ?Sized>(
+        &self,
+        size: usize,
+        rng: &mut R,
+        batch: &mut Batch,
+    ) -> bool {
+        batch.clear();
         if self.inserted == 0 {
-            return None;
+            return false;
         }
         let lo = self.inserted.saturating_sub(self.cfg.capacity as u64);
-        let mut batch = Batch::default();
         let mut misses = 0usize;
         while batch.size < size {
             let seq = rng.random_range(lo..self.inserted);
-            if !self.push_row(seq, &mut batch) {
+            if !self.push_row(seq, batch) {
                 misses += 1;
                 if misses > 100 * size + 1000 {
-                    return None;
+                    return false;
                 }
             }
         }
-        Some(batch)
+        true
     }
 
     /// Row `seq` alone (for tests and inspection); `None` if not sampleable.
@@ -439,6 +451,25 @@ impl Replay {
 struct Lengths([usize; 8]);
 
 impl Batch {
+    /// Empties every column, keeping the allocations.
+    pub fn clear(&mut self) {
+        self.size = 0;
+        for v in self.parts() {
+            v.clear();
+        }
+        for v in [
+            &mut self.state,
+            &mut self.next_state,
+            &mut self.delay,
+            &mut self.next_delay,
+            &mut self.action,
+            &mut self.reward,
+            &mut self.terminated,
+        ] {
+            v.clear();
+        }
+    }
+
     fn parts(&mut self) -> [&mut Vec<f32>; 8] {
         [
             &mut self.seen,

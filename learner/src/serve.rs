@@ -39,7 +39,6 @@ use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use tokio_util::sync::CancellationToken;
 
-use crate::agent::Losses;
 use crate::config::TrainConfig;
 use crate::reconcile::{ReconciledStep, Reconciler};
 use crate::replay::Replay;
@@ -85,6 +84,9 @@ pub struct ServeOptions {
     pub token: Option<String>,
     /// Serve Prometheus text (`GET /metrics`) here.
     pub metrics: Option<SocketAddr>,
+    /// Actor processes on this host (they share its cores with the learner; what
+    /// `torch_threads = "auto"` leaves them).
+    pub local_actors: usize,
 }
 
 impl std::fmt::Debug for ServeOptions {
@@ -307,7 +309,9 @@ pub fn serve(
     run_dir: &Path,
     mut opts: ServeOptions,
 ) -> Result<TrainSummary, TrainError> {
-    tch::set_num_threads(cfg.torch_threads);
+    let resolved = cfg.resolved(opts.local_actors)?;
+    let cfg = &resolved;
+    tch::set_num_threads(cfg.threads());
     std::fs::create_dir_all(run_dir).map_err(|source| TrainError::Io {
         path: run_dir.to_owned(),
         source,
@@ -447,6 +451,7 @@ pub fn serve(
         grpc = ?ready.grpc,
         shm = ready.shm,
         env = %cfg.env.id, delay = %cfg.env.delay, method = %cfg.method, algo = %cfg.algo,
+        device = %cfg.device, precision = ?cfg.precision, torch_threads = cfg.threads(), fast_path = agent.fast(),
         "serving"
     );
     if let Some(cb) = opts.on_ready.take() {
@@ -475,7 +480,7 @@ pub fn serve(
         stale: 0,
         lag: (0, 0),
     };
-    let mut losses = Losses::default();
+    let mut batch = crate::replay::Batch::default();
     let start_steps = state.env_steps;
     let updates_at_start = agent.updates();
     let mut last_publish_updates = agent.updates();
@@ -536,9 +541,11 @@ pub fn serve(
         let full = state.env_steps >= cfg.total_steps;
         let mut updated = false;
         if owed > 0
-            && let Some(batch) = intake.replay.sample(cfg.batch_size as usize, &mut rng)
+            && intake
+                .replay
+                .sample_into(cfg.batch_size as usize, &mut rng, &mut batch)
         {
-            losses = agent.update(&batch);
+            agent.update(&batch);
             updated = true;
             if agent.updates() - last_publish_updates >= cfg.publish_every {
                 last_publish_updates = agent.updates();
@@ -567,6 +574,7 @@ pub fn serve(
         let at_end = full && (!updated || due <= agent.updates());
         if (state.env_steps >= state.next_eval && state.env_steps < cfg.total_steps) || at_end {
             let faults = intake.reconciler.stats();
+            let losses = agent.losses();
             log.evaluation(
                 cfg,
                 &mut agent,

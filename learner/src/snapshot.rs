@@ -13,6 +13,7 @@ use tch::Tensor;
 
 use crate::agent::Agent;
 use crate::config::TrainConfig;
+use crate::hardware::{DeviceChoice, PrecisionChoice};
 use crate::train::build_agent;
 
 /// A snapshot that cannot be used.
@@ -146,7 +147,13 @@ impl SnapshotPolicy {
             .ok_or_else(|| SnapshotError::Invalid("input is missing".into()))?;
         let cfg = TrainConfig::from_toml(&input.config_toml)
             .map_err(|e| SnapshotError::Config(e.to_string()))?;
-        let cfg = TrainConfig { seed, ..cfg };
+        // Actors and `Act` sessions run on the CPU in f32, whatever the learner uses.
+        let cfg = TrainConfig {
+            seed,
+            device: DeviceChoice::Cpu,
+            precision: PrecisionChoice::F32,
+            ..cfg
+        };
         let agent = build_agent(&cfg).map_err(|e| SnapshotError::Invalid(e.to_string()))?;
         let mut policy = Self {
             agent,
@@ -165,7 +172,7 @@ impl SnapshotPolicy {
         let tensors = tensors_of(s)?;
         self.agent
             .load_policy(&tensors)
-            .map_err(SnapshotError::Invalid)?;
+            .map_err(|e| SnapshotError::Invalid(e.to_string()))?;
         self.version = s.version;
         self.warmup = s.warmup;
         self.run_id.clone_from(&s.run_id);
@@ -302,7 +309,7 @@ mod tests {
         let mut cases: Vec<(v1::PolicySnapshot, &str)> = Vec::new();
         let mut missing = snap_of(&agent, &c, 2);
         let name = missing.tensors.remove(0).name;
-        cases.push((missing, "has no tensor"));
+        cases.push((missing, "no tensor"));
         let mut shape = snap_of(&agent, &c, 2);
         shape.tensors[0].shape.push(1);
         cases.push((shape, "shape"));

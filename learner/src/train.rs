@@ -34,7 +34,7 @@ use crate::agent::{Agent, Losses};
 use crate::config::TrainConfig;
 use crate::nets::Dims;
 use crate::reconcile::Reconciler;
-use crate::replay::{Replay, ReplayConfig};
+use crate::replay::{Batch, Replay, ReplayConfig};
 use crate::tensorboard::EventWriter;
 
 /// Errors of a training run.
@@ -64,6 +64,9 @@ pub enum TrainError {
     /// The run directory holds nothing to resume or evaluate.
     #[error("{0}")]
     Missing(String),
+    /// The configured device cannot be used here.
+    #[error(transparent)]
+    Hardware(#[from] crate::hardware::HardwareError),
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
@@ -216,8 +219,10 @@ pub fn replay_for(cfg: &TrainConfig, obs_dim: usize, action_dim: usize) -> Repla
     })
 }
 
-/// Builds the agent a config describes.
-pub fn build_agent(cfg: &TrainConfig) -> Result<Agent, EnvError> {
+/// Builds the agent a config describes, on its device and in its precision.
+pub fn build_agent(cfg: &TrainConfig) -> Result<Agent, TrainError> {
+    let device = cfg.device.resolve()?;
+    let precision = cfg.precision.resolve(device);
     let probe = cfg.env.build(0)?;
     let dims = Dims {
         obs: probe.observation_space().dim() as i64,
@@ -226,7 +231,7 @@ pub fn build_agent(cfg: &TrainConfig) -> Result<Agent, EnvError> {
         window: cfg.window_len() as i64,
     };
     Ok(Agent::new(
-        cfg.agent(),
+        cfg.agent(device, precision),
         dims,
         probe.action_space(),
         cfg.seed,
@@ -321,7 +326,10 @@ pub fn train(
     run_dir: &Path,
     opts: &TrainOptions,
 ) -> Result<TrainSummary, TrainError> {
-    tch::set_num_threads(cfg.torch_threads);
+    // Device, precision and threads made concrete once; config.toml records them, so
+    // the run is reproducible from its own config.
+    let cfg = &cfg.resolved(0)?;
+    tch::set_num_threads(cfg.threads());
     fs::create_dir_all(run_dir).map_err(io_err(run_dir))?;
     let config_path = run_dir.join("config.toml");
     fs::write(&config_path, cfg.to_toml()).map_err(io_err(&config_path))?;
@@ -362,6 +370,7 @@ pub fn train(
     tracing::info!(
         env = %cfg.env.id, delay = %cfg.env.delay, method = %cfg.method, algo = %cfg.algo,
         history = cfg.history_len(), replay_mib = capacity * Replay::bytes_per_step(obs_dim, action_dim) / (1 << 20),
+        device = %cfg.device, precision = ?cfg.precision, torch_threads = cfg.threads(), fast_path = agent.fast(),
         "training"
     );
 
@@ -369,8 +378,8 @@ pub fn train(
 
     let mut rng = Pcg64::seed_from_u64(cfg.seed ^ 0x5EED);
     let mut reconciled = Vec::new();
+    let mut batch = Batch::default();
     let mut train_returns = Vec::new();
-    let mut losses = Losses::default();
     let start_steps = state.env_steps;
     let updates_at_start = agent.updates();
     let warmup_end = if opts.resume {
@@ -408,15 +417,16 @@ pub fn train(
             warmup_end.max(start_steps),
         ) {
             while agent.updates() < due {
-                match replay.sample(cfg.batch_size as usize, &mut rng) {
-                    Some(batch) => losses = agent.update(&batch),
-                    None => break,
+                if !replay.sample_into(cfg.batch_size as usize, &mut rng, &mut batch) {
+                    break;
                 }
+                agent.update(&batch);
             }
         }
         log.progress(state.env_steps);
         if state.env_steps >= state.next_eval || state.env_steps >= cfg.total_steps {
             let faults = reconciler.stats();
+            let losses = agent.losses();
             log.evaluation(
                 cfg,
                 &mut agent,

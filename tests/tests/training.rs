@@ -4,6 +4,7 @@
 use std::path::PathBuf;
 
 use delayrl_learner::config::TrainConfig;
+use delayrl_learner::hardware::{DeviceChoice, PrecisionChoice, ThreadsChoice};
 use delayrl_learner::tensorboard::read_records;
 use delayrl_learner::train::{self, TrainOptions};
 
@@ -78,8 +79,18 @@ fn augmented_mlp_learns_inverted_pendulum_under_delay() {
         1 + 8 * summary.rows.len(),
         "version + 8 scalars per evaluation"
     );
+    // config.toml records what `auto` chose (device, precision, threads), so the run
+    // is reproducible from it.
     let resolved = TrainConfig::load(Some(&dir.join("config.toml")), &[]).expect("resolved config");
-    assert_eq!(resolved, cfg);
+    assert_eq!(resolved, cfg.resolved(0).expect("resolves"));
+    assert_ne!(resolved.device, DeviceChoice::Auto);
+    assert_ne!(resolved.precision, PrecisionChoice::Auto);
+    assert!(matches!(resolved.torch_threads, ThreadsChoice::Fixed(n) if n >= 1));
+    assert_eq!(
+        resolved.resolved(0).expect("resolves"),
+        resolved,
+        "resolving is idempotent"
+    );
     let png = std::fs::read(dir.join("learning_curve.png")).expect("png");
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
 

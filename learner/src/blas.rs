@@ -1,0 +1,339 @@
+//! Matrix products straight from the BLAS inside libtorch (Intel MKL in the x86-64
+//! torch wheels): `sgemm` for f32 and `cblas_gemm_bf16bf16f32` (bf16 inputs, f32
+//! accumulation and output; AMX where the CPU has it) for bf16. Going through libtorch
+//! costs 20–40 µs of dispatch and oneDNN set-up per product, as much as a 256×256×256
+//! bf16 product itself; a direct call costs about a microsecond.
+//!
+//! The symbols are looked up at run time ([`Blas::get`]); a libtorch without them (a
+//! build without MKL) simply has no fast CPU path and the agent trains through
+//! autograd instead. All matrices are row-major.
+
+use std::sync::OnceLock;
+
+type SgemmFn = unsafe extern "C" fn(
+    *const u8,
+    *const u8,
+    *const i32,
+    *const i32,
+    *const i32,
+    *const f32,
+    *const f32,
+    *const i32,
+    *const f32,
+    *const i32,
+    *const f32,
+    *mut f32,
+    *const i32,
+);
+type GemmBf16Fn = unsafe extern "C" fn(
+    i32,
+    i32,
+    i32,
+    i32,
+    i32,
+    i32,
+    f32,
+    *const u16,
+    i32,
+    *const u16,
+    i32,
+    f32,
+    *mut f32,
+    i32,
+);
+
+const ROW_MAJOR: i32 = 101;
+const NO_TRANS: i32 = 111;
+const TRANS: i32 = 112;
+
+/// The two products, resolved once.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Blas {
+    sgemm: SgemmFn,
+    gemm_bf16: GemmBf16Fn,
+}
+
+fn lookup(name: &std::ffi::CStr) -> Option<*mut libc::c_void> {
+    // SAFETY: dlsym with RTLD_DEFAULT searches the loaded objects for a symbol name.
+    let p = unsafe { libc::dlsym(libc::RTLD_DEFAULT, name.as_ptr()) };
+    (!p.is_null()).then_some(p)
+}
+
+impl Blas {
+    /// The products, when the loaded libtorch exports them.
+    pub(crate) fn get() -> Option<Blas> {
+        static BLAS: OnceLock<Option<Blas>> = OnceLock::new();
+        *BLAS.get_or_init(|| {
+            // Make sure libtorch_cpu is loaded (it is linked, but be explicit).
+            let _ = tch::Tensor::zeros([1], (tch::Kind::Float, tch::Device::Cpu));
+            let s = lookup(c"sgemm_")?;
+            let b = lookup(c"cblas_gemm_bf16bf16f32")?;
+            // SAFETY: MKL's documented signatures (LP64 integers), as declared above.
+            Some(unsafe {
+                Blas {
+                    sgemm: std::mem::transmute::<*mut libc::c_void, SgemmFn>(s),
+                    gemm_bf16: std::mem::transmute::<*mut libc::c_void, GemmBf16Fn>(b),
+                }
+            })
+        })
+    }
+}
+
+/// A row-major matrix operand: the slice starts at its first element; `ld` is the
+/// distance between rows; `trans` reads it transposed.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Mat<'a, T> {
+    pub(crate) data: &'a [T],
+    pub(crate) ld: usize,
+    pub(crate) trans: bool,
+}
+
+impl<'a, T> Mat<'a, T> {
+    pub(crate) fn new(data: &'a [T], ld: usize) -> Self {
+        Self {
+            data,
+            ld,
+            trans: false,
+        }
+    }
+
+    pub(crate) fn t(self) -> Self {
+        Self {
+            trans: !self.trans,
+            ..self
+        }
+    }
+
+    /// Elements the operand spans as an `rows × cols` matrix (after `trans`).
+    fn span(&self, rows: usize, cols: usize) -> usize {
+        let (r, c) = if self.trans {
+            (cols, rows)
+        } else {
+            (rows, cols)
+        };
+        if r == 0 { 0 } else { (r - 1) * self.ld + c }
+    }
+}
+
+/// An element type the products take: `f32` or bf16 bits.
+pub(crate) trait GemmElem: crate::kernels::Elem {
+    /// `c[m×n] (ldc) = a[m×k] · b[k×n] + beta · c`.
+    #[allow(clippy::too_many_arguments)]
+    fn gemm(
+        blas: &Blas,
+        m: usize,
+        n: usize,
+        k: usize,
+        a: Mat<'_, Self>,
+        b: Mat<'_, Self>,
+        beta: f32,
+        c: &mut [f32],
+        ldc: usize,
+    );
+}
+
+fn check<T>(m: usize, n: usize, k: usize, a: &Mat<'_, T>, b: &Mat<'_, T>, c: &[f32], ldc: usize) {
+    assert!(
+        a.data.len() >= a.span(m, k)
+            && b.data.len() >= b.span(k, n)
+            && c.len() >= if m == 0 { 0 } else { (m - 1) * ldc + n }
+            && a.ld >= if a.trans { m } else { k }
+            && b.ld >= if b.trans { k } else { n }
+            && ldc >= n
+            && m.max(n).max(k).max(a.ld).max(b.ld).max(ldc) < i32::MAX as usize,
+        "invariant: gemm operands fit ({m}×{k} · {k}×{n})"
+    );
+}
+
+impl GemmElem for f32 {
+    fn gemm(
+        blas: &Blas,
+        m: usize,
+        n: usize,
+        k: usize,
+        a: Mat<'_, f32>,
+        b: Mat<'_, f32>,
+        beta: f32,
+        c: &mut [f32],
+        ldc: usize,
+    ) {
+        check(m, n, k, &a, &b, c, ldc);
+        if m == 0 || n == 0 {
+            return;
+        }
+        // Row-major C = A·B is column-major Cᵀ = Bᵀ·Aᵀ: swap the operands.
+        let (ta, tb) = (
+            if b.trans { b"T" } else { b"N" },
+            if a.trans { b"T" } else { b"N" },
+        );
+        let (mi, ni, ki) = (n as i32, m as i32, k as i32);
+        let (lda, ldb, ldc) = (b.ld as i32, a.ld as i32, ldc as i32);
+        let alpha = 1.0f32;
+        // SAFETY: bounds checked above; MKL reads a and b and writes c within them.
+        unsafe {
+            (blas.sgemm)(
+                ta.as_ptr(),
+                tb.as_ptr(),
+                &mi,
+                &ni,
+                &ki,
+                &alpha,
+                b.data.as_ptr(),
+                &lda,
+                a.data.as_ptr(),
+                &ldb,
+                &beta,
+                c.as_mut_ptr(),
+                &ldc,
+            );
+        }
+    }
+}
+
+impl GemmElem for crate::kernels::Bf16 {
+    fn gemm(
+        blas: &Blas,
+        m: usize,
+        n: usize,
+        k: usize,
+        a: Mat<'_, Self>,
+        b: Mat<'_, Self>,
+        beta: f32,
+        c: &mut [f32],
+        ldc: usize,
+    ) {
+        check(m, n, k, &a, &b, c, ldc);
+        if m == 0 || n == 0 {
+            return;
+        }
+        let t = |x: bool| if x { TRANS } else { NO_TRANS };
+        // SAFETY: bounds checked above; `Bf16` is a transparent u16 (MKL_BF16).
+        unsafe {
+            (blas.gemm_bf16)(
+                ROW_MAJOR,
+                t(a.trans),
+                t(b.trans),
+                m as i32,
+                n as i32,
+                k as i32,
+                1.0,
+                a.data.as_ptr() as *const u16,
+                a.ld as i32,
+                b.data.as_ptr() as *const u16,
+                b.ld as i32,
+                beta,
+                c.as_mut_ptr(),
+                ldc as i32,
+            );
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::{Bf16, Elem};
+
+    fn naive(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &dyn Fn(usize, usize) -> f32,
+        b: &dyn Fn(usize, usize) -> f32,
+    ) -> Vec<f32> {
+        let mut c = vec![0.0; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                c[i * n + j] = (0..k).map(|l| a(i, l) * b(l, j)).sum();
+            }
+        }
+        c
+    }
+
+    #[test]
+    fn products_match_a_naive_loop_in_every_transposition() {
+        let Some(blas) = Blas::get() else {
+            panic!("this libtorch exports no MKL gemm: the CPU fast path is off (see blas.rs)");
+        };
+        let (m, n, k) = (7usize, 5usize, 3usize);
+        let val = |i: usize| ((i as f32) * 0.37).sin();
+        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            // Stored with an extra column of padding to exercise ld.
+            let (ar, ac) = if ta { (k, m) } else { (m, k) };
+            let (br, bc) = if tb { (n, k) } else { (k, n) };
+            let a: Vec<f32> = (0..ar * (ac + 1)).map(val).collect();
+            let b: Vec<f32> = (0..br * (bc + 1)).map(|i| val(i + 100)).collect();
+            let at = |i: usize, l: usize| {
+                if ta {
+                    a[l * (ac + 1) + i]
+                } else {
+                    a[i * (ac + 1) + l]
+                }
+            };
+            let bt = |l: usize, j: usize| {
+                if tb {
+                    b[j * (bc + 1) + l]
+                } else {
+                    b[l * (bc + 1) + j]
+                }
+            };
+            let want = naive(m, n, k, &at, &bt);
+            let mut c = vec![1.0f32; m * n];
+            let (ma, mb) = (
+                Mat {
+                    data: &a[..],
+                    ld: ac + 1,
+                    trans: ta,
+                },
+                Mat {
+                    data: &b[..],
+                    ld: bc + 1,
+                    trans: tb,
+                },
+            );
+            f32::gemm(&blas, m, n, k, ma, mb, 0.0, &mut c, n);
+            for (x, y) in c.iter().zip(&want) {
+                assert!((x - y).abs() < 1e-5, "f32 {ta} {tb}: {x} vs {y}");
+            }
+            // bf16 inputs (rounded), f32 accumulation: against the rounded inputs.
+            let a16: Vec<Bf16> = a.iter().map(|v| Bf16::put(*v)).collect();
+            let b16: Vec<Bf16> = b.iter().map(|v| Bf16::put(*v)).collect();
+            let ar16 = |i: usize, l: usize| {
+                if ta {
+                    a16[l * (ac + 1) + i].get()
+                } else {
+                    a16[i * (ac + 1) + l].get()
+                }
+            };
+            let br16 = |l: usize, j: usize| {
+                if tb {
+                    b16[j * (bc + 1) + l].get()
+                } else {
+                    b16[l * (bc + 1) + j].get()
+                }
+            };
+            let want16 = naive(m, n, k, &ar16, &br16);
+            let mut c16 = vec![0.5f32; m * n];
+            let (ma, mb) = (
+                Mat {
+                    data: &a16[..],
+                    ld: ac + 1,
+                    trans: ta,
+                },
+                Mat {
+                    data: &b16[..],
+                    ld: bc + 1,
+                    trans: tb,
+                },
+            );
+            Bf16::gemm(&blas, m, n, k, ma, mb, 1.0, &mut c16, n);
+            for (x, y) in c16.iter().zip(&want16) {
+                assert!(
+                    (x - (y + 0.5)).abs() < 1e-5,
+                    "bf16 {ta} {tb} (beta 1): {x} vs {}",
+                    y + 0.5
+                );
+            }
+        }
+    }
+}

@@ -1,0 +1,272 @@
+//! The hardware a run trains on: the `device`, `precision` and `torch_threads` config
+//! keys, and how their `"auto"` values are resolved (once, at the start of a run, so
+//! the run directory's `config.toml` records what was chosen).
+//!
+//! - `device = "auto"`: the first CUDA device when libtorch sees one, else the CPU.
+//! - `precision = "auto"`: `bf16` on CUDA and on CPUs with bf16 matmul units (AMX or
+//!   AVX-512 BF16, read from `/proc/cpuinfo`), `f32` elsewhere.
+//! - `torch_threads = "auto"`: see [`ThreadsChoice::resolve`].
+
+use std::fmt;
+
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+use tch::Device;
+
+use crate::params::Precision;
+
+/// The `device` key.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DeviceChoice {
+    /// CUDA device 0 when one is usable, else the CPU.
+    #[default]
+    Auto,
+    /// The CPU.
+    Cpu,
+    /// CUDA device `N` (`"cuda"` is `"cuda:0"`).
+    Cuda(usize),
+}
+
+/// A hardware choice that cannot be honoured here.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum HardwareError {
+    /// A CUDA device was asked for and libtorch has none (or not that one).
+    #[error(
+        "device = \"cuda:{asked}\", but libtorch sees {available} CUDA device(s) (a CPU build of \
+         libtorch, no GPU, or no driver); run `deploy/bootstrap.sh --cuda` on a GPU host, or set \
+         device = \"cpu\""
+    )]
+    NoCuda {
+        /// The device index asked for.
+        asked: usize,
+        /// Devices libtorch sees.
+        available: usize,
+    },
+}
+
+impl DeviceChoice {
+    /// The concrete device; an error when a CUDA device is asked for and missing.
+    pub fn resolve(self) -> Result<Device, HardwareError> {
+        let available = if tch::Cuda::is_available() {
+            tch::Cuda::device_count().max(0) as usize
+        } else {
+            0
+        };
+        match self {
+            DeviceChoice::Cpu => Ok(Device::Cpu),
+            DeviceChoice::Auto if available > 0 => Ok(Device::Cuda(0)),
+            DeviceChoice::Auto => Ok(Device::Cpu),
+            DeviceChoice::Cuda(i) if i < available => Ok(Device::Cuda(i)),
+            DeviceChoice::Cuda(asked) => Err(HardwareError::NoCuda { asked, available }),
+        }
+    }
+
+    /// The choice naming `device` exactly.
+    pub fn of(device: Device) -> Self {
+        match device {
+            Device::Cuda(i) => DeviceChoice::Cuda(i),
+            _ => DeviceChoice::Cpu,
+        }
+    }
+}
+
+impl fmt::Display for DeviceChoice {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            DeviceChoice::Auto => f.write_str("auto"),
+            DeviceChoice::Cpu => f.write_str("cpu"),
+            DeviceChoice::Cuda(i) => write!(f, "cuda:{i}"),
+        }
+    }
+}
+
+impl std::str::FromStr for DeviceChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(DeviceChoice::Auto),
+            "cpu" => Ok(DeviceChoice::Cpu),
+            "cuda" => Ok(DeviceChoice::Cuda(0)),
+            other => other
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(DeviceChoice::Cuda)
+                .ok_or_else(|| {
+                    format!(
+                        "unknown device {other:?} (known: \"auto\", \"cpu\", \"cuda\", \"cuda:N\")"
+                    )
+                }),
+        }
+    }
+}
+
+impl Serialize for DeviceChoice {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> Deserialize<'de> for DeviceChoice {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let text = String::deserialize(d)?;
+        text.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+/// The `precision` key.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PrecisionChoice {
+    /// `bf16` where the hardware computes it fast, else `f32`.
+    #[default]
+    Auto,
+    /// `f32` everywhere.
+    F32,
+    /// Mixed precision with bf16 matmuls.
+    Bf16,
+}
+
+impl PrecisionChoice {
+    /// The concrete precision on `device`.
+    pub fn resolve(self, device: Device) -> Precision {
+        match self {
+            PrecisionChoice::F32 => Precision::F32,
+            PrecisionChoice::Bf16 => Precision::Bf16,
+            PrecisionChoice::Auto => match device {
+                Device::Cpu if !cpu_has_bf16() => Precision::F32,
+                _ => Precision::Bf16,
+            },
+        }
+    }
+
+    /// The choice naming `precision` exactly.
+    pub fn of(precision: Precision) -> Self {
+        match precision {
+            Precision::F32 => PrecisionChoice::F32,
+            Precision::Bf16 => PrecisionChoice::Bf16,
+        }
+    }
+}
+
+/// True when this CPU has bf16 matmul units (AMX-BF16 or AVX-512 BF16), which
+/// libtorch's oneDNN uses for bf16 matmuls.
+pub fn cpu_has_bf16() -> bool {
+    std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
+        info.lines()
+            .filter(|l| l.starts_with("flags"))
+            .take(1)
+            .any(|l| {
+                l.split_whitespace()
+                    .any(|f| f == "amx_bf16" || f == "avx512_bf16")
+            })
+    })
+}
+
+/// Cores this process may run on.
+pub fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// The `torch_threads` key: a number, or `"auto"`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ThreadsChoice {
+    /// Chosen from the cores (see [`ThreadsChoice::resolve`]).
+    #[default]
+    Auto,
+    /// Exactly this many intra-op threads.
+    Fixed(i32),
+}
+
+impl ThreadsChoice {
+    /// The learner's intra-op threads: a fixed number as given; `"auto"`: one when
+    /// the learner trains on the CPU fast path (`fast`) or on a GPU — measured: two
+    /// threads make the fast path's 256-row matmuls slower (OpenMP hand-offs cost
+    /// more than the split saves; `docs/benchmarks.md`), and a GPU leaves the CPU little
+    /// to do — else the cores this process may use, less one for each actor process
+    /// sharing the host (`local_actors`), at least one.
+    pub fn resolve(self, device: Device, local_actors: usize, fast: bool) -> i32 {
+        match self {
+            ThreadsChoice::Fixed(n) => n,
+            ThreadsChoice::Auto if device != Device::Cpu || fast => 1,
+            ThreadsChoice::Auto => available_cores().saturating_sub(local_actors).max(1) as i32,
+        }
+    }
+}
+
+impl Serialize for ThreadsChoice {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            ThreadsChoice::Auto => s.serialize_str("auto"),
+            ThreadsChoice::Fixed(n) => s.serialize_i64(i64::from(*n)),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for ThreadsChoice {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            N(i64),
+            S(String),
+        }
+        match Raw::deserialize(d)? {
+            Raw::N(n) if (1..=1024).contains(&n) => Ok(ThreadsChoice::Fixed(n as i32)),
+            Raw::N(n) => Err(serde::de::Error::custom(format!(
+                "torch_threads must be between 1 and 1024 or \"auto\", got {n}"
+            ))),
+            Raw::S(s) if s == "auto" => Ok(ThreadsChoice::Auto),
+            Raw::S(s) => Err(serde::de::Error::custom(format!(
+                "torch_threads must be a number or \"auto\", got {s:?}"
+            ))),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn choices_parse_print_and_resolve() {
+        for (text, want) in [
+            ("auto", DeviceChoice::Auto),
+            ("cpu", DeviceChoice::Cpu),
+            ("cuda", DeviceChoice::Cuda(0)),
+            ("cuda:3", DeviceChoice::Cuda(3)),
+        ] {
+            assert_eq!(text.parse::<DeviceChoice>(), Ok(want));
+        }
+        assert_eq!(DeviceChoice::Cuda(0).to_string(), "cuda:0");
+        assert!(
+            "gpu"
+                .parse::<DeviceChoice>()
+                .expect_err("unknown")
+                .contains("cuda:N")
+        );
+        assert!("cuda:x".parse::<DeviceChoice>().is_err());
+        assert_eq!(DeviceChoice::Cpu.resolve(), Ok(Device::Cpu));
+        if !tch::Cuda::is_available() {
+            assert_eq!(DeviceChoice::Auto.resolve(), Ok(Device::Cpu));
+            let e = DeviceChoice::Cuda(1).resolve().expect_err("no CUDA here");
+            assert!(e.to_string().contains("cuda:1"), "{e}");
+        }
+        assert_eq!(
+            PrecisionChoice::F32.resolve(Device::Cuda(0)),
+            Precision::F32
+        );
+        assert_eq!(
+            PrecisionChoice::Auto.resolve(Device::Cuda(0)),
+            Precision::Bf16
+        );
+        let cpu = PrecisionChoice::Auto.resolve(Device::Cpu);
+        assert_eq!(cpu == Precision::Bf16, cpu_has_bf16());
+        assert_eq!(ThreadsChoice::Fixed(3).resolve(Device::Cpu, 8, true), 3);
+        assert_eq!(ThreadsChoice::Auto.resolve(Device::Cpu, 10_000, false), 1);
+        assert_eq!(
+            ThreadsChoice::Auto.resolve(Device::Cpu, 0, false) as usize,
+            available_cores()
+        );
+        assert_eq!(ThreadsChoice::Auto.resolve(Device::Cpu, 0, true), 1);
+        assert_eq!(ThreadsChoice::Auto.resolve(Device::Cuda(0), 0, false), 1);
+    }
+}

@@ -1,0 +1,408 @@
+//! Fused CPU loops: over flat parameter buffers, Adam (with the bf16 refresh in the same
+//! pass), the soft update and the f32 → bf16 copy; over activations, bias + ReLU (with
+//! the cast to the next layer's kind) and ReLU's backward mask + the bias gradient's
+//! column sum. libtorch would run each of these as two to six separate passes over
+//! memory (and its bf16 elementwise kernels convert through f32 one op at a time); one
+//! pass is several times faster here.
+//!
+//! Each loop is compiled three times (AVX-512, AVX2, baseline) and picked at run time.
+//! No float contraction happens in any of them (Rust never fuses `a * b + c`), so the
+//! three give identical bits. bf16 rounding is round-to-nearest-even, as libtorch's.
+
+/// Adam's scalars for one step (see [`super::Adam`]).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct AdamStep {
+    /// `1 − β₁`, computed in f64 (as PyTorch passes it).
+    pub(crate) one_minus_beta1: f32,
+    pub(crate) beta2: f32,
+    /// `1 − β₂`, computed in f64.
+    pub(crate) one_minus_beta2: f32,
+    pub(crate) eps: f32,
+    /// `lr / (1 − β₁ᵗ)`.
+    pub(crate) step_size: f32,
+    /// `√(1 − β₂ᵗ)`.
+    pub(crate) bc2_sqrt: f32,
+}
+
+/// `f32` → `bf16` bits, round to nearest even (NaN stays a quiet NaN).
+#[inline(always)]
+pub(crate) fn bf16_bits(x: f32) -> u16 {
+    let b = x.to_bits();
+    // Branch-free, so loops over it vectorise.
+    let rounded = (b.wrapping_add(0x7FFF + ((b >> 16) & 1)) >> 16) as u16;
+    let quiet_nan = ((b >> 16) | 0x0040) as u16;
+    if x.is_nan() { quiet_nan } else { rounded }
+}
+
+/// `bf16` bits → `f32` (exact).
+#[inline(always)]
+pub(crate) fn bf16_value(h: u16) -> f32 {
+    f32::from_bits(u32::from(h) << 16)
+}
+
+#[inline(always)]
+fn adam_one(k: &AdamStep, p: &mut f32, g: f32, m: &mut f32, v: &mut f32) {
+    // PyTorch: exp_avg.lerp_(grad, 1 − β₁) (weight < 0.5: m + w (g − m)),
+    // exp_avg_sq.mul_(β₂).addcmul_(grad, grad, 1 − β₂),
+    // denom = exp_avg_sq.sqrt() / √bc2 + eps, param.addcdiv_(exp_avg, denom, −step_size).
+    let mm = *m + k.one_minus_beta1 * (g - *m);
+    let vv = *v * k.beta2 + k.one_minus_beta2 * (g * g);
+    let denom = vv.sqrt() / k.bc2_sqrt + k.eps;
+    *p -= k.step_size * (mm / denom);
+    *m = mm;
+    *v = vv;
+}
+
+#[inline(always)]
+fn adam_f32_body(
+    k: &AdamStep,
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    low: Option<&mut [u16]>,
+) {
+    let n = p.len();
+    let (g, m, v) = (&g[..n], &mut m[..n], &mut v[..n]);
+    match low {
+        Some(low) => {
+            let low = &mut low[..n];
+            for i in 0..n {
+                adam_one(k, &mut p[i], g[i], &mut m[i], &mut v[i]);
+                low[i] = bf16_bits(p[i]);
+            }
+        }
+        None => {
+            for i in 0..n {
+                adam_one(k, &mut p[i], g[i], &mut m[i], &mut v[i]);
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn adam_bf16_body(
+    k: &AdamStep,
+    p: &mut [f32],
+    g: &[u16],
+    m: &mut [f32],
+    v: &mut [f32],
+    low: Option<&mut [u16]>,
+) {
+    let n = p.len();
+    let (g, m, v) = (&g[..n], &mut m[..n], &mut v[..n]);
+    match low {
+        Some(low) => {
+            let low = &mut low[..n];
+            for i in 0..n {
+                adam_one(k, &mut p[i], bf16_value(g[i]), &mut m[i], &mut v[i]);
+                low[i] = bf16_bits(p[i]);
+            }
+        }
+        None => {
+            for i in 0..n {
+                adam_one(k, &mut p[i], bf16_value(g[i]), &mut m[i], &mut v[i]);
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn lerp_body(t: &mut [f32], s: &[f32], w: f32) {
+    let s = &s[..t.len()];
+    // PyTorch's lerp: weight < 0.5 ? self + w (end − self) : end − (end − self)(1 − w).
+    if w < 0.5 {
+        for (t, s) in t.iter_mut().zip(s) {
+            *t += w * (*s - *t);
+        }
+    } else {
+        for (t, s) in t.iter_mut().zip(s) {
+            *t = *s - (*s - *t) * (1.0 - w);
+        }
+    }
+}
+
+#[inline(always)]
+fn to_bf16_body(src: &[f32], dst: &mut [u16]) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        *d = bf16_bits(*s);
+    }
+}
+
+/// One function compiled for AVX-512, AVX2 and the baseline, dispatched at run time.
+macro_rules! multiversion {
+    ($name:ident ( $($arg:ident : $ty:ty),* ) => $body:expr) => {
+        pub(crate) fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                fn wide($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                #[target_feature(enable = "avx2")]
+                fn mid($($arg: $ty),*) {
+                    $body($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the feature (checked just above).
+                    return unsafe { wide($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: as above.
+                    return unsafe { mid($($arg),*) };
+                }
+            }
+            $body($($arg),*)
+        }
+    };
+}
+
+multiversion!(adam_f32(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], low: Option<&mut [u16]>) => adam_f32_body);
+multiversion!(adam_bf16(k: &AdamStep, p: &mut [f32], g: &[u16], m: &mut [f32], v: &mut [f32], low: Option<&mut [u16]>) => adam_bf16_body);
+multiversion!(lerp(t: &mut [f32], s: &[f32], w: f32) => lerp_body);
+multiversion!(to_bf16(src: &[f32], dst: &mut [u16]) => to_bf16_body);
+
+/// An element type of the activation kernels: `f32`, or bf16 bits.
+pub(crate) trait Elem: Copy {
+    const KIND: tch::Kind;
+    fn get(self) -> f32;
+    fn put(v: f32) -> Self;
+}
+
+impl Elem for f32 {
+    const KIND: tch::Kind = tch::Kind::Float;
+    #[inline(always)]
+    fn get(self) -> f32 {
+        self
+    }
+    #[inline(always)]
+    fn put(v: f32) -> Self {
+        v
+    }
+}
+
+/// bf16 bits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[repr(transparent)]
+pub(crate) struct Bf16(pub(crate) u16);
+
+impl Elem for Bf16 {
+    const KIND: tch::Kind = tch::Kind::BFloat16;
+    #[inline(always)]
+    fn get(self) -> f32 {
+        bf16_value(self.0)
+    }
+    #[inline(always)]
+    fn put(v: f32) -> Self {
+        Bf16(bf16_bits(v))
+    }
+}
+
+/// `out[r, c] = act(y[r, c] + bias[c])` over rows of `bias.len()` columns; `act` =
+/// ReLU or identity; the result in the next layer's input kind.
+#[inline(always)]
+fn bias_act_body<O: Elem>(y: &[f32], bias: &[f32], out: &mut [O], relu: bool) {
+    let cols = bias.len();
+    let rows = y.len() / cols;
+    let floor = if relu { 0.0 } else { f32::NEG_INFINITY };
+    for r in 0..rows {
+        let yr = &y[r * cols..(r + 1) * cols];
+        let or = &mut out[r * cols..(r + 1) * cols];
+        for c in 0..cols {
+            or[c] = O::put((yr[c] + bias[c]).max(floor));
+        }
+    }
+}
+
+/// ReLU's backward and the bias gradient: `dz[r, c] = dh[r, c] · [h[r, c] > 0]` (no
+/// mask when `h` is empty), `db[c] = Σ_r dz[r, c]` (summed in f32, overwritten).
+#[inline(always)]
+fn mask_colsum_body<T: Elem>(dh: &[f32], h: &[T], dz: &mut [T], db: &mut [f32]) {
+    let cols = db.len();
+    let rows = dh.len() / cols;
+    db.fill(0.0);
+    for r in 0..rows {
+        let gr = &dh[r * cols..(r + 1) * cols];
+        let zr = &mut dz[r * cols..(r + 1) * cols];
+        if h.is_empty() {
+            for c in 0..cols {
+                zr[c] = T::put(gr[c]);
+                db[c] += gr[c];
+            }
+        } else {
+            let hr = &h[r * cols..(r + 1) * cols];
+            for c in 0..cols {
+                let v = if hr[c].get() > 0.0 { gr[c] } else { 0.0 };
+                zr[c] = T::put(v);
+                db[c] += v;
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn cast_body<O: Elem>(src: &[f32], dst: &mut [O]) {
+    let n = src.len();
+    let dst = &mut dst[..n];
+    for i in 0..n {
+        dst[i] = O::put(src[i]);
+    }
+}
+
+multiversion!(bias_act_f32(y: &[f32], bias: &[f32], out: &mut [f32], relu: bool) => bias_act_body::<f32>);
+multiversion!(bias_act_bf16(y: &[f32], bias: &[f32], out: &mut [Bf16], relu: bool) => bias_act_body::<Bf16>);
+multiversion!(mask_colsum_f32(dh: &[f32], h: &[f32], dz: &mut [f32], db: &mut [f32]) => mask_colsum_body::<f32>);
+multiversion!(mask_colsum_bf16(dh: &[f32], h: &[Bf16], dz: &mut [Bf16], db: &mut [f32]) => mask_colsum_body::<Bf16>);
+multiversion!(cast_bf16(src: &[f32], dst: &mut [Bf16]) => cast_body::<Bf16>);
+
+/// An element type the activation kernels write: `f32`, or bf16 bits.
+pub(crate) trait Act: Elem {
+    /// See [`bias_act_body`].
+    fn bias_act(y: &[f32], bias: &[f32], out: &mut [Self], relu: bool);
+    /// See [`mask_colsum_body`].
+    fn mask_colsum(dh: &[f32], h: &[Self], dz: &mut [Self], db: &mut [f32]);
+    /// `dst = src` in this kind.
+    fn cast(src: &[f32], dst: &mut [Self]);
+}
+
+impl Act for f32 {
+    fn bias_act(y: &[f32], bias: &[f32], out: &mut [Self], relu: bool) {
+        bias_act_f32(y, bias, out, relu);
+    }
+    fn mask_colsum(dh: &[f32], h: &[Self], dz: &mut [Self], db: &mut [f32]) {
+        mask_colsum_f32(dh, h, dz, db);
+    }
+    fn cast(src: &[f32], dst: &mut [Self]) {
+        dst[..src.len()].copy_from_slice(src);
+    }
+}
+
+impl Act for Bf16 {
+    fn bias_act(y: &[f32], bias: &[f32], out: &mut [Self], relu: bool) {
+        bias_act_bf16(y, bias, out, relu);
+    }
+    fn mask_colsum(dh: &[f32], h: &[Self], dz: &mut [Self], db: &mut [f32]) {
+        mask_colsum_bf16(dh, h, dz, db);
+    }
+    fn cast(src: &[f32], dst: &mut [Self]) {
+        cast_bf16(src, dst);
+    }
+}
+
+impl AdamStep {
+    /// One entry with an `f32` gradient; `low`: its bf16 copy, rewritten.
+    pub(crate) fn run_f32(
+        &self,
+        p: &mut [f32],
+        g: &[f32],
+        m: &mut [f32],
+        v: &mut [f32],
+        low: Option<&mut [u16]>,
+    ) {
+        adam_f32(self, p, g, m, v, low);
+    }
+
+    /// One entry with a `bf16` gradient.
+    pub(crate) fn run_bf16(
+        &self,
+        p: &mut [f32],
+        g: &[u16],
+        m: &mut [f32],
+        v: &mut [f32],
+        low: Option<&mut [u16]>,
+    ) {
+        adam_bf16(self, p, g, m, v, low);
+    }
+}
+
+fn check(t: &tch::Tensor, kind: tch::Kind, n: usize) {
+    assert!(
+        t.device() == tch::Device::Cpu && t.kind() == kind && t.is_contiguous() && t.numel() >= n,
+        "invariant: a contiguous CPU {kind:?} tensor of ≥ {n} elements (got {:?} {:?}, {} elements)",
+        t.device(),
+        t.kind(),
+        t.numel()
+    );
+}
+
+/// The first `n` elements of a contiguous CPU `f32` tensor.
+///
+/// # Safety
+/// No other live reference may write to the tensor's memory while the slice lives.
+pub(crate) unsafe fn slice_f32(t: &tch::Tensor, n: usize) -> &[f32] {
+    check(t, tch::Kind::Float, n);
+    // SAFETY: checked above: CPU, f32, contiguous, at least n elements.
+    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, n) }
+}
+
+/// As [`slice_f32`], writable.
+///
+/// # Safety
+/// No other live reference may read or write the tensor's memory while the slice lives.
+pub(crate) unsafe fn slice_f32_mut(t: &mut tch::Tensor, n: usize) -> &mut [f32] {
+    check(t, tch::Kind::Float, n);
+    // SAFETY: as above; exclusive by the caller's contract.
+    unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, n) }
+}
+
+/// The first `n` elements of a contiguous CPU `bf16` tensor, as bits.
+///
+/// # Safety
+/// As [`slice_f32`].
+pub(crate) unsafe fn slice_bf16(t: &tch::Tensor, n: usize) -> &[u16] {
+    check(t, tch::Kind::BFloat16, n);
+    // SAFETY: as above.
+    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const u16, n) }
+}
+
+/// As [`slice_bf16`], writable.
+///
+/// # Safety
+/// As [`slice_f32_mut`].
+pub(crate) unsafe fn slice_bf16_mut(t: &mut tch::Tensor, n: usize) -> &mut [u16] {
+    check(t, tch::Kind::BFloat16, n);
+    // SAFETY: as above.
+    unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut u16, n) }
+}
+
+/// The first `n` elements of a contiguous CPU tensor of `T`'s kind.
+///
+/// # Safety
+/// As [`slice_f32`].
+pub(crate) unsafe fn slice_elem<T: Elem>(t: &tch::Tensor, n: usize) -> &[T] {
+    check(t, T::KIND, n);
+    // SAFETY: checked above; `T` is `f32` or a `repr(transparent)` u16 of bf16 bits.
+    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const T, n) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bf16_rounding_matches_libtorch() {
+        let values: Vec<f32> = (0..20_000)
+            .map(|i| ((i as f32) * 0.618).sin() * 10f32.powi((i % 13) - 6))
+            .chain([
+                0.0,
+                -0.0,
+                f32::INFINITY,
+                f32::NEG_INFINITY,
+                1.0 + 1.0 / 256.0,
+                1.0 + 3.0 / 256.0,
+            ])
+            .collect();
+        let t = tch::Tensor::from_slice(&values).to_kind(tch::Kind::BFloat16);
+        // SAFETY: a fresh contiguous CPU bf16 tensor.
+        let theirs = unsafe { slice_bf16(&t, values.len()) }.to_vec();
+        let mut ours = vec![0u16; values.len()];
+        to_bf16(&values, &mut ours);
+        assert_eq!(ours, theirs);
+        assert!(bf16_value(bf16_bits(f32::NAN)).is_nan());
+        for (v, h) in values.iter().zip(&ours) {
+            if v.is_finite() {
+                assert!((bf16_value(*h) - v).abs() <= v.abs() / 256.0);
+            }
+        }
+    }
+}
