@@ -234,20 +234,65 @@ mod tests {
     use super::*;
     use crate::kernels::{Bf16, Elem};
 
-    fn naive(
+    /// `a · b + beta · 0.5` by MKL against a naive loop over the same (rounded)
+    /// values; `a`, `b` are stored with one column of padding to exercise `ld`.
+    #[allow(clippy::too_many_arguments)]
+    fn check_against_naive<T: GemmElem>(
+        blas: &Blas,
         m: usize,
         n: usize,
         k: usize,
-        a: &dyn Fn(usize, usize) -> f32,
-        b: &dyn Fn(usize, usize) -> f32,
-    ) -> Vec<f32> {
-        let mut c = vec![0.0; m * n];
+        ta: bool,
+        tb: bool,
+        a: &[T],
+        b: &[T],
+        beta: f32,
+    ) {
+        let (ac, bc) = (if ta { m } else { k }, if tb { k } else { n });
+        let at = |i: usize, l: usize| {
+            if ta {
+                a[l * (ac + 1) + i].get()
+            } else {
+                a[i * (ac + 1) + l].get()
+            }
+        };
+        let bt = |l: usize, j: usize| {
+            if tb {
+                b[j * (bc + 1) + l].get()
+            } else {
+                b[l * (bc + 1) + j].get()
+            }
+        };
+        let mut c = vec![0.5f32; m * n];
+        T::gemm(
+            blas,
+            m,
+            n,
+            k,
+            Mat {
+                data: a,
+                ld: ac + 1,
+                trans: ta,
+            },
+            Mat {
+                data: b,
+                ld: bc + 1,
+                trans: tb,
+            },
+            beta,
+            &mut c,
+            n,
+        );
         for i in 0..m {
             for j in 0..n {
-                c[i * n + j] = (0..k).map(|l| a(i, l) * b(l, j)).sum();
+                let want: f32 = (0..k).map(|l| at(i, l) * bt(l, j)).sum::<f32>() + beta * 0.5;
+                let got = c[i * n + j];
+                assert!(
+                    (got - want).abs() < 1e-5,
+                    "{ta} {tb} beta {beta}: [{i}, {j}] {got} vs {want}"
+                );
             }
         }
-        c
     }
 
     #[test]
@@ -258,82 +303,15 @@ mod tests {
         let (m, n, k) = (7usize, 5usize, 3usize);
         let val = |i: usize| ((i as f32) * 0.37).sin();
         for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
-            // Stored with an extra column of padding to exercise ld.
             let (ar, ac) = if ta { (k, m) } else { (m, k) };
             let (br, bc) = if tb { (n, k) } else { (k, n) };
             let a: Vec<f32> = (0..ar * (ac + 1)).map(val).collect();
             let b: Vec<f32> = (0..br * (bc + 1)).map(|i| val(i + 100)).collect();
-            let at = |i: usize, l: usize| {
-                if ta {
-                    a[l * (ac + 1) + i]
-                } else {
-                    a[i * (ac + 1) + l]
-                }
-            };
-            let bt = |l: usize, j: usize| {
-                if tb {
-                    b[j * (bc + 1) + l]
-                } else {
-                    b[l * (bc + 1) + j]
-                }
-            };
-            let want = naive(m, n, k, &at, &bt);
-            let mut c = vec![1.0f32; m * n];
-            let (ma, mb) = (
-                Mat {
-                    data: &a[..],
-                    ld: ac + 1,
-                    trans: ta,
-                },
-                Mat {
-                    data: &b[..],
-                    ld: bc + 1,
-                    trans: tb,
-                },
-            );
-            f32::gemm(&blas, m, n, k, ma, mb, 0.0, &mut c, n);
-            for (x, y) in c.iter().zip(&want) {
-                assert!((x - y).abs() < 1e-5, "f32 {ta} {tb}: {x} vs {y}");
-            }
-            // bf16 inputs (rounded), f32 accumulation: against the rounded inputs.
+            check_against_naive(&blas, m, n, k, ta, tb, &a, &b, 0.0);
+            // bf16 inputs (rounded), f32 accumulation.
             let a16: Vec<Bf16> = a.iter().map(|v| Bf16::put(*v)).collect();
             let b16: Vec<Bf16> = b.iter().map(|v| Bf16::put(*v)).collect();
-            let ar16 = |i: usize, l: usize| {
-                if ta {
-                    a16[l * (ac + 1) + i].get()
-                } else {
-                    a16[i * (ac + 1) + l].get()
-                }
-            };
-            let br16 = |l: usize, j: usize| {
-                if tb {
-                    b16[j * (bc + 1) + l].get()
-                } else {
-                    b16[l * (bc + 1) + j].get()
-                }
-            };
-            let want16 = naive(m, n, k, &ar16, &br16);
-            let mut c16 = vec![0.5f32; m * n];
-            let (ma, mb) = (
-                Mat {
-                    data: &a16[..],
-                    ld: ac + 1,
-                    trans: ta,
-                },
-                Mat {
-                    data: &b16[..],
-                    ld: bc + 1,
-                    trans: tb,
-                },
-            );
-            Bf16::gemm(&blas, m, n, k, ma, mb, 1.0, &mut c16, n);
-            for (x, y) in c16.iter().zip(&want16) {
-                assert!(
-                    (x - (y + 0.5)).abs() < 1e-5,
-                    "bf16 {ta} {tb} (beta 1): {x} vs {}",
-                    y + 0.5
-                );
-            }
+            check_against_naive(&blas, m, n, k, ta, tb, &a16, &b16, 1.0);
         }
     }
 }

@@ -1,5 +1,5 @@
 //! Fused CPU loops: over flat parameter buffers, Adam (with the bf16 refresh in the same
-//! pass), the soft update and the f32 → bf16 copy; over activations, bias + ReLU (with
+//! pass), the soft update and the f32 → bf16 copy (`cast_bf16`); over activations, bias + ReLU (with
 //! the cast to the next layer's kind) and ReLU's backward mask + the bias gradient's
 //! column sum. libtorch would run each of these as two to six separate passes over
 //! memory (and its bf16 elementwise kernels convert through f32 one op at a time); one
@@ -54,13 +54,13 @@ fn adam_one(k: &AdamStep, p: &mut f32, g: f32, m: &mut f32, v: &mut f32) {
 }
 
 #[inline(always)]
-fn adam_f32_body(
+fn adam_body<G: Elem>(
     k: &AdamStep,
     p: &mut [f32],
-    g: &[f32],
+    g: &[G],
     m: &mut [f32],
     v: &mut [f32],
-    low: Option<&mut [u16]>,
+    low: Option<&mut [Bf16]>,
 ) {
     let n = p.len();
     let (g, m, v) = (&g[..n], &mut m[..n], &mut v[..n]);
@@ -68,40 +68,13 @@ fn adam_f32_body(
         Some(low) => {
             let low = &mut low[..n];
             for i in 0..n {
-                adam_one(k, &mut p[i], g[i], &mut m[i], &mut v[i]);
-                low[i] = bf16_bits(p[i]);
+                adam_one(k, &mut p[i], g[i].get(), &mut m[i], &mut v[i]);
+                low[i] = Bf16::put(p[i]);
             }
         }
         None => {
             for i in 0..n {
-                adam_one(k, &mut p[i], g[i], &mut m[i], &mut v[i]);
-            }
-        }
-    }
-}
-
-#[inline(always)]
-fn adam_bf16_body(
-    k: &AdamStep,
-    p: &mut [f32],
-    g: &[u16],
-    m: &mut [f32],
-    v: &mut [f32],
-    low: Option<&mut [u16]>,
-) {
-    let n = p.len();
-    let (g, m, v) = (&g[..n], &mut m[..n], &mut v[..n]);
-    match low {
-        Some(low) => {
-            let low = &mut low[..n];
-            for i in 0..n {
-                adam_one(k, &mut p[i], bf16_value(g[i]), &mut m[i], &mut v[i]);
-                low[i] = bf16_bits(p[i]);
-            }
-        }
-        None => {
-            for i in 0..n {
-                adam_one(k, &mut p[i], bf16_value(g[i]), &mut m[i], &mut v[i]);
+                adam_one(k, &mut p[i], g[i].get(), &mut m[i], &mut v[i]);
             }
         }
     }
@@ -119,13 +92,6 @@ fn lerp_body(t: &mut [f32], s: &[f32], w: f32) {
         for (t, s) in t.iter_mut().zip(s) {
             *t = *s - (*s - *t) * (1.0 - w);
         }
-    }
-}
-
-#[inline(always)]
-fn to_bf16_body(src: &[f32], dst: &mut [u16]) {
-    for (d, s) in dst.iter_mut().zip(src) {
-        *d = bf16_bits(*s);
     }
 }
 
@@ -157,10 +123,9 @@ macro_rules! multiversion {
     };
 }
 
-multiversion!(adam_f32(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], low: Option<&mut [u16]>) => adam_f32_body);
-multiversion!(adam_bf16(k: &AdamStep, p: &mut [f32], g: &[u16], m: &mut [f32], v: &mut [f32], low: Option<&mut [u16]>) => adam_bf16_body);
+multiversion!(adam_f32(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], low: Option<&mut [Bf16]>) => adam_body::<f32>);
+multiversion!(adam_bf16(k: &AdamStep, p: &mut [f32], g: &[Bf16], m: &mut [f32], v: &mut [f32], low: Option<&mut [Bf16]>) => adam_body::<Bf16>);
 multiversion!(lerp(t: &mut [f32], s: &[f32], w: f32) => lerp_body);
-multiversion!(to_bf16(src: &[f32], dst: &mut [u16]) => to_bf16_body);
 
 /// An element type of the activation kernels: `f32`, or bf16 bits.
 pub(crate) trait Elem: Copy {
@@ -289,32 +254,6 @@ impl Act for Bf16 {
     }
 }
 
-impl AdamStep {
-    /// One entry with an `f32` gradient; `low`: its bf16 copy, rewritten.
-    pub(crate) fn run_f32(
-        &self,
-        p: &mut [f32],
-        g: &[f32],
-        m: &mut [f32],
-        v: &mut [f32],
-        low: Option<&mut [u16]>,
-    ) {
-        adam_f32(self, p, g, m, v, low);
-    }
-
-    /// One entry with a `bf16` gradient.
-    pub(crate) fn run_bf16(
-        &self,
-        p: &mut [f32],
-        g: &[u16],
-        m: &mut [f32],
-        v: &mut [f32],
-        low: Option<&mut [u16]>,
-    ) {
-        adam_bf16(self, p, g, m, v, low);
-    }
-}
-
 fn check(t: &tch::Tensor, kind: tch::Kind, n: usize) {
     assert!(
         t.device() == tch::Device::Cpu && t.kind() == kind && t.is_contiguous() && t.numel() >= n,
@@ -325,54 +264,24 @@ fn check(t: &tch::Tensor, kind: tch::Kind, n: usize) {
     );
 }
 
-/// The first `n` elements of a contiguous CPU `f32` tensor.
-///
-/// # Safety
-/// No other live reference may write to the tensor's memory while the slice lives.
-pub(crate) unsafe fn slice_f32(t: &tch::Tensor, n: usize) -> &[f32] {
-    check(t, tch::Kind::Float, n);
-    // SAFETY: checked above: CPU, f32, contiguous, at least n elements.
-    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, n) }
-}
-
-/// As [`slice_f32`], writable.
-///
-/// # Safety
-/// No other live reference may read or write the tensor's memory while the slice lives.
-pub(crate) unsafe fn slice_f32_mut(t: &mut tch::Tensor, n: usize) -> &mut [f32] {
-    check(t, tch::Kind::Float, n);
-    // SAFETY: as above; exclusive by the caller's contract.
-    unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, n) }
-}
-
-/// The first `n` elements of a contiguous CPU `bf16` tensor, as bits.
-///
-/// # Safety
-/// As [`slice_f32`].
-pub(crate) unsafe fn slice_bf16(t: &tch::Tensor, n: usize) -> &[u16] {
-    check(t, tch::Kind::BFloat16, n);
-    // SAFETY: as above.
-    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const u16, n) }
-}
-
-/// As [`slice_bf16`], writable.
-///
-/// # Safety
-/// As [`slice_f32_mut`].
-pub(crate) unsafe fn slice_bf16_mut(t: &mut tch::Tensor, n: usize) -> &mut [u16] {
-    check(t, tch::Kind::BFloat16, n);
-    // SAFETY: as above.
-    unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut u16, n) }
-}
-
 /// The first `n` elements of a contiguous CPU tensor of `T`'s kind.
 ///
 /// # Safety
-/// As [`slice_f32`].
+/// No other live reference may write to the tensor's memory while the slice lives.
 pub(crate) unsafe fn slice_elem<T: Elem>(t: &tch::Tensor, n: usize) -> &[T] {
     check(t, T::KIND, n);
     // SAFETY: checked above; `T` is `f32` or a `repr(transparent)` u16 of bf16 bits.
     unsafe { std::slice::from_raw_parts(t.data_ptr() as *const T, n) }
+}
+
+/// As [`slice_elem`], writable.
+///
+/// # Safety
+/// No other live reference may read or write the tensor's memory while the slice lives.
+pub(crate) unsafe fn slice_elem_mut<T: Elem>(t: &mut tch::Tensor, n: usize) -> &mut [T] {
+    check(t, T::KIND, n);
+    // SAFETY: as above; exclusive by the caller's contract.
+    unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut T, n) }
 }
 
 #[cfg(test)]
@@ -394,14 +303,14 @@ mod tests {
             .collect();
         let t = tch::Tensor::from_slice(&values).to_kind(tch::Kind::BFloat16);
         // SAFETY: a fresh contiguous CPU bf16 tensor.
-        let theirs = unsafe { slice_bf16(&t, values.len()) }.to_vec();
-        let mut ours = vec![0u16; values.len()];
-        to_bf16(&values, &mut ours);
+        let theirs = unsafe { slice_elem::<Bf16>(&t, values.len()) }.to_vec();
+        let mut ours = vec![Bf16::default(); values.len()];
+        cast_bf16(&values, &mut ours);
         assert_eq!(ours, theirs);
-        assert!(bf16_value(bf16_bits(f32::NAN)).is_nan());
+        assert!(Bf16::put(f32::NAN).get().is_nan());
         for (v, h) in values.iter().zip(&ours) {
             if v.is_finite() {
-                assert!((bf16_value(*h) - v).abs() <= v.abs() / 256.0);
+                assert!((h.get() - v).abs() <= v.abs() / 256.0);
             }
         }
     }

@@ -56,6 +56,15 @@ impl Linear {
     }
 }
 
+/// `[input, hidden…, output]`: the widths an MLP's layers go between.
+fn widths(input: i64, hidden: &[i64], output: i64) -> Vec<i64> {
+    let mut w = Vec::with_capacity(hidden.len() + 2);
+    w.push(input);
+    w.extend_from_slice(hidden);
+    w.push(output);
+    w
+}
+
 /// ReLU MLP; no activation after the last layer. `f32` in, `f32` out.
 #[derive(Debug)]
 pub struct Mlp {
@@ -73,10 +82,7 @@ impl Mlp {
         output: i64,
         low: bool,
     ) -> Self {
-        let mut dims = vec![input];
-        dims.extend_from_slice(hidden);
-        dims.push(output);
-        let layers = dims
+        let layers = widths(input, hidden, output)
             .windows(2)
             .enumerate()
             .map(|(i, d)| Linear::new(b, &format!("{path}/l{i}"), d[0], d[1], low))
@@ -125,10 +131,7 @@ impl EnsembleMlp {
         output: i64,
         low: bool,
     ) -> Self {
-        let mut dims = vec![input];
-        dims.extend_from_slice(hidden);
-        dims.push(output);
-        let layers = dims
+        let layers = widths(input, hidden, output)
             .windows(2)
             .enumerate()
             .map(|(i, d)| {

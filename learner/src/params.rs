@@ -334,7 +334,7 @@ impl ParamSet {
         // SAFETY: the flat buffer is this set's own contiguous CPU f32 tensor; it is
         // written only through `&mut self` (Adam, soft update, load), which the borrow
         // of `self` excludes while the slice lives.
-        unsafe { kernels::slice_f32(&self.master, self.master.numel()) }
+        unsafe { kernels::slice_elem::<f32>(&self.master, self.master.numel()) }
     }
 
     /// The bf16 copy as one slice (covering the low parameters, at their master
@@ -342,7 +342,7 @@ impl ParamSet {
     pub(crate) fn shadow_slice(&self) -> &[kernels::Bf16] {
         match &self.shadow {
             // SAFETY: as for `master_slice`.
-            Some(s) => unsafe { kernels::slice_elem(s, self.low_numel) },
+            Some(s) => unsafe { kernels::slice_elem::<kernels::Bf16>(s, self.low_numel) },
             None => &[],
         }
     }
@@ -473,11 +473,11 @@ impl ParamSet {
                 // that this set owns; no graph holding them is alive between steps.
                 let (master, shadow) = unsafe {
                     (
-                        kernels::slice_f32(&self.master, self.low_numel),
-                        kernels::slice_bf16_mut(shadow, self.low_numel),
+                        kernels::slice_elem::<f32>(&self.master, self.low_numel),
+                        kernels::slice_elem_mut::<kernels::Bf16>(shadow, self.low_numel),
                     )
                 };
-                kernels::to_bf16(master, shadow);
+                kernels::cast_bf16(master, shadow);
             } else {
                 tch::no_grad(|| {
                     shadow.copy_(&self.master.narrow(0, 0, self.low_numel as i64));
@@ -499,8 +499,8 @@ impl ParamSet {
             // SAFETY: contiguous CPU f32 buffers owned by the two sets (distinct).
             let (target, src) = unsafe {
                 (
-                    kernels::slice_f32_mut(&mut self.master, n),
-                    kernels::slice_f32(&source.master, n),
+                    kernels::slice_elem_mut::<f32>(&mut self.master, n),
+                    kernels::slice_elem::<f32>(&source.master, n),
                 )
             };
             kernels::lerp(target, src, tau as f32);
@@ -583,54 +583,32 @@ impl Adam {
         let bc2 = 1.0 - self.beta2.powi(self.step as i32);
         if !set.tensor_ops {
             let k = self.kernel_step(bc1, bc2);
-            let total = set.numel();
-            // SAFETY: master, m and v are distinct contiguous CPU f32 tensors of
-            // `total` elements; the shadow is a distinct bf16 one; every gradient
-            // is a contiguous CPU tensor of its entry's size (checked below).
-            let (p, m, v) = unsafe {
-                (
-                    kernels::slice_f32_mut(&mut set.master, total),
-                    kernels::slice_f32_mut(&mut self.m, total),
-                    kernels::slice_f32_mut(&mut self.v, total),
-                )
-            };
-            let mut shadow = set
-                .shadow
-                .as_mut()
-                .map(|s| unsafe { kernels::slice_bf16_mut(s, set.low_numel) });
-            for (e, g) in set.entries.iter().zip(grads) {
-                let r = e.offset..e.offset + e.numel;
-                let low = shadow
-                    .as_deref_mut()
-                    .filter(|_| e.low)
-                    .map(|s| &mut s[r.clone()]);
+            let entries: Vec<(usize, usize, bool)> = set
+                .entries
+                .iter()
+                .map(|e| (e.offset, e.numel, e.low))
+                .collect();
+            let (p, m, v, shadow) = cpu_slices(&mut self.m, &mut self.v, set);
+            for ((offset, numel, low), g) in entries.into_iter().zip(grads) {
+                let r = offset..offset + numel;
+                let low = low.then(|| &mut shadow[r.clone()]);
+                let (p, m, v) = (&mut p[r.clone()], &mut m[r.clone()], &mut v[r.clone()]);
                 let g = if g.defined() {
                     g.contiguous()
                 } else {
-                    Tensor::zeros([e.numel as i64], (Kind::Float, Device::Cpu))
+                    Tensor::zeros([numel as i64], (Kind::Float, Device::Cpu))
                 };
-                assert_eq!(g.numel(), e.numel, "invariant: a gradient per entry");
+                assert_eq!(g.numel(), numel, "invariant: a gradient per entry");
+                // SAFETY: a contiguous CPU tensor of the entry's size, of the kind read.
                 match g.kind() {
                     Kind::BFloat16 => {
-                        let gs = unsafe { kernels::slice_bf16(&g, e.numel) };
-                        k.run_bf16(
-                            &mut p[r.clone()],
-                            gs,
-                            &mut m[r.clone()],
-                            &mut v[r.clone()],
-                            low,
-                        );
+                        let gs = unsafe { kernels::slice_elem::<kernels::Bf16>(&g, numel) };
+                        kernels::adam_bf16(&k, p, gs, m, v, low);
                     }
                     _ => {
                         let g = g.to_kind(Kind::Float);
-                        let gs = unsafe { kernels::slice_f32(&g, e.numel) };
-                        k.run_f32(
-                            &mut p[r.clone()],
-                            gs,
-                            &mut m[r.clone()],
-                            &mut v[r.clone()],
-                            low,
-                        );
+                        let gs = unsafe { kernels::slice_elem::<f32>(&g, numel) };
+                        kernels::adam_f32(&k, p, gs, m, v, low);
                     }
                 }
             }
@@ -672,37 +650,13 @@ impl Adam {
         let bc1 = 1.0 - self.beta1.powi(self.step as i32);
         let bc2 = 1.0 - self.beta2.powi(self.step as i32);
         let k = self.kernel_step(bc1, bc2);
-        let total = set.numel();
-        // SAFETY: as in `step`: distinct contiguous CPU buffers of the set's size.
-        let (p, m, v) = unsafe {
-            (
-                kernels::slice_f32_mut(&mut set.master, total),
-                kernels::slice_f32_mut(&mut self.m, total),
-                kernels::slice_f32_mut(&mut self.v, total),
-            )
-        };
         let low = set.low_numel;
-        match set.shadow.as_mut() {
-            Some(s) => {
-                // SAFETY: the set's own bf16 buffer.
-                let shadow = unsafe { kernels::slice_bf16_mut(s, low) };
-                k.run_f32(
-                    &mut p[..low],
-                    &grad[..low],
-                    &mut m[..low],
-                    &mut v[..low],
-                    Some(shadow),
-                );
-                k.run_f32(
-                    &mut p[low..],
-                    &grad[low..],
-                    &mut m[low..],
-                    &mut v[low..],
-                    None,
-                );
-            }
-            None => k.run_f32(p, grad, m, v, None),
-        }
+        let (p, m, v, shadow) = cpu_slices(&mut self.m, &mut self.v, set);
+        let (p, p_rest) = p.split_at_mut(low);
+        let (m, m_rest) = m.split_at_mut(low);
+        let (v, v_rest) = v.split_at_mut(low);
+        kernels::adam_f32(&k, p, &grad[..low], m, v, Some(shadow));
+        kernels::adam_f32(&k, p_rest, &grad[low..], m_rest, v_rest, None);
     }
 
     /// The state as named tensors (`<prefix>.m/<param>`, `<prefix>.v/<param>`,
@@ -751,6 +705,35 @@ impl Adam {
         });
         self.step = step;
         Ok(())
+    }
+}
+
+/// The flat buffers a fused CPU step works on: the set's masters, the moments `m`, `v`,
+/// and the bf16 copy (empty without one).
+fn cpu_slices<'a>(
+    m: &'a mut Tensor,
+    v: &'a mut Tensor,
+    set: &'a mut ParamSet,
+) -> (
+    &'a mut [f32],
+    &'a mut [f32],
+    &'a mut [f32],
+    &'a mut [kernels::Bf16],
+) {
+    let total = set.numel();
+    // SAFETY: the masters, `m` and `v` are distinct contiguous CPU f32 tensors of
+    // `total` elements (made so by `ParamBuilder::build` and `Adam::new`), the copy a
+    // distinct bf16 one; the borrows of `set` and the moments keep anyone else out.
+    unsafe {
+        (
+            kernels::slice_elem_mut::<f32>(&mut set.master, total),
+            kernels::slice_elem_mut::<f32>(m, total),
+            kernels::slice_elem_mut::<f32>(v, total),
+            match set.shadow.as_mut() {
+                Some(s) => kernels::slice_elem_mut::<kernels::Bf16>(s, set.low_numel),
+                None => &mut [],
+            },
+        )
     }
 }
 
