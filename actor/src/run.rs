@@ -101,6 +101,9 @@ pub struct ActorReport {
     pub lost_records: u64,
     /// The learner said the run is over.
     pub run_finished: bool,
+    /// Seconds spent stepping: from the first step after the first connection (envs
+    /// and policy built) to the end, reconnections included.
+    pub stepping_seconds: f64,
 }
 
 /// Why an actor stopped short.
@@ -157,6 +160,7 @@ pub fn run<L: SnapshotLoader>(
     let mut backoff = Duration::from_millis(100);
     let mut away_since = Instant::now();
     let mut batch_seq = 0u64;
+    let mut stepping_since: Option<Instant> = None;
     'connect: while !opts.stop.is_cancelled() {
         let connected = transport::connect(&opts.learner, opts.actor_id, opts.token.as_deref());
         let mut link: Box<dyn ActorLink> = match connected {
@@ -236,6 +240,7 @@ pub fn run<L: SnapshotLoader>(
             }
         }
         report.versions.push(first.version);
+        stepping_since.get_or_insert_with(Instant::now);
         let r = running.as_mut().expect("invariant: set above");
         let mut pending: Vec<delayrl_common::record::StepRecord> = Vec::new();
         loop {
@@ -310,6 +315,9 @@ pub fn run<L: SnapshotLoader>(
                 break 'connect;
             }
         }
+    }
+    if let Some(t) = stepping_since {
+        report.stepping_seconds = t.elapsed().as_secs_f64();
     }
     Ok(report)
 }

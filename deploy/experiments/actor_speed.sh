@@ -24,12 +24,13 @@ for m in 1 4 16; do
     --set eval_every=100000000 > "$dir/serve.out" 2> "$dir/serve.err" &
   learner=$!
   until grep -q "listening on shm" "$dir/serve.out" 2>/dev/null; do sleep 0.2; done
-  "$bin/delayrl-actor" --learner "shm://$run_id" --actor-id 1 --envs "$m" --max-steps "$steps" > "$dir/actor.json" 2>/dev/null
+  "$bin/delayrl-actor" --learner "shm://$run_id" --actor-id 1 --envs "$m" --max-steps "$steps" ${ACTOR_ARGS:-} > "$dir/actor.json" 2>/dev/null
   kill -TERM "$learner"; wait "$learner" || true
   python3 - "$m" "$dir/actor.json" <<'PY'
 import json, sys
 m, r = int(sys.argv[1]), json.load(open(sys.argv[2]))
-print(f"M = {m:2}: {r['env_steps'] / r['seconds']:.0f} env steps/s (one actor process)")
+rate = r['env_steps'] / r['stepping_seconds'] if 'stepping_seconds' in r else float('nan')
+print(f"M = {m:2}: {rate:.0f} env steps/s stepping, {r['env_steps'] / r['seconds']:.0f} counting start-up (one actor process)")
 PY
   rm -rf "$dir"
 done

@@ -267,6 +267,8 @@ pub fn run_actor(args: ActorArgs) -> Result<(), CliError> {
             "lost_records": report.lost_records,
             "run_finished": report.run_finished,
             "seconds": started.elapsed().as_secs_f64(),
+            "stepping_seconds": report.stepping_seconds,
+            "env_steps_per_s": report.env_steps as f64 / report.stepping_seconds.max(1e-9),
         })
     );
     Ok(())
