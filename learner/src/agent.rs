@@ -304,6 +304,8 @@ struct Step<'a> {
     reward: &'a Tensor,
     not_done: &'a Tensor,
     alpha: Option<&'a Tensor>,
+    /// The update's noise, in the order it is used.
+    noise: &'a [Tensor],
     actor_due: bool,
 }
 
@@ -370,8 +372,7 @@ impl Agent {
     pub fn new(cfg: AgentConfig, dims: Dims, action_space: &BoxSpace, seed: u64) -> Self {
         // libtorch's generator is global: hold it while the weights are drawn, so
         // agents built on other threads at the same time do not interleave draws.
-        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-        let _guard = INIT.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let _guard = crate::params::init_lock();
         tch::manual_seed(seed as i64);
         let (device, precision) = (cfg.device, cfg.precision);
 
@@ -381,19 +382,14 @@ impl Agent {
         let actor = ab.build(device, precision, true);
         let actor_target = match cfg.algo {
             Algo::Sac => None,
-            Algo::Td3 | Algo::Ddpg => {
-                let mut t = actor_builder.clone().build(device, precision, false);
-                t.copy_from(&actor);
-                Some(t)
-            }
+            Algo::Td3 | Algo::Ddpg => Some(actor_builder.clone().build_copy(&actor, device, false)),
         };
         let members = if cfg.algo == Algo::Ddpg { 1 } else { 2 };
         let mut cb = ParamBuilder::new();
         let critic_net = CriticNet::new(&mut cb, &cfg, dims, members);
         let critic_target_builder = cb.clone();
         let critic = cb.build(device, precision, true);
-        let mut critic_target = critic_target_builder.build(device, precision, false);
-        critic_target.copy_from(&critic);
+        let critic_target = critic_target_builder.build_copy(&critic, device, false);
 
         let mut alpha_b = ParamBuilder::new();
         let log_alpha = alpha_b.add(
@@ -555,7 +551,10 @@ impl Agent {
     /// Packs a batch into one host buffer (actions normalised, delays scaled), moves
     /// it to the device as one tensor, and cuts it into the inputs of the current and
     /// next decisions, the action, the reward and `1 − terminated`.
-    fn batch_tensors(&mut self, b: &Batch) -> (Inputs, Inputs, Tensor, Tensor, Tensor) {
+    fn batch_tensors(
+        &mut self,
+        b: &Batch,
+    ) -> (Inputs, Inputs, Tensor, Tensor, Tensor, Vec<Tensor>) {
         let n = b.size as i64;
         let Dims {
             obs,
@@ -584,6 +583,18 @@ impl Agent {
         push_mapped(&mut s, &b.window_actions, norm);
         s.extend_from_slice(&b.next_window_seen);
         push_mapped(&mut s, &b.next_window_actions, norm);
+        // The update's noise, drawn in the order it is used (SAC: the target's action,
+        // then the actor's; TD3: the target smoothing), travels with the batch: one
+        // transfer per update.
+        let draws = match self.cfg.algo {
+            Algo::Sac => 2,
+            Algo::Td3 => 1,
+            Algo::Ddpg => 0,
+        };
+        {
+            let mut rng = self.rng.borrow_mut();
+            s.extend((0..draws * b.size * a).map(|_| rng.sample::<f32, _>(StandardNormal)));
+        }
         let flat = Tensor::from_slice(&s).to_device(self.cfg.device);
         self.staging = s;
         let mut c = Cutter { flat: &flat, at: 0 };
@@ -599,6 +610,7 @@ impl Agent {
         let not_done = c.take(&[n, 1]);
         let (ws, wa) = (c.take(&[n, w, obs]), c.take(&[n, w, action]));
         let (nws, nwa) = (c.take(&[n, w, obs]), c.take(&[n, w, action]));
+        let noise: Vec<Tensor> = (0..draws).map(|_| c.take(&[n, action])).collect();
         let cur = Inputs {
             state,
             seen,
@@ -615,7 +627,7 @@ impl Agent {
             window_seen: nws,
             window_actions: nwa,
         };
-        (cur, nxt, act, reward, not_done)
+        (cur, nxt, act, reward, not_done, noise)
     }
 
     /// Policy inputs as CPU tensors (actions normalised, delays scaled).
@@ -658,12 +670,15 @@ impl Agent {
         }
     }
 
-    /// Normalised action, its log-probability (SAC) and the auxiliary reconstruction.
+    /// Normalised action, its log-probability (SAC) and the auxiliary reconstruction;
+    /// the noise of a sampled action is `noise` when given (drawn with the batch),
+    /// else drawn now.
     fn sample(
         &self,
         w: Weights<'_>,
         x: &Inputs,
         deterministic: bool,
+        noise: Option<&Tensor>,
     ) -> (Tensor, Tensor, Option<Tensor>) {
         let (out, recon) = self.actor_net.forward(w, x);
         let rows = x.seen.size()[0];
@@ -675,7 +690,7 @@ impl Agent {
                 if deterministic {
                     return (mean.tanh(), zeros(), recon);
                 }
-                let eps = self.randn_like(mean);
+                let eps = noise.map_or_else(|| self.randn_like(mean), Tensor::shallow_clone);
                 let u = mean + log_std.exp() * &eps;
                 let a = u.tanh();
                 let log_prob =
@@ -688,8 +703,12 @@ impl Agent {
                 if deterministic {
                     (a, zeros(), recon)
                 } else {
-                    let noise = self.randn_like(&a) * self.cfg.exploration_noise;
-                    ((a + noise).clamp(-1.0, 1.0), zeros(), recon)
+                    let eps = noise.map_or_else(|| self.randn_like(&a), Tensor::shallow_clone);
+                    (
+                        (a + eps * self.cfg.exploration_noise).clamp(-1.0, 1.0),
+                        zeros(),
+                        recon,
+                    )
                 }
             }
         }
@@ -706,7 +725,11 @@ impl Agent {
         let sac = self.cfg.algo == Algo::Sac;
         // Losses of this update only (0 where it computes none); α as it uses it.
         self.last = LossTensors::default();
-        self.last.alpha = sac.then(|| Scalar::Host(self.alpha()));
+        self.last.alpha = sac.then(|| match self.fast {
+            Some(_) => Scalar::Host(f64::from(self.alpha.master_slice()[0].exp())),
+            // A device scalar, read only when asked for (no synchronisation per update).
+            None => Scalar::Device(self.alpha.exact().get(self.log_alpha).exp().squeeze()),
+        });
         match self.fast.take() {
             Some(fast::FastPath::F32(mut w)) => {
                 self.update_fast(&mut w, b, actor_due);
@@ -717,7 +740,7 @@ impl Agent {
                 self.fast = Some(fast::FastPath::Bf16(w));
             }
             None => {
-                let (cur, nxt, action, reward, not_done) = self.batch_tensors(b);
+                let (cur, nxt, action, reward, not_done, noise) = self.batch_tensors(b);
                 let alpha = sac.then(|| self.alpha.exact().get(self.log_alpha).exp().detach());
                 self.mark("batch to device");
                 let step = Step {
@@ -727,6 +750,7 @@ impl Agent {
                     reward: &reward,
                     not_done: &not_done,
                     alpha: alpha.as_ref(),
+                    noise: &noise,
                     actor_due,
                 };
                 self.update_autograd(&step);
@@ -758,6 +782,7 @@ impl Agent {
             reward,
             not_done,
             alpha,
+            noise,
             actor_due,
         } = *st;
         let sac = self.cfg.algo == Algo::Sac;
@@ -765,7 +790,8 @@ impl Agent {
         let target = tch::no_grad(|| {
             let next_q = match self.cfg.algo {
                 Algo::Sac => {
-                    let (a2, logp2, _) = self.sample(self.actor.compute(), nxt, false);
+                    let (a2, logp2, _) =
+                        self.sample(self.actor.compute(), nxt, false, noise.first());
                     let q = self
                         .critic_net
                         .forward(self.critic_target.compute(), nxt, &a2)
@@ -777,8 +803,11 @@ impl Agent {
                         .actor_target
                         .as_ref()
                         .expect("invariant: TD3 has a target actor");
-                    let (a2, _, _) = self.sample(t.compute(), nxt, true);
-                    let noise = (self.randn_like(&a2) * self.cfg.target_noise)
+                    let (a2, _, _) = self.sample(t.compute(), nxt, true, None);
+                    let noise = (noise
+                        .first()
+                        .expect("invariant: TD3 draws its smoothing noise")
+                        * self.cfg.target_noise)
                         .clamp(-self.cfg.noise_clip, self.cfg.noise_clip);
                     let a2 = (a2 + noise).clamp(-1.0, 1.0);
                     self.critic_net
@@ -790,7 +819,7 @@ impl Agent {
                         .actor_target
                         .as_ref()
                         .expect("invariant: DDPG has a target actor");
-                    let (a2, _, _) = self.sample(t.compute(), nxt, true);
+                    let (a2, _, _) = self.sample(t.compute(), nxt, true, None);
                     self.critic_net
                         .first(self.critic_target.compute(), nxt, &a2)
                 }
@@ -813,7 +842,7 @@ impl Agent {
         self.last.q = Some(Scalar::Device(q.select(0, 0).mean(Kind::Float).detach()));
 
         if actor_due {
-            let (a_new, logp, recon) = self.sample(self.actor.compute(), cur, !sac);
+            let (a_new, logp, recon) = self.sample(self.actor.compute(), cur, !sac, noise.get(1));
             // Gradients flow through the critics to the action only: the backward
             // pass asks for the actor's leaves, so no critic weight gradient is made.
             let actor_loss = if sac {
@@ -940,15 +969,16 @@ impl Agent {
     fn refresh_mirror(&mut self) {
         let fresh = matches!(&self.mirror, Some((v, _)) if *v == self.version);
         if !fresh {
-            let mut m = match self.mirror.take() {
-                Some((_, m)) => m,
-                None => {
-                    self.actor_builder
-                        .clone()
-                        .build(Device::Cpu, self.actor.precision(), false)
+            let m = match self.mirror.take() {
+                Some((_, mut m)) => {
+                    m.copy_from(&self.actor);
+                    m
                 }
+                None => self
+                    .actor_builder
+                    .clone()
+                    .build_copy(&self.actor, Device::Cpu, false),
             };
-            m.copy_from(&self.actor);
             self.mirror = Some((self.version, m));
         }
     }
@@ -970,7 +1000,7 @@ impl Policy for Agent {
             (Some((_, m)), false) => m.exact(),
             _ => self.actor.exact(),
         };
-        let a = tch::no_grad(|| self.sample(weights, &x, deterministic).0);
+        let a = tch::no_grad(|| self.sample(weights, &x, deterministic, None).0);
         let flat: Vec<f32> =
             Vec::<f32>::try_from(a.flatten(0, -1)).expect("invariant: float tensor");
         let dim = self.dims.action as usize;

@@ -52,6 +52,13 @@ impl std::fmt::Display for Precision {
     }
 }
 
+/// Holds libtorch's global generator while weights are drawn: agents (or sets) built
+/// on other threads at the same time must not interleave their draws.
+pub(crate) fn init_lock() -> std::sync::MutexGuard<'static, ()> {
+    static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    INIT.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 /// A parameter of a [`ParamSet`] (an index; valid for every set built from the same
 /// builder sequence, e.g. a network and its target).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -129,6 +136,19 @@ impl ParamBuilder {
     /// weights on every device) and places them on `device`. `trainable`: the
     /// compute weights require grad.
     pub fn build(self, device: Device, precision: Precision, trainable: bool) -> ParamSet {
+        self.make(device, precision, trainable, true)
+    }
+
+    /// A set of these declarations holding a copy of `source`'s weights (a target, a
+    /// CPU copy): laid out as `source` (same precision), nothing drawn from the
+    /// generator.
+    pub fn build_copy(self, source: &ParamSet, device: Device, trainable: bool) -> ParamSet {
+        let mut set = self.make(device, source.precision(), trainable, false);
+        set.copy_from(source);
+        set
+    }
+
+    fn make(self, device: Device, precision: Precision, trainable: bool, draw: bool) -> ParamSet {
         let low_of = |s: &Spec| precision == Precision::Bf16 && s.low;
         // Layout: low parameters first (one contiguous range for the bf16 copy).
         let mut order: Vec<usize> = (0..self.specs.len()).collect();
@@ -165,7 +185,7 @@ impl ParamBuilder {
                 })
                 .collect::<Vec<_>>();
             tch::no_grad(|| {
-                for m in &members {
+                for m in members.iter().filter(|_| draw) {
                     let init = tch::nn::init::init(s.init, &m.shape, Device::Cpu);
                     master_cpu
                         .narrow(0, m.offset as i64, member as i64)
@@ -755,7 +775,12 @@ mod tests {
     use super::*;
 
     fn set(precision: Precision) -> (ParamSet, ParamId, ParamId, ParamId) {
-        tch::manual_seed(1);
+        seeded_set(precision, 1)
+    }
+
+    fn seeded_set(precision: Precision, seed: i64) -> (ParamSet, ParamId, ParamId, ParamId) {
+        let _guard = init_lock();
+        tch::manual_seed(seed);
         let mut b = ParamBuilder::new();
         let (w, bias) = linear_inits(3);
         let a = b.add("net/l0/weight", &[4, 3], w, true);
@@ -870,8 +895,7 @@ mod tests {
     fn soft_update_paths_agree_and_state_round_trips() {
         let (mut target, ..) = set(Precision::Bf16);
         let (source, ..) = {
-            tch::manual_seed(2);
-            let (s, a, c, st) = set(Precision::Bf16);
+            let (s, a, c, st) = seeded_set(Precision::Bf16, 2);
             tch::no_grad(|| {
                 let _ = s.flat().shallow_clone().g_add_scalar_(1.0);
             });
