@@ -6,8 +6,11 @@
 //!   actor-critic trainer (SAC, TD3, DDPG) on tch; parameters in flat buffers with fused
 //!   Adam, bf16 compute copies and batched twin critics.
 //! - [`hardware`]: the `device`, `precision` and `torch_threads` keys and their `auto`.
+//! - [`trainer`]: the training core both drivers share (agent, reconciler, replay, run log,
+//!   evaluation, checkpoints; the rate limiter and the policy-lag filter).
 //! - [`config`], [`train`]: the training run (config file + `--set` overrides, run directory,
-//!   metrics, checkpoints), with [`tensorboard`] event files and the [`plot`] of the curve.
+//!   metrics, checkpoints) and the one-process driver, with [`tensorboard`] event files and
+//!   the [`plot`] of the curve.
 //!
 //! Later: the learner process, transports and policy serving.
 
@@ -28,6 +31,7 @@ pub mod serve;
 pub mod snapshot;
 pub mod tensorboard;
 pub mod train;
+pub mod trainer;
 
 /// What the linked libtorch offers: the version tch was built for, whether CUDA is
 /// usable, and the number of intra-op threads.

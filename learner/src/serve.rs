@@ -19,7 +19,7 @@
 //! TensorBoard events, `learning_curve.png`, `checkpoints/`), evaluations included;
 //! a run stopped by its token (SIGINT/SIGTERM) writes a checkpoint before it returns.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::io::Write;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -35,15 +35,13 @@ use delayrl_common::transport::{
 };
 use delayrl_proto::v1;
 use prost::Message;
-use rand::SeedableRng;
-use rand_pcg::Pcg64;
 use tokio_util::sync::CancellationToken;
 
 use crate::config::TrainConfig;
-use crate::reconcile::{ReconciledStep, Reconciler};
-use crate::replay::Replay;
-use crate::snapshot::{SnapshotMeta, SnapshotPolicy, snapshot};
-use crate::train::{RunLog, RunState, TrainError, TrainOptions, TrainSummary, build_agent};
+use crate::reconcile::ReconciledStep;
+use crate::snapshot::SnapshotPolicy;
+use crate::train::{TrainError, TrainOptions, TrainSummary};
+use crate::trainer::{Admit, LagFilter, LagVerdict, Trainer};
 
 pub mod act;
 pub mod metrics;
@@ -223,24 +221,22 @@ pub fn transition_json(s: &ReconciledStep) -> String {
     .to_string()
 }
 
-/// The training thread's side of ingest: policy-lag filter, reconciler, replay.
+/// The training thread's side of ingest: the policy-lag filter, the dump, episode
+/// returns from the reconciled rewards, when each actor was last heard from.
 struct Intake {
-    reconciler: Reconciler,
-    replay: Replay,
+    lag: LagFilter,
     dump: Option<Dump>,
-    max_policy_lag: u64,
-    reconciled: Vec<ReconciledStep>,
-    train_returns: Vec<f64>,
     episode_returns: HashMap<EpisodeKey, f64>,
-    abandoned: HashSet<EpisodeKey>,
+    finished: Vec<f64>,
     last_seen: HashMap<u32, Instant>,
-    stale: u64,
-    /// Sum and count of the policy lag of the records taken since the last evaluation.
-    lag: (u64, u64),
 }
 
 impl Intake {
-    fn take(&mut self, b: Inbound, state: &mut RunState, version: u64) -> Result<(), TrainError> {
+    fn flush(&mut self) -> Result<(), TrainError> {
+        self.dump.as_mut().map_or(Ok(()), Dump::flush)
+    }
+
+    fn take(&mut self, b: Inbound, trainer: &mut Trainer, version: u64) -> Result<(), TrainError> {
         tracing::trace!(
             actor_id = b.actor_id,
             batch_seq = b.batch_seq,
@@ -256,165 +252,147 @@ impl Intake {
             ..b
         };
         for r in records {
-            if self.abandoned.contains(&r.key) {
-                self.stale += 1;
-                if r.is_final() {
-                    self.abandoned.remove(&r.key);
+            match self.lag.check(&r, version) {
+                LagVerdict::Keep => kept.records.push(r),
+                LagVerdict::Drop => {}
+                LagVerdict::Abandon => {
+                    trainer.abandon(&r.key);
+                    self.episode_returns.remove(&r.key);
                 }
-                continue;
             }
-            let lag = version.saturating_sub(r.policy_version);
-            if lag > self.max_policy_lag {
-                self.stale += 1;
-                self.reconciler.abandon(&r.key);
-                self.episode_returns.remove(&r.key);
-                if !r.is_final() {
-                    self.abandoned.insert(r.key);
-                }
-                continue;
-            }
-            if r.action.is_some() {
-                state.env_steps += 1;
-                self.lag.0 += lag;
-                self.lag.1 += 1;
-            }
-            kept.records.push(r);
         }
         if let Some(d) = self.dump.as_mut() {
             d.records(&kept)?;
         }
-        for r in kept.records {
-            self.reconciler.push(r, &mut self.reconciled);
-        }
-        for s in self.reconciled.drain(..) {
-            if let Some(d) = self.dump.as_mut() {
-                d.step(&s)?;
+        let (dump, returns, finished) = (
+            &mut self.dump,
+            &mut self.episode_returns,
+            &mut self.finished,
+        );
+        trainer.ingest(kept.records, &mut |s| {
+            if let Some(d) = dump.as_mut() {
+                d.step(s)?;
             }
-            let ret = self.episode_returns.entry(s.key).or_insert(0.0);
+            let ret = returns.entry(s.key).or_insert(0.0);
             *ret += s.reward;
             if s.is_final() {
-                self.train_returns.push(*ret);
-                state.episodes += 1;
-                self.episode_returns.remove(&s.key);
+                finished.push(*ret);
+                returns.remove(&s.key);
             }
-            self.replay.insert(&s);
+            Ok(())
+        })?;
+        for ret in self.finished.drain(..) {
+            trainer.episode_finished(ret);
         }
         Ok(())
     }
 }
 
-/// Serves a run until `total_steps` env steps are inserted or `stop` is cancelled.
-pub fn serve(
-    cfg: &TrainConfig,
-    run_dir: &Path,
-    mut opts: ServeOptions,
-) -> Result<TrainSummary, TrainError> {
-    let resolved = cfg.resolved(opts.local_actors)?;
-    let cfg = &resolved;
-    tch::set_num_threads(cfg.threads());
-    std::fs::create_dir_all(run_dir).map_err(|source| TrainError::Io {
-        path: run_dir.to_owned(),
-        source,
-    })?;
-    let config_path = run_dir.join("config.toml");
-    std::fs::write(&config_path, cfg.to_toml()).map_err(|source| TrainError::Io {
-        path: config_path.clone(),
-        source,
-    })?;
-    let mut agent = build_agent(cfg)?;
-    let mut state = RunState {
-        next_eval: cfg.eval_every.min(cfg.total_steps),
-        ..RunState::default()
-    };
-    if opts.train.resume {
-        state = crate::train::load_checkpoint(run_dir, &mut agent)?;
-        tracing::info!(
-            env_steps = state.env_steps,
-            "resumed from the latest checkpoint"
-        );
-    }
-    let probe = cfg.env.build(0)?;
-    let obs_dim = probe.observation_space().dim();
-    let action_space = probe.action_space().clone();
-    let action_dim = action_space.dim();
-    drop(probe);
+/// The transports a learner serves on, the policy store they publish from and the
+/// status board its gRPC services and `/metrics` read.
+struct Service {
+    endpoints: Vec<Box<dyn LearnerEndpoint>>,
+    store: Arc<PolicyStore>,
+    board: Arc<Board>,
+    counters: Arc<Counters>,
+    rx: crossbeam_channel::Receiver<Inbound>,
+    /// Cancelled at the end: ingest threads waiting for room in the queue give up.
+    closing: CancellationToken,
+    _metrics: tokio_util::sync::DropGuard,
+    ready: Ready,
+    last_maintain: Instant,
+    /// When the status was last refreshed, and the env steps and updates then.
+    rate: (Instant, u64, u64),
+}
 
-    let (tx, rx) = crossbeam_channel::bounded::<Inbound>(INGEST_QUEUE);
-    let counters = Arc::new(Counters::default());
-    let store = Arc::new(PolicyStore::default());
-    let hub = Hub {
-        spec: Arc::new(IngestSpec {
-            run_id: opts.run_id.clone(),
-            obs_dim,
-            action_dim,
-            max_delay: cfg.env.delay.max,
-            max_batch_bytes: MAX_BATCH_BYTES,
-        }),
-        tx,
-        counters: counters.clone(),
-        policies: store.clone(),
-        closed: CancellationToken::new(),
-    };
-    let board = Arc::new(Board {
-        status: Mutex::new(v1::StatusResponse {
-            run_id: opts.run_id.clone(),
-            ..Default::default()
-        }),
-        store: store.clone(),
-        seed: cfg.seed,
-        sessions: AtomicU64::new(0),
-    });
-
-    let mut version = 1u64;
-    let warmup_end = if opts.train.resume {
-        state.env_steps
-    } else {
-        cfg.warmup_steps
-    };
-    let make_snapshot = |agent: &crate::agent::Agent, version: u64, env_steps: u64| {
-        Arc::new(snapshot(
-            agent,
-            cfg,
-            SnapshotMeta {
-                run_id: &opts.run_id,
-                version,
-                env_steps,
-                warmup: env_steps < warmup_end,
-                action_space: &action_space,
-                obs_dim,
-            },
-        ))
-    };
-    let mut endpoints: Vec<Box<dyn LearnerEndpoint>> = Vec::new();
-    if opts.shm {
-        let limits = ShmLimits {
-            max_actors: (cfg.actors as usize).max(num_cores()).max(8) + 8,
-            buffer: SHM_BUFFER,
+impl Service {
+    /// Starts shared memory and gRPC (as `opts` asks) and the metrics listener.
+    fn start(t: &Trainer, opts: &ServeOptions) -> Result<Self, TrainError> {
+        let cfg = t.config();
+        let (tx, rx) = crossbeam_channel::bounded::<Inbound>(INGEST_QUEUE);
+        let counters = Arc::new(Counters::default());
+        let store = Arc::new(PolicyStore::default());
+        let hub = Hub {
+            spec: Arc::new(IngestSpec {
+                run_id: opts.run_id.clone(),
+                obs_dim: t.obs_dim(),
+                action_dim: t.action_space().dim(),
+                max_delay: cfg.env.delay.max,
+                max_batch_bytes: MAX_BATCH_BYTES,
+            }),
+            tx,
+            counters: counters.clone(),
+            policies: store.clone(),
+            closed: CancellationToken::new(),
         };
-        endpoints.push(Box::new(
-            ShmEndpoint::start(hub.clone(), limits).map_err(transport_err)?,
-        ));
+        let board = Arc::new(Board {
+            status: Mutex::new(v1::StatusResponse {
+                run_id: opts.run_id.clone(),
+                ..Default::default()
+            }),
+            store: store.clone(),
+            seed: cfg.seed,
+            sessions: AtomicU64::new(0),
+        });
+        let mut endpoints: Vec<Box<dyn LearnerEndpoint>> = Vec::new();
+        if opts.shm {
+            let limits = ShmLimits {
+                max_actors: (cfg.actors as usize).max(num_cores()).max(8) + 8,
+                buffer: SHM_BUFFER,
+            };
+            endpoints.push(Box::new(
+                ShmEndpoint::start(hub.clone(), limits).map_err(transport_err)?,
+            ));
+        }
+        let mut grpc = None;
+        if let Some(listen) = opts.listen {
+            let e = GrpcEndpoint::start_with_token(
+                hub.clone(),
+                listen,
+                board.clone(),
+                opts.token.as_deref(),
+            )
+            .map_err(transport_err)?;
+            grpc = Some(e.local_addr());
+            endpoints.push(Box::new(e));
+        }
+        let metrics_stop = CancellationToken::new();
+        let metrics = match opts.metrics {
+            Some(listen) => Some(
+                metrics::start(listen, board.clone(), metrics_stop.clone()).map_err(|source| {
+                    TrainError::Io {
+                        path: PathBuf::from(format!("metrics listener {listen}")),
+                        source,
+                    }
+                })?,
+            ),
+            None => None,
+        };
+        let now = Instant::now();
+        Ok(Self {
+            endpoints,
+            store,
+            board,
+            counters,
+            rx,
+            closing: hub.closed.clone(),
+            _metrics: metrics_stop.drop_guard(),
+            ready: Ready {
+                run_id: opts.run_id.clone(),
+                grpc,
+                metrics,
+                shm: opts.shm,
+            },
+            last_maintain: now,
+            rate: (now, t.state().env_steps, t.agent().updates()),
+        })
     }
-    let mut grpc_addr = None;
-    if let Some(listen) = opts.listen {
-        let e = GrpcEndpoint::start_with_token(
-            hub.clone(),
-            listen,
-            board.clone(),
-            opts.token.as_deref(),
-        )
-        .map_err(transport_err)?;
-        grpc_addr = Some(e.local_addr());
-        endpoints.push(Box::new(e));
-    }
-    let closing = hub.closed.clone();
-    drop(hub);
-    // Into the store (GetPolicy, Act, late gRPC watchers), then out on every transport.
-    let publish_all = |endpoints: &mut Vec<Box<dyn LearnerEndpoint>>,
-                       snap: &Arc<v1::PolicySnapshot>| {
-        store.put(snap.clone());
-        for e in endpoints.iter_mut() {
-            if let Err(err) = e.publish(snap) {
+
+    /// Into the store (GetPolicy, Act, late gRPC watchers), then out on every transport.
+    fn publish(&mut self, snap: Arc<v1::PolicySnapshot>) {
+        self.store.put(snap.clone());
+        for e in self.endpoints.iter_mut() {
+            if let Err(err) = e.publish(&snap) {
                 tracing::warn!(
                     "{}: publishing policy {} failed: {err}",
                     e.name(),
@@ -422,229 +400,164 @@ pub fn serve(
                 );
             }
         }
-    };
-    publish_all(
-        &mut endpoints,
-        &make_snapshot(&agent, version, state.env_steps),
-    );
-    let metrics_stop = CancellationToken::new();
-    let metrics_addr = match opts.metrics {
-        Some(listen) => Some(
-            metrics::start(listen, board.clone(), metrics_stop.clone()).map_err(|source| {
-                TrainError::Io {
-                    path: PathBuf::from(format!("metrics listener {listen}")),
-                    source,
-                }
-            })?,
-        ),
-        None => None,
-    };
-    let _metrics_guard = metrics_stop.drop_guard();
-    let ready = Ready {
-        run_id: opts.run_id.clone(),
-        grpc: grpc_addr,
-        metrics: metrics_addr,
-        shm: opts.shm,
-    };
+    }
+
+    /// Every 5 ms: the endpoints' housekeeping; every 250 ms: the status board.
+    fn maintain(&mut self, t: &Trainer, intake: &Intake, version: u64) {
+        if self.last_maintain.elapsed() < Duration::from_millis(5) {
+            return;
+        }
+        self.last_maintain = Instant::now();
+        for e in self.endpoints.iter_mut() {
+            if let Err(err) = e.maintain() {
+                tracing::warn!("{}: {err}", e.name());
+            }
+        }
+        if self.rate.0.elapsed() < Duration::from_millis(250) {
+            return;
+        }
+        let dt = self.rate.0.elapsed().as_secs_f64();
+        let (env_steps, updates) = (t.state().env_steps, t.agent().updates());
+        let mut st = self.board.status.lock().unwrap_or_else(|p| p.into_inner());
+        st.env_steps = env_steps;
+        st.updates = updates;
+        st.policy_version = version;
+        st.connected_actors = intake
+            .last_seen
+            .values()
+            .filter(|t| t.elapsed() < Duration::from_secs(10))
+            .count() as u32;
+        st.env_steps_per_s = (env_steps - self.rate.1) as f64 / dt;
+        st.updates_per_s = (updates - self.rate.2) as f64 / dt;
+        let rs = t.reconciler_stats();
+        let c = &self.counters;
+        st.counters = Some(v1::RecordCounters {
+            records: c.records.load(Ordering::Relaxed),
+            duplicates: rs.duplicates,
+            gaps: rs.gaps,
+            malformed: rs.malformed + c.malformed.load(Ordering::Relaxed),
+            stale: intake.lag.stale(),
+            rejected_batches: c.rejected_batches.load(Ordering::Relaxed),
+        });
+        self.rate = (Instant::now(), env_steps, updates);
+    }
+
+    /// Gives actors a moment to read the last snapshot, then closes every transport.
+    fn close(mut self) {
+        let linger = Instant::now();
+        while linger.elapsed() < Duration::from_millis(300) {
+            for e in self.endpoints.iter_mut() {
+                let _ = e.maintain();
+            }
+            while self.rx.try_recv().is_ok() {}
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        self.closing.cancel();
+    }
+}
+
+/// Serves a run until `total_steps` env steps are inserted or `stop` is cancelled:
+/// transports feeding the [`Trainer`], a snapshot at the warm-up's end and every
+/// `publish_every` updates, records taken as the [`crate::trainer::RateLimiter`] allows.
+pub fn serve(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    mut opts: ServeOptions,
+) -> Result<TrainSummary, TrainError> {
+    let mut t = Trainer::open(cfg, run_dir, &opts.train, opts.local_actors)?;
+    let cfg = t.config().clone();
+    let mut svc = Service::start(&t, &opts)?;
+    let mut version = 1u64;
+    svc.publish(Arc::new(t.snapshot(&opts.run_id, version)));
     tracing::info!(
-        run_id = %ready.run_id,
-        grpc = ?ready.grpc,
-        shm = ready.shm,
+        run_id = %svc.ready.run_id, grpc = ?svc.ready.grpc, shm = svc.ready.shm,
         env = %cfg.env.id, delay = %cfg.env.delay, method = %cfg.method, algo = %cfg.algo,
-        device = %cfg.device, precision = ?cfg.precision, torch_threads = cfg.threads(), fast_path = agent.fast(),
+        device = %cfg.device, precision = ?cfg.precision, torch_threads = cfg.threads(), fast_path = t.agent().fast(),
         "serving"
     );
     if let Some(cb) = opts.on_ready.take() {
-        cb(&ready);
+        cb(&svc.ready);
     }
-
-    let reconciler = Reconciler::new(obs_dim, action_dim, cfg.env.delay.max);
-    let replay = crate::train::replay_for(cfg, obs_dim, action_dim);
-    let mut log = RunLog::open(cfg, run_dir, &opts.train, &state)?;
-    let dump = if opts.dump {
-        Some(Dump::open(run_dir)?)
-    } else {
-        None
-    };
-    let mut rng = Pcg64::seed_from_u64(cfg.seed ^ 0x5EED);
     let mut intake = Intake {
-        reconciler,
-        replay,
-        dump,
-        max_policy_lag: cfg.max_policy_lag,
-        reconciled: Vec::new(),
-        train_returns: Vec::new(),
+        lag: LagFilter::new(cfg.max_policy_lag),
+        dump: opts.dump.then(|| Dump::open(run_dir)).transpose()?,
         episode_returns: HashMap::new(),
-        abandoned: HashSet::new(),
+        finished: Vec::new(),
         last_seen: HashMap::new(),
-        stale: 0,
-        lag: (0, 0),
     };
-    let mut batch = crate::replay::Batch::default();
-    let start_steps = state.env_steps;
-    let updates_at_start = agent.updates();
-    let mut last_publish_updates = agent.updates();
-    let mut warm = state.env_steps < warmup_end;
-    let mut last_maintain = Instant::now();
-    let mut rate = (Instant::now(), state.env_steps, agent.updates());
-    let mut learning_since: Option<(Instant, u64)> = None;
-
+    let mut last_publish = t.agent().updates();
+    let mut warm = t.warming_up();
     while !opts.stop.is_cancelled() {
-        if last_maintain.elapsed() >= Duration::from_millis(5) {
-            last_maintain = Instant::now();
-            for e in endpoints.iter_mut() {
-                if let Err(err) = e.maintain() {
-                    tracing::warn!("{}: {err}", e.name());
-                }
-            }
-            if rate.0.elapsed() >= Duration::from_millis(250) {
-                let dt = rate.0.elapsed().as_secs_f64();
-                let mut st = board.status.lock().unwrap_or_else(|p| p.into_inner());
-                st.env_steps = state.env_steps;
-                st.updates = agent.updates();
-                st.policy_version = version;
-                st.connected_actors = intake
-                    .last_seen
-                    .values()
-                    .filter(|t| t.elapsed() < Duration::from_secs(10))
-                    .count() as u32;
-                st.env_steps_per_s = (state.env_steps - rate.1) as f64 / dt;
-                st.updates_per_s = (agent.updates() - rate.2) as f64 / dt;
-                let rs = intake.reconciler.stats();
-                st.counters = Some(v1::RecordCounters {
-                    records: counters.records.load(Ordering::Relaxed),
-                    duplicates: rs.duplicates,
-                    gaps: rs.gaps,
-                    malformed: rs.malformed + counters.malformed.load(Ordering::Relaxed),
-                    stale: intake.stale,
-                    rejected_batches: counters.rejected_batches.load(Ordering::Relaxed),
-                });
-                rate = (Instant::now(), state.env_steps, agent.updates());
-            }
-        }
-        if warm && state.env_steps >= warmup_end {
+        svc.maintain(&t, &intake, version);
+        if warm && !t.warming_up() {
             warm = false;
-            learning_since = Some((Instant::now(), state.env_steps));
+            t.learning_started();
             version += 1;
-            let snap = make_snapshot(&agent, version, state.env_steps);
-            publish_all(&mut endpoints, &snap);
-            last_publish_updates = agent.updates();
+            svc.publish(Arc::new(t.snapshot(&opts.run_id, version)));
+            last_publish = t.agent().updates();
         }
-        let due = crate::train::updates_due(
-            cfg.update_ratio,
-            updates_at_start,
-            state.env_steps,
-            warmup_end.max(start_steps),
-        )
-        .unwrap_or(agent.updates());
-        let owed = due.saturating_sub(agent.updates());
-        let full = state.env_steps >= cfg.total_steps;
-        let mut updated = false;
-        if owed > 0
-            && intake
-                .replay
-                .sample_into(cfg.batch_size as usize, &mut rng, &mut batch)
-        {
-            agent.update(&batch);
-            updated = true;
-            if agent.updates() - last_publish_updates >= cfg.publish_every {
-                last_publish_updates = agent.updates();
-                version += 1;
-                let snap = make_snapshot(&agent, version, state.env_steps);
-                publish_all(&mut endpoints, &snap);
-            }
+        let (owed, all_in) = (t.owed(), t.all_in());
+        let updated = owed > 0 && t.update();
+        if updated && t.agent().updates() - last_publish >= cfg.publish_every {
+            last_publish = t.agent().updates();
+            version += 1;
+            svc.publish(Arc::new(t.snapshot(&opts.run_id, version)));
         }
-        if full || (updated && owed > cfg.rate_slack) {
-            // Owing too much (or all steps are in): take nothing, so actors wait.
-        } else if updated {
-            // One batch per update at most: what is owed stays near `rate_slack`.
-            if let Ok(b) = rx.try_recv() {
-                intake.take(b, &mut state, version)?;
-            }
-        } else {
-            match rx.recv_timeout(Duration::from_millis(5)) {
-                Ok(b) => intake.take(b, &mut state, version)?,
-                Err(crossbeam_channel::RecvTimeoutError::Timeout) => {}
+        let batch = match t.limiter().admit(owed, updated, all_in) {
+            Admit::Nothing => None,
+            Admit::One => svc.rx.try_recv().ok(),
+            Admit::Wait => match svc.rx.recv_timeout(Duration::from_millis(5)) {
+                Ok(b) => Some(b),
+                Err(crossbeam_channel::RecvTimeoutError::Timeout) => None,
                 Err(crossbeam_channel::RecvTimeoutError::Disconnected) => break,
-            }
+            },
+        };
+        if let Some(b) = batch {
+            intake.take(b, &mut t, version)?;
         }
-        log.progress(state.env_steps);
+        t.progress();
         // The run ends once every step is in and every update owed is done (or no
         // update is possible: too little data for a batch).
-        let at_end = full && (!updated || due <= agent.updates());
-        if (state.env_steps >= state.next_eval && state.env_steps < cfg.total_steps) || at_end {
-            let faults = intake.reconciler.stats();
-            let losses = agent.losses();
-            log.evaluation(
-                cfg,
-                &mut agent,
-                &mut state,
-                &intake.train_returns,
-                &losses,
-                faults.gaps + faults.duplicates + faults.malformed,
-            )?;
-            log.scalar("charts/policy_version", state.env_steps, version as f64)?;
-            log.scalar("charts/stale_records", state.env_steps, intake.stale as f64)?;
-            let (sum, n) = std::mem::take(&mut intake.lag);
-            let mean_lag = sum as f64 / n.max(1) as f64;
-            log.scalar("charts/policy_lag", state.env_steps, mean_lag)?;
+        let at_end = all_in && (!updated || owed <= 1);
+        if (t.eval_due() && !t.all_in()) || at_end {
+            t.evaluate()?;
+            t.scalar("charts/policy_version", version as f64)?;
+            t.scalar("charts/stale_records", intake.lag.stale() as f64)?;
+            let mean_lag = intake.lag.take_mean_lag();
+            t.scalar("charts/policy_lag", mean_lag)?;
             tracing::info!(
                 policy_lag = format!("{mean_lag:.1}"),
                 version,
                 "policy lag (versions, mean since the last evaluation)"
             );
-            if let Some(d) = intake.dump.as_mut() {
-                d.flush()?;
-            }
+            intake.flush()?;
             if at_end {
                 break;
             }
         }
     }
-    if opts.stop.is_cancelled() && state.env_steps > 0 {
+    if opts.stop.is_cancelled() && t.state().env_steps > 0 {
         // Stopped early (SIGINT/SIGTERM): keep what was learned; `--resume` continues.
-        let dir = crate::train::save_checkpoint(run_dir, &agent, &state)?;
-        tracing::info!(env_steps = state.env_steps, checkpoint = %dir.display(), "stopped; checkpoint written");
+        let dir = t.checkpoint()?;
+        tracing::info!(env_steps = t.state().env_steps, checkpoint = %dir.display(), "stopped; checkpoint written");
     }
     // The last snapshot tells actors the run is over.
     version += 1;
-    let mut last = (*make_snapshot(&agent, version, state.env_steps)).clone();
+    let mut last = t.snapshot(&opts.run_id, version);
     last.run_finished = true;
-    let last = Arc::new(last);
-    publish_all(&mut endpoints, &last);
-    if let Some(d) = intake.dump.as_mut() {
-        d.flush()?;
-    }
-    // Give actors a moment to read it before the transports close.
-    let linger = Instant::now();
-    while linger.elapsed() < Duration::from_millis(300) {
-        for e in endpoints.iter_mut() {
-            let _ = e.maintain();
-        }
-        while rx.try_recv().is_ok() {}
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    // Nothing more is taken: ingest threads waiting for room in the queue give up.
-    closing.cancel();
-    drop(endpoints);
-    let (rows, elapsed) = log.finish();
-    let learning_steps_per_s = learning_since.map_or(f64::NAN, |(t, at)| {
-        (state.env_steps - at) as f64 / t.elapsed().as_secs_f64().max(1e-9)
-    });
+    svc.publish(Arc::new(last));
+    intake.flush()?;
+    let rejected = svc.counters.rejected_batches.load(Ordering::Relaxed);
+    svc.close();
     tracing::info!(
-        env_steps = state.env_steps,
-        updates = agent.updates(),
+        env_steps = t.state().env_steps,
+        updates = t.agent().updates(),
         policy_version = version,
-        stale = intake.stale,
-        rejected_batches = counters.rejected_batches.load(Ordering::Relaxed),
+        stale = intake.lag.stale(),
+        rejected_batches = rejected,
         "run finished"
     );
-    Ok(TrainSummary {
-        rows,
-        env_steps_per_s: (state.env_steps - start_steps) as f64 / elapsed.max(1e-9),
-        learning_steps_per_s,
-        run_dir: run_dir.to_owned(),
-    })
+    Ok(t.finish())
 }
 
 /// Cores of this machine.

@@ -1,13 +1,13 @@
-//! The one-process training run: actor components stepping delayed vectorised envs,
-//! the reconciler, the replay buffer and the agent, joined by an in-process hand-off
-//! of records (the next issue puts the same pieces in separate processes).
+//! The run directory and the one-process training run.
 //!
-//! Each iteration: the actor acts on every env (uniform random actions during the
-//! warm-up, the policy after), its records go through the reconciler into the
-//! replay, and the agent makes as many updates as `update_ratio` × (env steps after
-//! warm-up) asks for. Every `eval_every` env steps: `eval_episodes` deterministic
-//! episodes under the same delay, a `metrics.csv` row, TensorBoard scalars, the
-//! learning curve, and a checkpoint (written to a temporary folder, then renamed).
+//! [`train`] drives the [`Trainer`] with an in-process actor component: each
+//! iteration the actor acts on every env (uniform random actions during the warm-up,
+//! the policy after), its records go through the reconciler into the replay, and the
+//! agent makes as many updates as `update_ratio` × (env steps after warm-up) asks
+//! for. Every `eval_every` env steps: `eval_episodes` deterministic episodes under the
+//! same delay, a `metrics.csv` row, TensorBoard scalars, the learning curve, and a
+//! checkpoint (written to a temporary folder, then renamed). This module also holds
+//! what both drivers write: [`RunLog`], checkpoints, [`evaluate`].
 //!
 //! The run directory:
 //!
@@ -26,16 +26,14 @@ use std::time::Instant;
 
 use delayrl_actor::{Actor, Policy};
 use delayrl_common::env::EnvError;
-use rand::SeedableRng;
-use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::{Agent, Losses};
 use crate::config::TrainConfig;
 use crate::nets::Dims;
-use crate::reconcile::Reconciler;
-use crate::replay::{Batch, Replay, ReplayConfig};
+use crate::replay::{Replay, ReplayConfig};
 use crate::tensorboard::EventWriter;
+use crate::trainer::Trainer;
 
 /// Errors of a training run.
 #[derive(Debug, thiserror::Error)]
@@ -193,19 +191,6 @@ pub fn evaluate(
     Ok((mean, std))
 }
 
-/// The gradient updates a run owes after `env_steps` inserted steps: `ratio` per step
-/// since `learning_from` (the end of the warm-up, or the step a resumed run started
-/// at), on top of `updates_at_start`; none during the warm-up.
-pub(crate) fn updates_due(
-    ratio: f64,
-    updates_at_start: u64,
-    env_steps: u64,
-    learning_from: u64,
-) -> Option<u64> {
-    (env_steps >= learning_from)
-        .then(|| updates_at_start + ((env_steps - learning_from) as f64 * ratio) as u64)
-}
-
 /// The replay buffer a run of `cfg` fills (capacity: at most the run's steps).
 pub fn replay_for(cfg: &TrainConfig, obs_dim: usize, action_dim: usize) -> Replay {
     Replay::new(ReplayConfig {
@@ -320,35 +305,19 @@ fn mean_last(returns: &[f64], n: usize) -> f64 {
     tail.iter().sum::<f64>() / tail.len() as f64
 }
 
-/// Runs a training run into `run_dir`.
+/// Runs a one-process training run into `run_dir`: an actor component feeding the
+/// [`Trainer`] (warm-up actions from the trainer's generator, then the policy), the
+/// owed updates after every step, an evaluation every `eval_every` env steps.
 pub fn train(
     cfg: &TrainConfig,
     run_dir: &Path,
     opts: &TrainOptions,
 ) -> Result<TrainSummary, TrainError> {
-    // Device, precision and threads made concrete once; config.toml records them, so
-    // the run is reproducible from its own config.
-    let cfg = &cfg.resolved(0)?;
-    tch::set_num_threads(cfg.threads());
-    fs::create_dir_all(run_dir).map_err(io_err(run_dir))?;
-    let config_path = run_dir.join("config.toml");
-    fs::write(&config_path, cfg.to_toml()).map_err(io_err(&config_path))?;
-
-    let mut agent = build_agent(cfg)?;
-    let mut state = RunState {
-        next_eval: cfg.eval_every.min(cfg.total_steps),
-        ..RunState::default()
-    };
-    if opts.resume {
-        state = load_checkpoint(run_dir, &mut agent)?;
-        tracing::info!(
-            env_steps = state.env_steps,
-            "resumed from the latest checkpoint"
-        );
-    }
+    let mut t = Trainer::open(cfg, run_dir, opts, 0)?;
+    let cfg = t.config().clone();
     let num_envs = cfg.num_envs as usize;
     // Env seeds of a resumed run move on, so it does not replay the same episodes.
-    let env_seed = cfg.seed.wrapping_add(state.env_steps);
+    let env_seed = cfg.seed.wrapping_add(t.state().env_steps);
     let mut actor = Actor::new(
         0,
         &cfg.env,
@@ -358,95 +327,31 @@ pub fn train(
         cfg.window_len(),
     )?;
     let (obs_dim, action_dim) = (actor.obs_dim(), actor.action_dim());
-    let action_space = actor
-        .envs()
-        .env(0)
-        .expect("invariant: num_envs ≥ 1 (validated)")
-        .action_space()
-        .clone();
-    let mut reconciler = Reconciler::new(obs_dim, action_dim, cfg.env.delay.max);
-    let mut replay = replay_for(cfg, obs_dim, action_dim);
-    let capacity = replay.config().capacity;
     tracing::info!(
         env = %cfg.env.id, delay = %cfg.env.delay, method = %cfg.method, algo = %cfg.algo,
-        history = cfg.history_len(), replay_mib = capacity * Replay::bytes_per_step(obs_dim, action_dim) / (1 << 20),
-        device = %cfg.device, precision = ?cfg.precision, torch_threads = cfg.threads(), fast_path = agent.fast(),
+        history = cfg.history_len(), replay_mib = t.replay().config().capacity * Replay::bytes_per_step(obs_dim, action_dim) / (1 << 20),
+        device = %cfg.device, precision = ?cfg.precision, torch_threads = cfg.threads(), fast_path = t.agent().fast(),
         "training"
     );
-
-    let mut log = RunLog::open(cfg, run_dir, opts, &state)?;
-
-    let mut rng = Pcg64::seed_from_u64(cfg.seed ^ 0x5EED);
-    let mut reconciled = Vec::new();
-    let mut batch = Batch::default();
-    let mut train_returns = Vec::new();
-    let start_steps = state.env_steps;
-    let updates_at_start = agent.updates();
-    let warmup_end = if opts.resume {
-        state.env_steps
-    } else {
-        cfg.warmup_steps
-    };
-    let mut learning_since: Option<(Instant, u64)> = None;
-    while state.env_steps < cfg.total_steps {
-        if learning_since.is_none() && state.env_steps >= warmup_end {
-            learning_since = Some((Instant::now(), state.env_steps));
-        }
-        let actions = if state.env_steps < warmup_end {
-            (0..num_envs)
-                .flat_map(|_| action_space.sample(&mut rng))
-                .collect()
+    while !t.all_in() {
+        t.learning_started();
+        let actions = if t.warming_up() {
+            t.random_actions(num_envs)
         } else {
-            agent.act(&actor.inputs(), false)
+            t.agent_mut().act(&actor.inputs(), false)
         };
-        let out = actor.step(&actions, agent.version())?;
-        for record in out.records {
-            reconciler.push(record, &mut reconciled);
+        let out = actor.step(&actions, t.agent().version())?;
+        t.ingest(out.records, &mut |_| Ok(()))?;
+        for e in &out.finished {
+            t.episode_finished(e.ret);
         }
-        for step in reconciled.drain(..) {
-            replay.insert(&step);
-        }
-        train_returns.extend(out.finished.iter().map(|e| e.ret));
-        state.episodes += out.finished.len() as u64;
-        state.env_steps += num_envs as u64;
-
-        if let Some(due) = updates_due(
-            cfg.update_ratio,
-            updates_at_start,
-            state.env_steps,
-            warmup_end.max(start_steps),
-        ) {
-            while agent.updates() < due {
-                if !replay.sample_into(cfg.batch_size as usize, &mut rng, &mut batch) {
-                    break;
-                }
-                agent.update(&batch);
-            }
-        }
-        log.progress(state.env_steps);
-        if state.env_steps >= state.next_eval || state.env_steps >= cfg.total_steps {
-            let faults = reconciler.stats();
-            let losses = agent.losses();
-            log.evaluation(
-                cfg,
-                &mut agent,
-                &mut state,
-                &train_returns,
-                &losses,
-                faults.gaps + faults.duplicates + faults.malformed,
-            )?;
+        t.catch_up();
+        t.progress();
+        if t.eval_due() || t.all_in() {
+            t.evaluate()?;
         }
     }
-    let (rows, elapsed) = log.finish();
-    let learning_steps_per_s = learning_since.map_or(f64::NAN, |(t, at)| {
-        (state.env_steps - at) as f64 / t.elapsed().as_secs_f64().max(1e-9)
-    });
-    Ok(TrainSummary {
-        rows,
-        env_steps_per_s: (state.env_steps - start_steps) as f64 / elapsed.max(1e-9),
-        learning_steps_per_s,
-        run_dir: run_dir.to_owned(),
-    })
+    Ok(t.finish())
 }
 
 /// The files of a run directory a run writes as it goes: `metrics.csv`, TensorBoard
@@ -460,6 +365,15 @@ pub(crate) struct RunLog {
     rows: Vec<MetricsRow>,
     start: Instant,
     start_steps: u64,
+}
+
+impl std::fmt::Debug for RunLog {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunLog")
+            .field("run_dir", &self.run_dir)
+            .field("rows", &self.rows.len())
+            .finish_non_exhaustive()
+    }
 }
 
 impl RunLog {

@@ -1,0 +1,549 @@
+//! The training core both drivers share: the one-process run (`train::train`, an
+//! actor component feeding it) and the service (`serve::serve`, transports feeding it).
+//!
+//! A [`Trainer`] owns the agent, the reconciler, the replay buffer, the run directory's
+//! log and the run's counters; it is fed record batches ([`Trainer::ingest`]), asked for
+//! updates ([`Trainer::update`], as many as the [`RateLimiter`] says are owed), for
+//! evaluations (which write `metrics.csv`, TensorBoard events, the curve and a
+//! checkpoint) and for policy snapshots. Two pure rule types sit beside it:
+//!
+//! - [`RateLimiter`]: `update_ratio` gradient updates per inserted env step after the
+//!   warm-up (Reverb's samples-per-insert), and what a driver may take in while it
+//!   owes updates (`rate_slack`);
+//! - [`LagFilter`]: records chosen by a policy more than `max_policy_lag` versions
+//!   older than the newest are dropped with the rest of their episode, counted.
+
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use delayrl_common::env::BoxSpace;
+use delayrl_common::record::{EpisodeKey, StepRecord};
+use delayrl_proto::v1;
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+
+use crate::agent::Agent;
+use crate::config::TrainConfig;
+use crate::reconcile::{ReconcileStats, ReconciledStep, Reconciler};
+use crate::replay::{Batch, Replay};
+use crate::snapshot::{SnapshotMeta, snapshot};
+use crate::train::{
+    RunLog, RunState, TrainError, TrainOptions, TrainSummary, build_agent, load_checkpoint,
+    replay_for, save_checkpoint,
+};
+
+/// The update rate rule: `ratio` updates per env step inserted after `learning_from`
+/// (the end of the warm-up, or the step a resumed run started at), on top of the
+/// updates the agent had then; none during the warm-up. Pure.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RateLimiter {
+    ratio: f64,
+    slack: u64,
+    updates_at_start: u64,
+    learning_from: u64,
+}
+
+/// What a driver may take in now (see [`RateLimiter::admit`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Admit {
+    /// Nothing: it owes too many updates (or every step is in), so actors wait.
+    Nothing,
+    /// At most one batch, without waiting (it just updated: what is owed stays near
+    /// the slack).
+    One,
+    /// Wait for a batch (it owes no update it could make).
+    Wait,
+}
+
+impl RateLimiter {
+    /// The rule for a run.
+    pub fn new(ratio: f64, slack: u64, updates_at_start: u64, learning_from: u64) -> Self {
+        Self {
+            ratio,
+            slack,
+            updates_at_start,
+            learning_from,
+        }
+    }
+
+    /// The updates due after `env_steps` inserted steps; `None` during the warm-up.
+    pub fn due(&self, env_steps: u64) -> Option<u64> {
+        (env_steps >= self.learning_from).then(|| {
+            self.updates_at_start + ((env_steps - self.learning_from) as f64 * self.ratio) as u64
+        })
+    }
+
+    /// Updates owed after `env_steps` inserted steps with `updates` done.
+    pub fn owed(&self, env_steps: u64, updates: u64) -> u64 {
+        self.due(env_steps)
+            .map_or(0, |due| due.saturating_sub(updates))
+    }
+
+    /// What may be taken in, given what was owed before this round (`owed`), whether
+    /// an update was made in it, and whether every step of the run is in.
+    pub fn admit(&self, owed: u64, updated: bool, all_in: bool) -> Admit {
+        if all_in || (updated && owed > self.slack) {
+            Admit::Nothing
+        } else if updated {
+            Admit::One
+        } else {
+            Admit::Wait
+        }
+    }
+}
+
+/// What [`LagFilter::check`] says of a record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LagVerdict {
+    /// Use it.
+    Keep,
+    /// Drop it (its episode was abandoned before).
+    Drop,
+    /// Drop it and abandon its episode from here on (the caller forgets what it holds
+    /// of the episode).
+    Abandon,
+}
+
+/// The policy-lag rule: a record chosen by a policy more than `max_lag` versions older
+/// than the newest published is dropped, and so is the rest of its episode (whose
+/// transitions could not be reconciled without it). Pure; counts what it drops and
+/// the mean lag of what it keeps.
+#[derive(Debug, Clone, Default)]
+pub struct LagFilter {
+    max_lag: u64,
+    abandoned: HashSet<EpisodeKey>,
+    stale: u64,
+    lag_sum: u64,
+    lag_count: u64,
+}
+
+impl LagFilter {
+    /// The rule for `max_lag` versions.
+    pub fn new(max_lag: u64) -> Self {
+        Self {
+            max_lag,
+            ..Self::default()
+        }
+    }
+
+    /// The verdict on `r` when `newest` is the newest published version.
+    pub fn check(&mut self, r: &StepRecord, newest: u64) -> LagVerdict {
+        if self.abandoned.contains(&r.key) {
+            self.stale += 1;
+            if r.is_final() {
+                self.abandoned.remove(&r.key);
+            }
+            return LagVerdict::Drop;
+        }
+        let lag = newest.saturating_sub(r.policy_version);
+        if lag > self.max_lag {
+            self.stale += 1;
+            if !r.is_final() {
+                self.abandoned.insert(r.key);
+            }
+            return LagVerdict::Abandon;
+        }
+        if r.action.is_some() {
+            self.lag_sum += lag;
+            self.lag_count += 1;
+        }
+        LagVerdict::Keep
+    }
+
+    /// Records dropped so far.
+    pub fn stale(&self) -> u64 {
+        self.stale
+    }
+
+    /// The mean lag (versions) of the decisions kept since the last call; resets it.
+    pub fn take_mean_lag(&mut self) -> f64 {
+        let mean = self.lag_sum as f64 / self.lag_count.max(1) as f64;
+        (self.lag_sum, self.lag_count) = (0, 0);
+        mean
+    }
+}
+
+/// The training core (see the module docs).
+#[derive(Debug)]
+pub struct Trainer {
+    cfg: TrainConfig,
+    run_dir: PathBuf,
+    agent: Agent,
+    reconciler: Reconciler,
+    replay: Replay,
+    batch: Batch,
+    /// Replay sampling, and the warm-up actions of a one-process run.
+    rng: Pcg64,
+    log: RunLog,
+    state: RunState,
+    limiter: RateLimiter,
+    reconciled: Vec<ReconciledStep>,
+    train_returns: Vec<f64>,
+    warmup_end: u64,
+    learning_since: Option<(Instant, u64)>,
+    start_steps: u64,
+    obs_dim: usize,
+    action_space: BoxSpace,
+}
+
+impl Trainer {
+    /// Opens a run: resolves the config for this machine (`local_actors`: actor
+    /// processes sharing the host), writes the run directory's `config.toml`, builds
+    /// the agent (from the latest checkpoint with `opts.resume`), the reconciler, the
+    /// replay buffer and the run log.
+    pub fn open(
+        cfg: &TrainConfig,
+        run_dir: &Path,
+        opts: &TrainOptions,
+        local_actors: usize,
+    ) -> Result<Self, TrainError> {
+        // Device, precision and threads made concrete once; config.toml records them,
+        // so a run is reproducible from its own config.
+        let cfg = cfg.resolved(local_actors)?;
+        tch::set_num_threads(cfg.threads());
+        let io = |path: &Path| {
+            let path = path.to_owned();
+            move |source| TrainError::Io { path, source }
+        };
+        std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
+        let config_path = run_dir.join("config.toml");
+        std::fs::write(&config_path, cfg.to_toml()).map_err(io(&config_path))?;
+        let mut agent = build_agent(&cfg)?;
+        let mut state = RunState {
+            next_eval: cfg.eval_every.min(cfg.total_steps),
+            ..RunState::default()
+        };
+        if opts.resume {
+            state = load_checkpoint(run_dir, &mut agent)?;
+            tracing::info!(
+                env_steps = state.env_steps,
+                "resumed from the latest checkpoint"
+            );
+        }
+        let probe = cfg.env.build(0)?;
+        let obs_dim = probe.observation_space().dim();
+        let action_space = probe.action_space().clone();
+        let action_dim = action_space.dim();
+        let warmup_end = if opts.resume {
+            state.env_steps
+        } else {
+            cfg.warmup_steps
+        };
+        let limiter = RateLimiter::new(
+            cfg.update_ratio,
+            cfg.rate_slack,
+            agent.updates(),
+            warmup_end.max(state.env_steps),
+        );
+        Ok(Self {
+            reconciler: Reconciler::new(obs_dim, action_dim, cfg.env.delay.max),
+            replay: replay_for(&cfg, obs_dim, action_dim),
+            log: RunLog::open(&cfg, run_dir, opts, &state)?,
+            rng: Pcg64::seed_from_u64(cfg.seed ^ 0x5EED),
+            batch: Batch::default(),
+            start_steps: state.env_steps,
+            state,
+            limiter,
+            reconciled: Vec::new(),
+            train_returns: Vec::new(),
+            warmup_end,
+            learning_since: None,
+            obs_dim,
+            action_space,
+            run_dir: run_dir.to_owned(),
+            agent,
+            cfg,
+        })
+    }
+
+    /// The resolved configuration.
+    pub fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
+    /// The agent.
+    pub fn agent(&self) -> &Agent {
+        &self.agent
+    }
+
+    /// The agent, to act with.
+    pub fn agent_mut(&mut self) -> &mut Agent {
+        &mut self.agent
+    }
+
+    /// The run's counters.
+    pub fn state(&self) -> &RunState {
+        &self.state
+    }
+
+    /// The replay buffer.
+    pub fn replay(&self) -> &Replay {
+        &self.replay
+    }
+
+    /// The reconciler's fault counters.
+    pub fn reconciler_stats(&self) -> ReconcileStats {
+        self.reconciler.stats()
+    }
+
+    /// Observation width.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    /// The env's action space.
+    pub fn action_space(&self) -> &BoxSpace {
+        &self.action_space
+    }
+
+    /// The update rule.
+    pub fn limiter(&self) -> &RateLimiter {
+        &self.limiter
+    }
+
+    /// True while the run warms up (actions uniformly at random, no updates).
+    pub fn warming_up(&self) -> bool {
+        self.state.env_steps < self.warmup_end
+    }
+
+    /// Notes that learning has begun (true the first time it is called after the
+    /// warm-up): the learning-rate clock of the summary starts here.
+    pub fn learning_started(&mut self) -> bool {
+        if self.learning_since.is_none() && !self.warming_up() {
+            self.learning_since = Some((Instant::now(), self.state.env_steps));
+            return true;
+        }
+        false
+    }
+
+    /// Warm-up actions for `envs` envs, from the trainer's generator (the one-process
+    /// run's actor has none of its own).
+    pub fn random_actions(&mut self, envs: usize) -> Vec<f64> {
+        (0..envs)
+            .flat_map(|_| self.action_space.sample(&mut self.rng))
+            .collect()
+    }
+
+    /// Takes records, in arrival order: each decision (a record with an action) is an
+    /// inserted env step; the reconciled steps go into the replay, each shown to
+    /// `on_step` first.
+    pub fn ingest(
+        &mut self,
+        records: Vec<StepRecord>,
+        on_step: &mut dyn FnMut(&ReconciledStep) -> Result<(), TrainError>,
+    ) -> Result<(), TrainError> {
+        for r in records {
+            if r.action.is_some() {
+                self.state.env_steps += 1;
+            }
+            self.reconciler.push(r, &mut self.reconciled);
+        }
+        for s in self.reconciled.drain(..) {
+            on_step(&s)?;
+            self.replay.insert(&s);
+        }
+        Ok(())
+    }
+
+    /// Forgets what the reconciler holds of an episode (its records will not come).
+    pub fn abandon(&mut self, key: &EpisodeKey) {
+        self.reconciler.abandon(key);
+    }
+
+    /// A training episode ended with return `ret`.
+    pub fn episode_finished(&mut self, ret: f64) {
+        self.train_returns.push(ret);
+        self.state.episodes += 1;
+    }
+
+    /// Updates owed now.
+    pub fn owed(&self) -> u64 {
+        self.limiter
+            .owed(self.state.env_steps, self.agent.updates())
+    }
+
+    /// True once every env step of the run is in.
+    pub fn all_in(&self) -> bool {
+        self.state.env_steps >= self.cfg.total_steps
+    }
+
+    /// One gradient update from a sampled batch; false when the replay cannot give one.
+    pub fn update(&mut self) -> bool {
+        if !self
+            .replay
+            .sample_into(self.cfg.batch_size as usize, &mut self.rng, &mut self.batch)
+        {
+            return false;
+        }
+        self.agent.update(&self.batch);
+        true
+    }
+
+    /// Every update owed (while the replay gives batches).
+    pub fn catch_up(&mut self) {
+        while self.owed() > 0 && self.update() {}
+    }
+
+    /// Moves the progress bar.
+    pub fn progress(&self) {
+        self.log.progress(self.state.env_steps);
+    }
+
+    /// True when an evaluation is due.
+    pub fn eval_due(&self) -> bool {
+        self.state.env_steps >= self.state.next_eval
+    }
+
+    /// Evaluates: `eval_episodes` deterministic episodes, a `metrics.csv` row,
+    /// TensorBoard scalars, the learning curve and a checkpoint.
+    pub fn evaluate(&mut self) -> Result<(), TrainError> {
+        let faults = self.reconciler.stats();
+        let losses = self.agent.losses();
+        self.log.evaluation(
+            &self.cfg,
+            &mut self.agent,
+            &mut self.state,
+            &self.train_returns,
+            &losses,
+            faults.gaps + faults.duplicates + faults.malformed,
+        )
+    }
+
+    /// A TensorBoard scalar at the current env step.
+    pub fn scalar(&mut self, tag: &str, value: f64) -> Result<(), TrainError> {
+        self.log.scalar(tag, self.state.env_steps, value)
+    }
+
+    /// Writes a checkpoint now.
+    pub fn checkpoint(&self) -> Result<PathBuf, TrainError> {
+        save_checkpoint(&self.run_dir, &self.agent, &self.state)
+    }
+
+    /// The policy as a snapshot: publication `version` of run `run_id` (`warmup` set
+    /// while the run warms up).
+    pub fn snapshot(&self, run_id: &str, version: u64) -> v1::PolicySnapshot {
+        snapshot(
+            &self.agent,
+            &self.cfg,
+            SnapshotMeta {
+                run_id,
+                version,
+                env_steps: self.state.env_steps,
+                warmup: self.warming_up(),
+                action_space: &self.action_space,
+                obs_dim: self.obs_dim,
+            },
+        )
+    }
+
+    /// Ends the run: the summary.
+    pub fn finish(self) -> TrainSummary {
+        let (rows, elapsed) = self.log.finish();
+        let env_steps = self.state.env_steps;
+        let learning_steps_per_s = self.learning_since.map_or(f64::NAN, |(t, at)| {
+            (env_steps - at) as f64 / t.elapsed().as_secs_f64().max(1e-9)
+        });
+        TrainSummary {
+            rows,
+            env_steps_per_s: (env_steps - self.start_steps) as f64 / elapsed.max(1e-9),
+            learning_steps_per_s,
+            run_dir: self.run_dir,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use delayrl_common::delay::Packet;
+
+    #[test]
+    fn updates_follow_the_ratio_after_the_warm_up() {
+        let r = RateLimiter::new(0.5, 4, 10, 100);
+        assert_eq!(r.due(99), None, "warming up");
+        assert_eq!(r.owed(99, 10), 0);
+        assert_eq!(r.due(100), Some(10));
+        assert_eq!(r.due(110), Some(15));
+        assert_eq!(r.owed(110, 12), 3);
+        assert_eq!(r.owed(110, 20), 0, "ahead is not negative");
+        let one = RateLimiter::new(1.0, 0, 0, 0);
+        assert_eq!(one.due(7), Some(7));
+    }
+
+    #[test]
+    fn intake_waits_while_too_much_is_owed() {
+        let r = RateLimiter::new(1.0, 4, 0, 0);
+        assert_eq!(
+            r.admit(0, false, false),
+            Admit::Wait,
+            "nothing to do: wait for data"
+        );
+        assert_eq!(
+            r.admit(3, true, false),
+            Admit::One,
+            "within the slack: one batch per update"
+        );
+        assert_eq!(r.admit(4, true, false), Admit::One);
+        assert_eq!(
+            r.admit(5, true, false),
+            Admit::Nothing,
+            "beyond the slack: actors wait"
+        );
+        assert_eq!(r.admit(0, false, true), Admit::Nothing, "every step is in");
+        // Owed but no batch could be sampled (too little data): take more.
+        assert_eq!(r.admit(9, false, false), Admit::Wait);
+    }
+
+    fn record(episode: u64, step: u64, version: u64, last: bool) -> StepRecord {
+        StepRecord {
+            key: EpisodeKey {
+                actor_id: 1,
+                env_id: 0,
+                episode_id: episode,
+            },
+            step,
+            action: (!last).then(|| vec![0.0]),
+            packets: vec![Packet {
+                origin_step: step,
+                sensed_at: 0,
+                obs: vec![0.0],
+                reward: 0.0,
+            }],
+            delay: 0,
+            terminated: false,
+            truncated: last,
+            policy_version: version,
+        }
+    }
+
+    #[test]
+    fn a_stale_record_drops_the_rest_of_its_episode() {
+        let mut f = LagFilter::new(2);
+        assert_eq!(f.check(&record(1, 0, 5, false), 6), LagVerdict::Keep);
+        assert_eq!(
+            f.check(&record(1, 1, 4, false), 6),
+            LagVerdict::Keep,
+            "lag 2 is allowed"
+        );
+        assert_eq!(
+            f.check(&record(1, 2, 3, false), 6),
+            LagVerdict::Abandon,
+            "lag 3 is not"
+        );
+        // The rest of the episode goes, whatever its version, up to its final record.
+        assert_eq!(f.check(&record(1, 3, 6, false), 6), LagVerdict::Drop);
+        assert_eq!(f.check(&record(1, 4, 6, true), 6), LagVerdict::Drop);
+        // Then the key is forgotten: a new episode of it is judged afresh.
+        assert_eq!(f.check(&record(1, 0, 6, false), 6), LagVerdict::Keep);
+        // Another episode was never affected.
+        assert_eq!(f.check(&record(2, 0, 6, false), 6), LagVerdict::Keep);
+        assert_eq!(f.stale(), 3);
+        // Lags of the kept decisions: 1, 2, 0, 0.
+        assert!((f.take_mean_lag() - 0.75).abs() < 1e-12);
+        assert_eq!(f.take_mean_lag(), 0.0, "reset");
+        // A stale final record abandons nothing further.
+        assert_eq!(f.check(&record(3, 9, 0, true), 6), LagVerdict::Abandon);
+        assert_eq!(f.check(&record(3, 0, 6, false), 6), LagVerdict::Keep);
+    }
+}
