@@ -221,15 +221,30 @@ fn two_actors(transport: &str) {
     // Records from every actor arrived; reconciling them anew gives exactly the
     // transitions the learner trained on.
     let batches = ingest(&dir);
-    let all: usize = batches.iter().map(|b| b.records.len()).sum();
+    // Both actors are served: neither is starved by the other while both run. The
+    // actor processes start at slightly different times (the first seconds can be
+    // one actor alone), so shares count from the moment both have been heard from.
+    let both_from = (1..=2u32)
+        .map(|id| {
+            batches
+                .iter()
+                .position(|b| b.actor_id == id)
+                .unwrap_or_else(|| panic!("actor {id} sent nothing"))
+        })
+        .max()
+        .expect("two actors");
+    let shared = &batches[both_from..];
+    let all: usize = shared.iter().map(|b| b.records.len()).sum();
     for id in 1..=2 {
-        let mine: usize = batches
+        let mine: usize = shared
             .iter()
             .filter(|b| b.actor_id == id)
             .map(|b| b.records.len())
             .sum();
-        // Both actors are served: neither is starved by the other.
-        assert!(mine * 5 >= all, "actor {id} sent {mine} of {all} records");
+        assert!(
+            mine * 5 >= all && all >= 500,
+            "actor {id} sent {mine} of the {all} records taken while both ran"
+        );
     }
     let env = delayrl_common::env::make("InvertedPendulum-v4").expect("env");
     let (obs, act) = (env.observation_space().dim(), env.action_space().dim());
