@@ -270,6 +270,49 @@ pub struct Hub {
     /// Cancelled when the learner stops taking records: an endpoint waiting for room
     /// in the queue gives up instead of waiting forever.
     pub closed: tokio_util::sync::CancellationToken,
+    /// Senders waiting for room are served in the order they came.
+    pub turns: Arc<Turns>,
+}
+
+/// First come, first served among senders waiting for room in the queue: a ticket
+/// each, served in ticket order (a thread that happens to be running when a slot
+/// frees cannot take it ahead of those already waiting).
+#[derive(Debug, Default)]
+pub struct Turns {
+    /// (next ticket to hand out, ticket being served)
+    state: Mutex<(u64, u64)>,
+    cv: std::sync::Condvar,
+}
+
+impl Turns {
+    fn ticket(&self) -> u64 {
+        let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        s.0 += 1;
+        s.0 - 1
+    }
+
+    /// Waits until `ticket` is served (true), or until `give_up` says so (false).
+    fn wait(&self, ticket: u64, give_up: impl Fn() -> bool) -> bool {
+        let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        while s.1 != ticket {
+            if give_up() {
+                return false;
+            }
+            s = self
+                .cv
+                .wait_timeout(s, Duration::from_millis(50))
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
+        }
+        true
+    }
+
+    /// The current ticket is done: serve the next.
+    fn done(&self) {
+        let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        s.1 += 1;
+        self.cv.notify_all();
+    }
 }
 
 impl Hub {
@@ -329,29 +372,29 @@ impl Hub {
         Ok(self.deliver(inbound))
     }
 
-    /// Waits for room in the queue (senders served in turn); false when the learner
-    /// is gone or closing.
+    /// Waits for room in the queue, senders served in the order they came ([`Turns`]);
+    /// false when the learner is gone or closing.
     fn deliver(&self, mut inbound: Inbound) -> bool {
         use crossbeam_channel::SendTimeoutError;
-        loop {
+        let ticket = self.turns.ticket();
+        if !self.turns.wait(ticket, || self.closed.is_cancelled()) {
+            // Closing: every waiting sender gives up, so the turn need not move on.
+            return false;
+        }
+        let delivered = loop {
             match self.tx.send_timeout(inbound, Duration::from_millis(50)) {
-                Ok(()) => {
-                    // A sender that just got in must not take the next free slot too
-                    // before the senders already waiting (they are woken one by one).
-                    if self.tx.is_full() {
-                        std::thread::yield_now();
-                    }
-                    return true;
-                }
-                Err(SendTimeoutError::Disconnected(_)) => return false,
+                Ok(()) => break true,
+                Err(SendTimeoutError::Disconnected(_)) => break false,
                 Err(SendTimeoutError::Timeout(back)) => {
                     if self.closed.is_cancelled() {
-                        return false;
+                        break false;
                     }
                     inbound = back;
                 }
             }
-        }
+        };
+        self.turns.done();
+        delivered
     }
 }
 

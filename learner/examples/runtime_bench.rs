@@ -56,6 +56,7 @@ fn hub(run_id: &str, queue: usize) -> (Hub, crossbeam_channel::Receiver<Inbound>
             counters: Arc::default(),
             policies: Arc::default(),
             closed: Default::default(),
+            turns: Default::default(),
         },
         rx,
     )

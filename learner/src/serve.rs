@@ -324,6 +324,7 @@ impl Service {
             counters: counters.clone(),
             policies: store.clone(),
             closed: CancellationToken::new(),
+            turns: Default::default(),
         };
         let board = Arc::new(Board {
             status: Mutex::new(v1::StatusResponse {

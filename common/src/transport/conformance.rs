@@ -69,6 +69,7 @@ fn setup(kind: Kind, queue: usize) -> Setup {
         counters: Arc::default(),
         policies: Arc::default(),
         closed: Default::default(),
+        turns: Default::default(),
     };
     let (endpoint, connect): (Box<dyn LearnerEndpoint>, Connect) = match kind {
         Kind::InProc => {

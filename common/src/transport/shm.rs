@@ -412,6 +412,7 @@ mod tests {
             counters: Arc::default(),
             policies: Arc::default(),
             closed: Default::default(),
+            turns: Default::default(),
         };
         let _learner = ShmEndpoint::start(hub, ShmLimits::default()).expect("endpoint");
         let mut actor =
