@@ -4,7 +4,8 @@
 //! `reset(seed) → (obs, info)` and `step(action) → Step {obs, reward, terminated,
 //! truncated, info}`. Observations and actions are `f64`. Wrappers delegate, as
 //! Gymnasium's do: [`TimeLimit`] sets `truncated` after a fixed number of steps; the
-//! delay and noise wrappers of later issues follow the same pattern. The MuJoCo tasks
+//! noise and action-delay wrappers ([`wrappers`]) and the observation delay
+//! (`crate::delay::Delayed`) follow the same pattern. The MuJoCo tasks
 //! (module [`mujoco`] and one module per task) know nothing of delay.
 //!
 //! [`make`] builds any registered task from its id, wrapped in its 1000-step

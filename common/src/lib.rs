@@ -10,8 +10,10 @@
 //! - [`delay`], [`spec`], [`vec_env`]: the delayed-observation MDP, the env spec, M envs.
 //! - [`record`]: what an actor sends; [`wire`]: its conversion to and from `delayrl.v1`.
 //!
-//! - [`transport`]: the actor/learner transport traits and their in-process,
-//!   iceoryx2 shared-memory and gRPC implementations.
+//! - [`transport`]: the actor/learner transport traits (by concept: addresses, the trait
+//!   pair, ingest checks, the hub, the policy store) and their in-process, iceoryx2
+//!   shared-memory (feature `shm`) and gRPC (feature `grpc`) implementations; both
+//!   features are on by default.
 
 pub mod cli;
 pub mod delay;

@@ -220,6 +220,7 @@ fn broadcast(n: usize) {
     let space = env.action_space().clone();
     let run_id = format!("bench-bcast-{}", std::process::id());
     let (h, _rx) = hub(&run_id, 4);
+    let store = h.policies.clone();
     let mut endpoint = ShmEndpoint::start(h, ShmLimits::default()).expect("shm");
     let mut link = ShmActor::connect(&run_id, 1).expect("actor");
     let mut loader = Loader;
@@ -238,7 +239,9 @@ fn broadcast(n: usize) {
         )
     };
     let first = Arc::new(snap(1));
-    endpoint.publish(&first).expect("publish");
+    // Publishing: into the store, then the endpoint hands it on.
+    store.put(first.clone());
+    endpoint.maintain().expect("publish");
     let got = link
         .wait_policy(Duration::from_secs(10))
         .expect("wait")
@@ -249,7 +252,8 @@ fn broadcast(n: usize) {
     for v in 2..(n as u64 + 2) {
         let s = Arc::new(snap(v));
         let t = Instant::now();
-        endpoint.publish(&s).expect("publish");
+        store.put(s);
+        endpoint.maintain().expect("publish");
         let got = loop {
             if let Some(g) = link.poll_policy().expect("poll") {
                 break g;

@@ -11,8 +11,10 @@
 //! - [`config`], [`train`]: the training run (config file + `--set` overrides, run directory,
 //!   metrics, checkpoints) and the one-process driver, with [`tensorboard`] event files and
 //!   the [`plot`] of the curve.
-//!
-//! Later: the learner process, transports and policy serving.
+//! - [`serve`], [`launch`]: the learner as a service (transports feeding the trainer,
+//!   policy publication, `Act` sessions, status, `/metrics`) and the local launcher of
+//!   actor processes; [`snapshot`]: policies as `delayrl.v1` snapshots and back.
+//! - [`cli`]: the `delayrl-learner` and `delayrl-actor` tools.
 
 pub mod agent;
 pub(crate) mod blas;

@@ -389,16 +389,14 @@ impl Service {
         })
     }
 
-    /// Into the store (GetPolicy, Act, late gRPC watchers), then out on every transport.
+    /// Publishes: into the store (the one way to publish: `GetPolicy`, `Act`, gRPC
+    /// watchers read it), then every endpoint hands it on at once.
     fn publish(&mut self, snap: Arc<v1::PolicySnapshot>) {
-        self.store.put(snap.clone());
+        let version = snap.version;
+        self.store.put(snap);
         for e in self.endpoints.iter_mut() {
-            if let Err(err) = e.publish(&snap) {
-                tracing::warn!(
-                    "{}: publishing policy {} failed: {err}",
-                    e.name(),
-                    snap.version
-                );
+            if let Err(err) = e.maintain() {
+                tracing::warn!("{}: publishing policy {version} failed: {err}", e.name());
             }
         }
     }

@@ -11,7 +11,8 @@
 /// Protobuf package of the wire schema; bumped only for breaking changes.
 pub const PACKAGE: &str = "delayrl.v1";
 
-/// The generated `delayrl.v1` messages and the `Learner` service client and server.
+/// The generated `delayrl.v1` messages and (feature `grpc`, on by default) the `Learner`
+/// service's client and server.
 #[allow(
     missing_docs,
     unreachable_pub,
@@ -20,5 +21,5 @@ pub const PACKAGE: &str = "delayrl.v1";
     clippy::pedantic
 )]
 pub mod v1 {
-    tonic::include_proto!("delayrl.v1");
+    include!(concat!(env!("OUT_DIR"), "/delayrl.v1.rs"));
 }

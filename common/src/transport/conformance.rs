@@ -225,8 +225,9 @@ fn snapshots_reach_actors_newest_first_and_late_joiners(kind: Kind) {
     );
     let publish = |s: &mut Setup, v: u64| {
         let snap = snapshot(v);
-        s.hub.policies.put(snap.clone());
-        s.endpoint.publish(&snap).expect("publish");
+        // Publishing is putting it in the store; the endpoint hands it on.
+        s.hub.policies.put(snap);
+        s.endpoint.maintain().expect("publish");
     };
     publish(&mut s, 1);
     let first = early

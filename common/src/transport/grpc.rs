@@ -314,7 +314,6 @@ fn bearer(
 #[derive(Debug)]
 pub struct GrpcEndpoint {
     addr: SocketAddr,
-    policy_tx: watch::Sender<Option<Arc<v1::PolicySnapshot>>>,
     stop: CancellationToken,
     runtime: Option<tokio::runtime::Runtime>,
     server: Option<tokio::task::JoinHandle<()>>,
@@ -359,7 +358,7 @@ impl GrpcEndpoint {
                 addr: listen.to_string(),
                 reason: e.to_string(),
             })?;
-        let (policy_tx, policy_rx) = watch::channel(hub.policies.latest());
+        let policy_rx = hub.policies.subscribe();
         let max_decode = 2 * hub.spec.max_batch_bytes + 1024;
         let service = LearnerServer::new(Service {
             hub,
@@ -391,7 +390,6 @@ impl GrpcEndpoint {
         tracing::info!(%addr, "gRPC listening");
         Ok(Self {
             addr,
-            policy_tx,
             stop,
             runtime: Some(runtime),
             server: Some(server),
@@ -416,11 +414,7 @@ impl Drop for GrpcEndpoint {
 }
 
 impl LearnerEndpoint for GrpcEndpoint {
-    fn publish(&mut self, snapshot: &Arc<v1::PolicySnapshot>) -> Result<(), TransportError> {
-        self.policy_tx.send_replace(Some(snapshot.clone()));
-        Ok(())
-    }
-
+    // Snapshots reach `WatchPolicy` streams from the store's subscription.
     fn name(&self) -> &'static str {
         "grpc"
     }

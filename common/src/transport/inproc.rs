@@ -32,20 +32,6 @@ impl InProcEndpoint {
 }
 
 impl LearnerEndpoint for InProcEndpoint {
-    fn publish(&mut self, snapshot: &Arc<v1::PolicySnapshot>) -> Result<(), TransportError> {
-        // The store is shared: putting it there is what publishing means here, unless
-        // the learner already did (it puts every snapshot in once for all endpoints).
-        if self
-            .hub
-            .policies
-            .latest()
-            .is_none_or(|s| s.version < snapshot.version)
-        {
-            self.hub.policies.put(snapshot.clone());
-        }
-        Ok(())
-    }
-
     fn name(&self) -> &'static str {
         "inproc"
     }

@@ -28,7 +28,7 @@ use iceoryx2::prelude::*;
 use prost::Message;
 use tokio_util::sync::CancellationToken;
 
-use super::{ActorLink, Hub, LearnerEndpoint, StreamCheck, TransportError};
+use super::{ActorLink, Hub, LearnerEndpoint, PolicyStore, StreamCheck, TransportError};
 
 type Svc = ipc_threadsafe::Service;
 
@@ -76,6 +76,9 @@ fn service_name(run_id: &str, direction: &str) -> Result<ServiceName, TransportE
 pub struct ShmEndpoint {
     // Field order is drop order: the publisher before the node that owns it.
     publisher: Publisher<Svc, [u8], ()>,
+    /// Where snapshots come from, and the version last handed on.
+    policies: Arc<PolicyStore>,
+    published: u64,
     _policy_service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ()>,
     _node: Node<Svc>,
     stop: CancellationToken,
@@ -87,6 +90,7 @@ impl ShmEndpoint {
     /// Creates the run's services and starts taking batches into `hub`.
     pub fn start(hub: Hub, limits: ShmLimits) -> Result<Self, TransportError> {
         let run_id = hub.spec.run_id.clone();
+        let policies_store = hub.policies.clone();
         let node = node()?;
         let policy_service = node
             .service_builder(&service_name(&run_id, "learner_to_actor")?)
@@ -123,6 +127,8 @@ impl ShmEndpoint {
         }
         Ok(Self {
             publisher,
+            policies: policies_store,
+            published: 0,
             _policy_service: policy_service,
             _node: node,
             stop,
@@ -223,7 +229,17 @@ impl Drop for ShmEndpoint {
 }
 
 impl LearnerEndpoint for ShmEndpoint {
-    fn publish(&mut self, snapshot: &Arc<v1::PolicySnapshot>) -> Result<(), TransportError> {
+    fn maintain(&mut self) -> Result<(), TransportError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.publisher
+            .update_connections()
+            .map_err(|e| shm_err("connecting new actors")(&e))?;
+        let Some(snapshot) = self.policies.latest() else {
+            return Ok(());
+        };
+        if snapshot.version <= self.published {
+            return Ok(());
+        }
         let bytes = snapshot.encode_to_vec();
         let sample = self
             .publisher
@@ -233,14 +249,8 @@ impl LearnerEndpoint for ShmEndpoint {
             .write_from_slice(&bytes)
             .send()
             .map_err(|e| shm_err("publishing a policy")(&e))?;
+        self.published = snapshot.version;
         Ok(())
-    }
-
-    fn maintain(&mut self) -> Result<(), TransportError> {
-        use iceoryx2::port::update_connections::UpdateConnections;
-        self.publisher
-            .update_connections()
-            .map_err(|e| shm_err("connecting new actors")(&e))
     }
 
     fn name(&self) -> &'static str {
