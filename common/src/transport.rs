@@ -67,9 +67,14 @@ pub enum TransportError {
     /// The learner refused what was sent (a bug in the sender: do not resend it).
     #[error("the learner rejected a batch: {0}")]
     Rejected(String),
-    /// The shared-memory layer failed.
-    #[error("shared memory: {0}")]
-    Shm(String),
+    /// An operation of the shared-memory layer failed.
+    #[error("shared memory: {op}: {cause}")]
+    Shm {
+        /// What was being done (e.g. "creating the record subscriber").
+        op: &'static str,
+        /// What iceoryx2 (or the OS) said.
+        cause: String,
+    },
     /// A message that cannot be taken arrived (e.g. an undecodable snapshot).
     #[error(transparent)]
     Wire(#[from] WireError),

@@ -50,8 +50,11 @@ impl Default for ShmLimits {
     }
 }
 
-fn shm_err(what: &str) -> impl FnOnce(&dyn std::fmt::Debug) -> TransportError + '_ {
-    move |e| TransportError::Shm(format!("{what}: {e:?}"))
+fn shm_err(op: &'static str) -> impl FnOnce(&dyn std::fmt::Debug) -> TransportError {
+    move |e| TransportError::Shm {
+        op,
+        cause: format!("{e:?}"),
+    }
 }
 
 fn node() -> Result<Node<Svc>, TransportError> {
@@ -65,7 +68,10 @@ fn node() -> Result<Node<Svc>, TransportError> {
 }
 
 fn service_name(run_id: &str, direction: &str) -> Result<ServiceName, TransportError> {
-    super::valid_run_id(run_id).map_err(TransportError::Shm)?;
+    super::valid_run_id(run_id).map_err(|cause| TransportError::Shm {
+        op: "naming the run's services",
+        cause,
+    })?;
     ServiceName::new(&format!("delayrl/{run_id}/{direction}"))
         .map_err(|e| shm_err("service name")(&e))
 }
@@ -119,11 +125,19 @@ impl ShmEndpoint {
         let ingest = std::thread::Builder::new()
             .name("shm-ingest".into())
             .spawn(move || ingest_loop(hub, limits, token, ready_tx))
-            .map_err(|e| TransportError::Shm(format!("starting the ingest thread: {e}")))?;
+            .map_err(|e| TransportError::Shm {
+                op: "starting the ingest thread",
+                cause: e.to_string(),
+            })?;
         match ready_rx.recv() {
             Ok(Ok(())) => {}
             Ok(Err(e)) => return Err(e),
-            Err(_) => return Err(TransportError::Shm("the ingest thread died".into())),
+            Err(_) => {
+                return Err(TransportError::Shm {
+                    op: "starting the ingest thread",
+                    cause: "the thread died before it was ready".into(),
+                });
+            }
         }
         Ok(Self {
             publisher,
