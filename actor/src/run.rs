@@ -14,6 +14,7 @@
 use std::time::{Duration, Instant};
 
 use delayrl_common::env::{BoxSpace, EnvError};
+use delayrl_common::seed;
 use delayrl_common::spec::EnvSpec;
 use delayrl_common::transport::{self, ActorLink, LearnerAddr, TransportError};
 use delayrl_common::wire;
@@ -232,7 +233,7 @@ pub fn run<L: SnapshotLoader>(
                     setup,
                     actor,
                     space,
-                    rng: Pcg64::seed_from_u64(seed ^ 0xAC7),
+                    rng: Pcg64::seed_from_u64(seed::derive(seed, seed::Stream::ActorWarmup)),
                     run_id: first.run_id.clone(),
                     warmup: first.warmup,
                     version: first.version,

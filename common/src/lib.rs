@@ -9,6 +9,7 @@
 //!
 //! - [`delay`], [`spec`], [`vec_env`]: the delayed-observation MDP, the env spec, M envs.
 //! - [`record`]: what an actor sends; [`wire`]: its conversion to and from `delayrl.v1`.
+//! - [`seed`]: every random stream's seed, derived in one place.
 //!
 //! - [`transport`]: the actor/learner transport traits (by concept: addresses, the trait
 //!   pair, ingest checks, the hub, the policy store) and their in-process, iceoryx2
@@ -20,6 +21,7 @@ pub mod delay;
 pub mod env;
 pub mod record;
 pub mod rollout;
+pub mod seed;
 pub mod spec;
 pub mod transport;
 pub mod vec_env;

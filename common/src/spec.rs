@@ -231,12 +231,9 @@ impl TryFrom<RawSpec> for EnvSpec {
     }
 }
 
-/// Seed of wrapper `salt`'s stream from the stack's seed (SplitMix64 finaliser).
+/// Seed of wrapper `salt`'s stream from the stack's seed.
 fn derive_seed(seed: u64, salt: u64) -> u64 {
-    let mut z = seed ^ salt.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    crate::seed::derive(seed, crate::seed::Stream::Wrapper(salt))
 }
 
 impl EnvSpec {

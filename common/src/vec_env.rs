@@ -52,7 +52,7 @@ impl VecEnv {
         let slots = (0..num_envs as u64)
             .map(|i| {
                 Ok(Slot {
-                    env: spec.build(base_seed.wrapping_add(i))?,
+                    env: spec.build(crate::seed::derive(base_seed, crate::seed::Stream::Env(i)))?,
                     episode_id: 0,
                 })
             })
@@ -101,7 +101,8 @@ impl VecEnv {
             .zip(0u64..)
             .map(|(slot, i)| {
                 slot.episode_id = 0;
-                slot.env.reset(Some(base.wrapping_add(i)))
+                slot.env
+                    .reset(Some(crate::seed::derive(base, crate::seed::Stream::Env(i))))
             })
             .collect::<Result<Vec<_>, _>>()?;
         self.started = true;

@@ -19,9 +19,9 @@ for m in 1 4 16; do
   run_id="actorspeed-$m-$$"
   dir=$(mktemp -d)
   "$bin/delayrl-learner" serve --no-progress --listen 127.0.0.1:0 --run-id "$run_id" --run-dir "$dir" \
-    --set env.id=HalfCheetah-v4 --set env.delay.max=4 --set method=augmented-mlp \
-    --set warmup_steps=0 --set update_ratio=0 --set total_steps=100000000 \
-    --set eval_every=100000000 > "$dir/serve.out" 2> "$dir/serve.err" &
+    --set env.id=HalfCheetah-v4 --set env.delay.max=4 --set agent.method=augmented-mlp \
+    --set run.warmup_steps=0 --set run.update_ratio=0 --set run.total_steps=100000000 \
+    --set run.eval_every=100000000 > "$dir/serve.out" 2> "$dir/serve.err" &
   learner=$!
   until grep -q "listening on shm" "$dir/serve.out" 2>/dev/null; do sleep 0.2; done
   "$bin/delayrl-actor" --learner "shm://$run_id" --actor-id 1 --envs "$m" --max-steps "$steps" ${ACTOR_ARGS:-} > "$dir/actor.json" 2>/dev/null

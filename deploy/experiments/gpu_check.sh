@@ -28,7 +28,7 @@ cargo test --release -q -p delayrl-learner --lib -- --ignored cuda_updates_match
 echo "== 4. training on $dev"
 run=runs/gpu-check-$(date +%s)
 target/release/delayrl-learner train --in-process --no-progress --run-dir "$run" \
-  --set env.id=HalfCheetah-v4 --set env.delay.max=4 --set method=augmented-mlp \
-  --set device="$dev" --set total_steps="$steps" --set warmup_steps=5000 \
-  --set eval_every="$steps" --set eval_episodes=2 | tail -3
+  --set env.id=HalfCheetah-v4 --set env.delay.max=4 --set agent.method=augmented-mlp \
+  --set agent.device="$dev" --set run.total_steps="$steps" --set run.warmup_steps=5000 \
+  --set run.eval_every="$steps" --set run.eval_episodes=2 | tail -3
 grep -E '^(device|precision|torch_threads)' "$run/config.toml"

@@ -18,8 +18,8 @@ run() {
   [ -f "$dir/done" ] && return 0
   "$bin" train --in-process --no-progress --run-dir "$dir" \
     --set env.id=HalfCheetah-v4 --set env.delay.kind=fixed --set env.delay.max=4 \
-    --set method=augmented-mlp --set seed="$seed" --set total_steps="$steps" \
-    --set precision="$precision" --set torch_threads=1 > "$dir.log" 2>&1 && touch "$dir/done"
+    --set agent.method=augmented-mlp --set run.seed="$seed" --set run.total_steps="$steps" \
+    --set agent.precision="$precision" --set run.torch_threads=1 > "$dir.log" 2>&1 && touch "$dir/done"
 }
 for item in "bf16 0" "f32 0" "bf16 1" "f32 1"; do
   while [ "$(jobs -rp | wc -l)" -ge "$jobs" ]; do sleep 5; done

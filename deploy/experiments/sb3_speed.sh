@@ -21,8 +21,8 @@ for precision in f32 bf16; do
   echo "== SB3 beside delayrl precision=$precision"
   .venv-sb3/bin/python deploy/experiments/sb3_speed.py "$steps" 1000 &
   target/release/delayrl-learner train --in-process --no-progress --run-dir "runs/speed-delayrl-$precision" \
-    --set env.id=HalfCheetah-v4 --set method=vanilla --set total_steps="$ours" \
-    --set warmup_steps=1000 --set eval_every="$ours" --set eval_episodes=1 \
-    --set torch_threads=1 --set precision="$precision" | grep "^trained"
+    --set env.id=HalfCheetah-v4 --set agent.method=vanilla --set run.total_steps="$ours" \
+    --set run.warmup_steps=1000 --set run.eval_every="$ours" --set run.eval_episodes=1 \
+    --set run.torch_threads=1 --set agent.precision="$precision" | grep "^trained"
   wait
 done

@@ -4,7 +4,7 @@
 # (one torch thread each), into runs/table1/. Usage:
 #   deploy/experiments/table1.sh [STEPS] [JOBS]
 # Each run (one process, reproducible): delayrl-learner train --in-process --set env.id=HalfCheetah-v4 --set env.delay.max=D
-#           --set method=M --set seed=S --set total_steps=STEPS --run-dir runs/table1/M-dD-sS
+#           --set agent.method=M --set run.seed=S --set run.total_steps=STEPS --run-dir runs/table1/M-dD-sS
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 steps=${1:-100000}
@@ -33,8 +33,8 @@ run() {
   [ -f "$dir/done" ] && return 0
   "$bin" train --in-process --no-progress --run-dir "$dir" \
     --set env.id=HalfCheetah-v4 --set env.delay.kind=fixed --set env.delay.max="$delay" \
-    --set method="$method" --set seed="$seed" --set total_steps="$steps" \
-    --set torch_threads=1 > "$dir.log" 2>&1 && touch "$dir/done"
+    --set agent.method="$method" --set run.seed="$seed" --set run.total_steps="$steps" \
+    --set run.torch_threads=1 > "$dir.log" 2>&1 && touch "$dir/done"
 }
 for item in "${queue[@]}"; do
   while [ "$(jobs -rp | wc -l)" -ge "$jobs" ]; do sleep 5; done

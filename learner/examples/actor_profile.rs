@@ -47,7 +47,7 @@ fn main() {
         .with_overrides(&[
             "env.id=HalfCheetah-v4".into(),
             "env.delay.max=4".into(),
-            "method=augmented-mlp".into(),
+            "agent.method=augmented-mlp".into(),
         ])
         .expect("config");
     let learner = build_agent(&cfg).expect("agent");

@@ -44,10 +44,10 @@ fn main() {
             .with_overrides(&[
                 "env.id=HalfCheetah-v4".into(),
                 "env.delay.max=4".into(),
-                format!("method={method}"),
-                format!("algo={algo}"),
-                format!("device={d}"),
-                format!("precision={precision}"),
+                format!("agent.method={method}"),
+                format!("agent.algo={algo}"),
+                format!("agent.device={d}"),
+                format!("agent.precision={precision}"),
             ])
             .expect("config")
     };

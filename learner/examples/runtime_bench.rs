@@ -212,7 +212,7 @@ fn cross_process(name: &str, secs: f64, per_batch: u64) {
 
 fn broadcast(n: usize) {
     let cfg = TrainConfig::from_toml(
-        "method = \"augmented-mlp\"\nhidden = [256, 256]\n[env]\nid = \"HalfCheetah-v4\"\ndelay = { kind = \"fixed\", max = 4 }\n",
+        "[agent]\nmethod = \"augmented-mlp\"\nhidden = [256, 256]\n[env]\nid = \"HalfCheetah-v4\"\ndelay = { kind = \"fixed\", max = 4 }\n",
     )
     .expect("config");
     let agent = build_agent(&cfg).expect("agent");

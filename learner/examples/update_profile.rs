@@ -137,11 +137,11 @@ fn main() {
             .with_overrides(&[
                 format!("env.id={}", a.env),
                 format!("env.delay.max={}", a.delay),
-                format!("method={}", a.method),
-                format!("algo={}", a.algo),
-                format!("batch_size={}", a.batch),
-                format!("device={}", a.device),
-                format!("precision={precision}"),
+                format!("agent.method={}", a.method),
+                format!("agent.algo={}", a.algo),
+                format!("agent.batch_size={}", a.batch),
+                format!("agent.device={}", a.device),
+                format!("agent.precision={precision}"),
             ])
             .expect("config");
         let mut agent = build_agent(&cfg).expect("agent");
@@ -185,7 +185,7 @@ fn main() {
         let act_us = time_us(1000, || {
             agent.act(&inputs, false);
         });
-        let hidden = &cfg.hidden;
+        let hidden = &cfg.agent.hidden;
         let dims = |input: i64, out: i64| {
             let mut d = vec![input];
             d.extend_from_slice(hidden);

@@ -33,7 +33,83 @@ use crate::nets::{Dims, EnsembleMlp, Inputs, Mlp, Trunk};
 use crate::params::{Adam, ParamBuilder, ParamError, ParamId, ParamSet, Precision, Weights};
 use crate::replay::Batch;
 
-/// Hyperparameters of the agent (defaults: the paper's official code).
+/// The `[agent]` table: the method, the algorithm, the networks, the optimisers and
+/// the hardware they train on (defaults: the paper's official code).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AgentSettings {
+    /// The method row.
+    pub method: Method,
+    /// The algorithm.
+    pub algo: Algo,
+    /// Hidden layers of every MLP.
+    pub hidden: Vec<i64>,
+    /// Rows per gradient update.
+    pub batch_size: u32,
+    /// `H`; default `T + T_a`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub history: Option<u32>,
+    /// `W`, steps of the `(õ_i, a_{i−1})` window of the sequence methods; default
+    /// `max(H, 1)`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub window: Option<u32>,
+    /// Discount γ.
+    pub gamma: f64,
+    /// Target smoothing τ.
+    pub tau: f64,
+    /// Actor learning rate.
+    pub actor_lr: f64,
+    /// Critic learning rate.
+    pub critic_lr: f64,
+    /// Entropy-temperature learning rate (SAC).
+    pub alpha_lr: f64,
+    /// Initial α (SAC).
+    pub init_alpha: f64,
+    /// Weight of the prediction / encoding loss.
+    pub aux_weight: f64,
+    /// Exploration noise σ (TD3, DDPG), in normalised action units.
+    pub exploration_noise: f64,
+    /// Target policy smoothing noise σ (TD3).
+    pub target_noise: f64,
+    /// Clip of the smoothing noise (TD3).
+    pub noise_clip: f64,
+    /// Critic updates per actor update (TD3).
+    pub policy_delay: u64,
+    /// Where the networks, optimiser state, batches and losses live.
+    pub device: crate::hardware::DeviceChoice,
+    /// The matmuls' arithmetic.
+    pub precision: crate::hardware::PrecisionChoice,
+}
+
+impl Default for AgentSettings {
+    fn default() -> Self {
+        Self {
+            method: Method::AugmentedMlp,
+            algo: Algo::Sac,
+            hidden: vec![256, 256],
+            batch_size: 256,
+            history: None,
+            window: None,
+            gamma: 0.99,
+            tau: 0.005,
+            actor_lr: 1e-3,
+            critic_lr: 1e-3,
+            alpha_lr: 3e-4,
+            init_alpha: 1.0,
+            aux_weight: 0.1,
+            exploration_noise: 0.1,
+            target_noise: 0.2,
+            noise_clip: 0.5,
+            policy_delay: 2,
+            device: crate::hardware::DeviceChoice::Auto,
+            precision: crate::hardware::PrecisionChoice::Auto,
+        }
+    }
+}
+
+/// Hyperparameters of the agent as it is built: [`AgentSettings`] with the device and
+/// precision resolved and the delay bound of the env (derived in
+/// `TrainConfig::agent`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct AgentConfig {
     /// The method row.
@@ -425,7 +501,10 @@ impl Agent {
             log_alpha,
             updates: 0,
             version: 0,
-            rng: RefCell::new(Pcg64::seed_from_u64(seed ^ 0xA6E7)),
+            rng: RefCell::new(Pcg64::seed_from_u64(delayrl_common::seed::derive(
+                seed,
+                delayrl_common::seed::Stream::AgentNoise,
+            ))),
             staging: Vec::new(),
             last: LossTensors::default(),
             mirror: None,

@@ -109,6 +109,10 @@ pub struct RunArgs {
     /// No progress bar even on a terminal.
     #[arg(long)]
     pub no_progress: bool,
+    /// Print the resolved config (TOML: the file, the overrides, the hardware choices
+    /// made for this machine) and exit.
+    #[arg(long)]
+    pub print_config: bool,
 }
 
 impl RunArgs {
@@ -277,7 +281,7 @@ pub fn run_actor(args: ActorArgs) -> Result<(), CliError> {
 fn default_run_dir(cfg: &TrainConfig) -> PathBuf {
     PathBuf::from("runs").join(format!(
         "{}-{}-{}-{}-seed{}",
-        cfg.env.id, cfg.env.delay.kind, cfg.env.delay.max, cfg.method, cfg.seed
+        cfg.env.id, cfg.env.delay.kind, cfg.env.delay.max, cfg.agent.method, cfg.run.seed
     ))
 }
 
@@ -285,8 +289,8 @@ fn print_summary(cfg: &TrainConfig, summary: &train::TrainSummary) {
     let last = summary.rows.last();
     println!(
         "trained {} {} on {} ({} delay {}): final evaluation return {:.1} ± {:.1}, {:.0} env steps/s ({:.0} after the warm-up)",
-        cfg.method,
-        cfg.algo,
+        cfg.agent.method,
+        cfg.agent.algo,
         cfg.env.id,
         cfg.env.delay.kind,
         cfg.env.delay.max,
@@ -326,8 +330,21 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         } => {
             let (mut cfg, run_dir, opts) = run.resolve()?;
             if let Some(n) = actors {
-                cfg.actors = n;
+                cfg.distributed.actors = n;
                 cfg.validate()?;
+            }
+            // `--in-process` or `run.in_process = true`; recorded in the run's config.
+            let in_process = in_process || cfg.run.in_process;
+            cfg.run.in_process = in_process;
+            if run.print_config {
+                let local_actors = if in_process {
+                    0
+                } else {
+                    launch::actor_count(&cfg)
+                };
+                let resolved = cfg.resolved(local_actors).map_err(TrainError::from)?;
+                print!("{}", resolved.to_toml());
+                return Ok(());
             }
             tracing::info!("config:\n{}", cfg.to_toml());
             eprintln!("run directory: {}", run_dir.display());
@@ -349,7 +366,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                     &cfg,
                     &run_dir,
                     LaunchOptions {
-                        actors: cfg.actors as usize,
+                        actors: cfg.distributed.actors as usize,
                         listen,
                         token,
                         train: opts,
@@ -430,17 +447,14 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             episodes,
             seed,
         } => {
-            let cfg = TrainConfig::load(Some(&run.join("config.toml")), &[])?;
+            let mut cfg = TrainConfig::load(Some(&run.join("config.toml")), &[])?;
             // Evaluation only acts, which runs on the CPU: a GPU run's checkpoint
             // evaluates on any machine.
-            let cfg = TrainConfig {
-                device: crate::hardware::DeviceChoice::Cpu,
-                ..cfg
-            };
+            cfg.agent.device = crate::hardware::DeviceChoice::Cpu;
             tch::set_num_threads(cfg.threads());
             let mut agent = train::build_agent(&cfg)?;
             let state = train::load_checkpoint(&run, &mut agent)?;
-            let n = episodes.unwrap_or(cfg.eval_episodes);
+            let n = episodes.unwrap_or(cfg.run.eval_episodes);
             let (mean, std) = train::evaluate(&mut agent, &cfg, n, seed)?;
             println!(
                 "{}: checkpoint at {} env steps, {n} deterministic episodes: return {mean:.1} ± {std:.1}",

@@ -1,50 +1,10 @@
 //! The training configuration: a TOML file (every key optional, unknown keys
-//! rejected) plus `--set KEY=VALUE` overrides, validated once.
-//!
-//! Keys and defaults (the paper's official code where it has one):
+//! rejected) plus `--set KEY=VALUE` overrides, validated once. Five tables, each
+//! defined beside the code it configures and derived into component configs here
+//! (`TrainConfig::agent`, `TrainConfig::replay_config`, `TrainConfig::resolved`):
 //!
 //! ```toml
-//! method = "augmented-mlp"   # vanilla | reconciled-critic | augmented-mlp | augmented-rnn |
-//!                            # augmented-transformer | prediction | prediction-detached |
-//!                            # encoding | encoding-detached | symmetric | rnn-baseline | delay-aware
-//! algo = "sac"               # sac | td3 | ddpg
-//! seed = 0
-//! total_steps = 1000000      # env steps, all envs together
-//! warmup_steps = 10000       # uniform random actions first
-//! eval_every = 5000
-//! eval_episodes = 10         # deterministic episodes, same delay
-//! # history = T + T_a        # H, actions in the augmented input
-//! # window = max(H, 1)       # W, steps the sequence methods read (e.g. 64 with batch_size = 32)
-//! update_ratio = 1.0         # gradient updates per inserted env step
-//! batch_size = 256
-//! replay_capacity = 1000000
-//! hidden = [256, 256]
-//! gamma = 0.99
-//! tau = 0.005
-//! actor_lr = 0.001
-//! critic_lr = 0.001
-//! alpha_lr = 0.0003
-//! init_alpha = 1.0
-//! aux_weight = 0.1           # prediction / encoding loss weight
-//! exploration_noise = 0.1    # TD3 / DDPG
-//! target_noise = 0.2         # TD3
-//! noise_clip = 0.5           # TD3
-//! policy_delay = 2           # TD3
-//! device = "auto"           # auto | cpu | cuda | cuda:N  (auto: cuda:0 if usable, else cpu)
-//! precision = "auto"         # auto | f32 | bf16  (auto: bf16 on CUDA and on CPUs with AMX or
-//!                            # AVX-512 BF16, f32 elsewhere); bf16 = mixed precision, f32 masters
-//! torch_threads = "auto"     # or a number; auto: 1 on the CPU fast path and on GPUs, else the
-//!                            # cores less one per local actor process
-//! # checkpoint_every = eval_every
-//! num_envs = 1               # M: envs per actor (per actor process in distributed runs)
-//! # Distributed runs (`delayrl-learner train` with actor processes, `serve`):
-//! actors = 0                 # actor processes the launcher starts; 0: one per core
-//! actor_batch = 32           # records per batch an actor sends
-//! publish_every = 100        # gradient updates between policy snapshots
-//! max_policy_lag = 50        # versions; older records are dropped (counted)
-//! rate_slack = 256           # updates the trainer may owe before actors must wait
-//!
-//! [env]                      # the environment spec (see delayrl_common::spec)
+//! [env]                        # the environment spec (delayrl_common::spec::EnvSpec)
 //! id = "HalfCheetah-v4"
 //! delay = { kind = "fixed", max = 0 }
 //! action_delay = 0
@@ -52,6 +12,53 @@
 //! noisy_action = 0.0
 //! sticky_action = 0.0
 //! start = "repeat-first"
+//!
+//! [agent]                      # crate::agent::AgentSettings
+//! method = "augmented-mlp"     # vanilla | reconciled-critic | augmented-mlp | augmented-rnn |
+//!                              # augmented-transformer | prediction | prediction-detached |
+//!                              # encoding | encoding-detached | symmetric | rnn-baseline | delay-aware
+//! algo = "sac"                 # sac | td3 | ddpg
+//! hidden = [256, 256]
+//! batch_size = 256
+//! # history = T + T_a          # H, actions in the augmented input
+//! # window = max(H, 1)         # W, steps the sequence methods read (e.g. 64 with batch_size = 32)
+//! gamma = 0.99
+//! tau = 0.005
+//! actor_lr = 0.001
+//! critic_lr = 0.001
+//! alpha_lr = 0.0003
+//! init_alpha = 1.0
+//! aux_weight = 0.1             # prediction / encoding loss weight
+//! exploration_noise = 0.1      # TD3 / DDPG
+//! target_noise = 0.2           # TD3
+//! noise_clip = 0.5             # TD3
+//! policy_delay = 2             # TD3
+//! device = "auto"              # auto | cpu | cuda | cuda:N  (auto: cuda:0 if usable, else cpu)
+//! precision = "auto"           # auto | f32 | bf16  (auto: bf16 on CUDA and on CPUs with AMX or
+//!                              # AVX-512 BF16, f32 elsewhere); bf16 = mixed precision, f32 masters
+//!
+//! [replay]                     # crate::replay::ReplaySettings
+//! capacity = 1000000
+//!
+//! [run]                        # crate::train::RunSettings
+//! seed = 0                     # every random stream derives from it (delayrl_common::seed)
+//! total_steps = 1000000        # env steps, all envs together
+//! warmup_steps = 10000         # uniform random actions first
+//! update_ratio = 1.0           # gradient updates per inserted env step
+//! eval_every = 5000
+//! eval_episodes = 10           # deterministic episodes, same delay
+//! # checkpoint_every = N       # env steps; default: with every evaluation
+//! torch_threads = "auto"       # or a number; auto: 1 on the CPU fast path and on GPUs, else the
+//!                              # cores less one per local actor process
+//! num_envs = 1                 # M: envs per actor (per actor process in distributed runs)
+//! in_process = false           # a one-process run (`train --in-process` sets it)
+//!
+//! [distributed]                # crate::serve::DistributedSettings
+//! actors = 0                   # actor processes the launcher starts; 0: one per core
+//! actor_batch = 32             # records per batch an actor sends
+//! publish_every = 100          # gradient updates between policy snapshots
+//! max_policy_lag = 50          # versions; older records are dropped (counted)
+//! rate_slack = 256             # updates the trainer may owe before actors must wait
 //! ```
 
 use std::path::Path;
@@ -59,10 +66,12 @@ use std::path::Path;
 use delayrl_common::spec::EnvSpec;
 use serde::{Deserialize, Serialize};
 
-use crate::agent::AgentConfig;
+use crate::agent::{AgentConfig, AgentSettings};
 use crate::hardware::{DeviceChoice, HardwareError, PrecisionChoice, ThreadsChoice};
-use crate::method::{Algo, Method};
 use crate::params::Precision;
+use crate::replay::{ReplayConfig, ReplaySettings};
+use crate::serve::DistributedSettings;
+use crate::train::RunSettings;
 
 /// A configuration error: the key and what is wrong with it.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -87,128 +96,33 @@ fn err(key: &str, reason: impl Into<String>) -> ConfigError {
 pub struct TrainConfig {
     /// The environment spec.
     pub env: EnvSpec,
-    /// The method row.
-    pub method: Method,
-    /// The algorithm.
-    pub algo: Algo,
-    /// Seed of everything (envs `seed + env_id`, networks, sampling).
-    pub seed: u64,
-    /// Env steps to train for, all envs together.
-    pub total_steps: u64,
-    /// Env steps of uniform random actions before learning starts.
-    pub warmup_steps: u64,
-    /// Env steps between evaluations.
-    pub eval_every: u64,
-    /// Deterministic episodes per evaluation.
-    pub eval_episodes: u32,
-    /// `H`; default `T + T_a`.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub history: Option<u32>,
-    /// `W`, steps of the `(õ_i, a_{i−1})` window of the sequence methods; default `max(H, 1)`.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub window: Option<u32>,
-    /// Envs stepped together.
-    pub num_envs: u32,
-    /// Gradient updates per inserted env step.
-    pub update_ratio: f64,
-    /// Batch size.
-    pub batch_size: u32,
-    /// Replay capacity in steps.
-    pub replay_capacity: u64,
-    /// Hidden layers.
-    pub hidden: Vec<i64>,
-    /// Discount.
-    pub gamma: f64,
-    /// Target smoothing.
-    pub tau: f64,
-    /// Actor learning rate.
-    pub actor_lr: f64,
-    /// Critic learning rate.
-    pub critic_lr: f64,
-    /// α learning rate.
-    pub alpha_lr: f64,
-    /// Initial α.
-    pub init_alpha: f64,
-    /// Prediction / encoding loss weight.
-    pub aux_weight: f64,
-    /// TD3 / DDPG exploration noise.
-    pub exploration_noise: f64,
-    /// TD3 target smoothing noise.
-    pub target_noise: f64,
-    /// TD3 smoothing noise clip.
-    pub noise_clip: f64,
-    /// TD3 policy delay.
-    pub policy_delay: u64,
-    /// Where the learner trains (networks, optimiser state, batches, losses).
-    pub device: DeviceChoice,
-    /// The matmuls' arithmetic.
-    pub precision: PrecisionChoice,
-    /// libtorch intra-op threads of the learner.
-    pub torch_threads: ThreadsChoice,
-    /// Env steps between checkpoints; default `eval_every`.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub checkpoint_every: Option<u64>,
-    /// Distributed runs: actor processes the launcher starts (0: one per core).
-    pub actors: u32,
-    /// Distributed runs: records an actor sends per batch.
-    pub actor_batch: u32,
-    /// Distributed runs: gradient updates between published policy snapshots.
-    pub publish_every: u64,
-    /// Distributed runs: records chosen by a policy more than this many versions older
-    /// than the newest published are dropped (with the rest of their episode), counted.
-    pub max_policy_lag: u64,
-    /// Distributed runs: how many updates the trainer may owe (update ratio × inserted
-    /// steps − updates done) before it stops taking records, so actors wait for it.
-    pub rate_slack: u64,
+    /// The method, algorithm, networks, optimisers and hardware.
+    pub agent: AgentSettings,
+    /// The replay buffer.
+    pub replay: ReplaySettings,
+    /// How long, how often, seeded how.
+    pub run: RunSettings,
+    /// Actor processes and the service's rules.
+    pub distributed: DistributedSettings,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
             env: EnvSpec::plain("HalfCheetah-v4").expect("invariant: a registered id"),
-            method: Method::AugmentedMlp,
-            algo: Algo::Sac,
-            seed: 0,
-            total_steps: 1_000_000,
-            warmup_steps: 10_000,
-            eval_every: 5_000,
-            eval_episodes: 10,
-            history: None,
-            window: None,
-            num_envs: 1,
-            update_ratio: 1.0,
-            batch_size: 256,
-            replay_capacity: 1_000_000,
-            hidden: vec![256, 256],
-            gamma: 0.99,
-            tau: 0.005,
-            actor_lr: 1e-3,
-            critic_lr: 1e-3,
-            alpha_lr: 3e-4,
-            init_alpha: 1.0,
-            aux_weight: 0.1,
-            exploration_noise: 0.1,
-            target_noise: 0.2,
-            noise_clip: 0.5,
-            policy_delay: 2,
-            device: DeviceChoice::Auto,
-            precision: PrecisionChoice::Auto,
-            torch_threads: ThreadsChoice::Auto,
-            checkpoint_every: None,
-            actors: 0,
-            actor_batch: 32,
-            publish_every: 100,
-            max_policy_lag: 50,
-            rate_slack: 256,
+            agent: AgentSettings::default(),
+            replay: ReplaySettings::default(),
+            run: RunSettings::default(),
+            distributed: DistributedSettings::default(),
         }
     }
 }
 
 /// Keys that may be set although their default is "absent".
 const OPTIONAL_KEYS: [&str; 4] = [
-    "history",
-    "window",
-    "checkpoint_every",
+    "agent.history",
+    "agent.window",
+    "run.checkpoint_every",
     "env.default_action",
 ];
 
@@ -236,6 +150,40 @@ fn leaf_keys(prefix: &str, table: &toml::Table, out: &mut Vec<String>) {
             _ => out.push(key),
         }
     }
+}
+
+/// Levenshtein distance (for "did you mean").
+fn distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut prev = row[0];
+        row[0] = i + 1;
+        for (j, cb) in b.iter().enumerate() {
+            let cur = row[j + 1];
+            row[j + 1] = (prev + usize::from(ca != *cb)).min(row[j] + 1).min(cur + 1);
+            prev = cur;
+        }
+    }
+    row[b.len()]
+}
+
+/// The known key nearest to an unknown one: the same last part in another table (a
+/// key of the old flat layout: `method` → `agent.method`), else the closest spelling.
+fn nearest<'a>(key: &str, known: &'a [String]) -> Option<&'a str> {
+    let last = key.rsplit('.').next().unwrap_or(key);
+    known
+        .iter()
+        .find(|k| k.rsplit('.').next() == Some(last))
+        .or_else(|| {
+            known
+                .iter()
+                .map(|k| (distance(key, k), k))
+                .filter(|(d, k)| *d <= 3.max(k.len() / 4))
+                .min_by_key(|(d, _)| *d)
+                .map(|(_, k)| k)
+        })
+        .map(String::as_str)
 }
 
 impl TrainConfig {
@@ -271,16 +219,24 @@ impl TrainConfig {
         Ok(cfg)
     }
 
-    /// Applies `KEY=VALUE` overrides (dotted keys, e.g. `env.delay.max=4`); an error
-    /// names the first override that makes the config invalid.
-    pub fn with_overrides(self, overrides: &[String]) -> Result<Self, ConfigError> {
-        let base = toml::Table::try_from(&self)
-            .map_err(|e| err("config", format!("cannot serialise: {e}")))?;
+    /// Every key that can be set, dotted, sorted.
+    pub fn known_keys(&self) -> Vec<String> {
+        let base = toml::Table::try_from(self).expect("invariant: the config serialises");
         let mut known = Vec::new();
         leaf_keys("", &base, &mut known);
         known.extend(OPTIONAL_KEYS.iter().map(|k| k.to_string()));
         known.sort();
-        let mut table = base;
+        known.dedup();
+        known
+    }
+
+    /// Applies `KEY=VALUE` overrides (dotted keys, e.g. `env.delay.max=4`,
+    /// `agent.method=vanilla`); an error names the first override that makes the
+    /// config invalid, and an unknown key the nearest known one.
+    pub fn with_overrides(self, overrides: &[String]) -> Result<Self, ConfigError> {
+        let known = self.known_keys();
+        let mut table = toml::Table::try_from(&self)
+            .map_err(|e| err("config", format!("cannot serialise: {e}")))?;
         let mut cfg = self;
         for item in overrides {
             let (key, value) = item
@@ -290,7 +246,10 @@ impl TrainConfig {
             if !known.iter().any(|k| k == key) {
                 return Err(err(
                     key,
-                    format!("unknown key (known: {})", known.join(", ")),
+                    match nearest(key, &known) {
+                        Some(k) => format!("unknown key; did you mean {k}?"),
+                        None => format!("unknown key (known: {})", known.join(", ")),
+                    },
                 ));
             }
             let mut slot = &mut table;
@@ -319,91 +278,103 @@ impl TrainConfig {
                 Err(err(key, format!("must be a finite number > 0, got {v}")))
             }
         };
-        if self.total_steps == 0 {
-            return Err(err("total_steps", "must be > 0"));
+        let (a, r, d) = (&self.agent, &self.run, &self.distributed);
+        if r.total_steps == 0 {
+            return Err(err("run.total_steps", "must be > 0"));
         }
-        if self.eval_every == 0 {
-            return Err(err("eval_every", "must be > 0"));
+        if r.eval_every == 0 {
+            return Err(err("run.eval_every", "must be > 0"));
         }
-        if self.eval_episodes == 0 {
-            return Err(err("eval_episodes", "must be > 0"));
+        if r.eval_episodes == 0 {
+            return Err(err("run.eval_episodes", "must be > 0"));
         }
-        if self.num_envs == 0 {
-            return Err(err("num_envs", "must be > 0"));
+        if r.num_envs == 0 {
+            return Err(err("run.num_envs", "must be > 0"));
         }
-        if self.batch_size == 0 {
-            return Err(err("batch_size", "must be > 0"));
-        }
-        if self.replay_capacity < 2 {
-            return Err(err("replay_capacity", "must be ≥ 2"));
-        }
-        if !(self.update_ratio.is_finite() && self.update_ratio >= 0.0) {
+        if !(r.update_ratio.is_finite() && r.update_ratio >= 0.0) {
             return Err(err(
-                "update_ratio",
-                format!("must be ≥ 0, got {}", self.update_ratio),
+                "run.update_ratio",
+                format!("must be ≥ 0, got {}", r.update_ratio),
             ));
         }
-        if self.hidden.is_empty() || self.hidden.iter().any(|h| *h <= 0) {
-            return Err(err("hidden", "must be a non-empty list of positive sizes"));
+        if r.checkpoint_every == Some(0) {
+            return Err(err("run.checkpoint_every", "must be > 0"));
         }
-        if !(self.gamma > 0.0 && self.gamma <= 1.0) {
+        if a.batch_size == 0 {
+            return Err(err("agent.batch_size", "must be > 0"));
+        }
+        if self.replay.capacity < 2 {
+            return Err(err("replay.capacity", "must be ≥ 2"));
+        }
+        if a.hidden.is_empty() || a.hidden.iter().any(|h| *h <= 0) {
             return Err(err(
-                "gamma",
-                format!("must be in (0, 1], got {}", self.gamma),
+                "agent.hidden",
+                "must be a non-empty list of positive sizes",
             ));
         }
-        if !(self.tau > 0.0 && self.tau <= 1.0) {
-            return Err(err("tau", format!("must be in (0, 1], got {}", self.tau)));
+        if !(a.gamma > 0.0 && a.gamma <= 1.0) {
+            return Err(err(
+                "agent.gamma",
+                format!("must be in (0, 1], got {}", a.gamma),
+            ));
         }
-        positive("actor_lr", self.actor_lr)?;
-        positive("critic_lr", self.critic_lr)?;
-        positive("alpha_lr", self.alpha_lr)?;
-        positive("init_alpha", self.init_alpha)?;
+        if !(a.tau > 0.0 && a.tau <= 1.0) {
+            return Err(err(
+                "agent.tau",
+                format!("must be in (0, 1], got {}", a.tau),
+            ));
+        }
+        positive("agent.actor_lr", a.actor_lr)?;
+        positive("agent.critic_lr", a.critic_lr)?;
+        positive("agent.alpha_lr", a.alpha_lr)?;
+        positive("agent.init_alpha", a.init_alpha)?;
         for (key, v) in [
-            ("aux_weight", self.aux_weight),
-            ("exploration_noise", self.exploration_noise),
-            ("target_noise", self.target_noise),
-            ("noise_clip", self.noise_clip),
+            ("agent.aux_weight", a.aux_weight),
+            ("agent.exploration_noise", a.exploration_noise),
+            ("agent.target_noise", a.target_noise),
+            ("agent.noise_clip", a.noise_clip),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(err(key, format!("must be ≥ 0, got {v}")));
             }
         }
-        if self.policy_delay == 0 {
-            return Err(err("policy_delay", "must be > 0"));
+        if a.policy_delay == 0 {
+            return Err(err("agent.policy_delay", "must be > 0"));
         }
-        if self.actor_batch == 0 || self.actor_batch > 65_536 {
-            return Err(err("actor_batch", "must be between 1 and 65536"));
+        if a.history.is_some_and(|h| h > 1000) {
+            return Err(err("agent.history", "must be ≤ 1000"));
         }
-        if self.publish_every == 0 {
-            return Err(err("publish_every", "must be > 0"));
+        if a.window.is_some_and(|w| w == 0 || w > 1000) {
+            return Err(err("agent.window", "must be between 1 and 1000"));
         }
-        if self.actors > 1024 {
-            return Err(err("actors", "must be ≤ 1024"));
+        if d.actor_batch == 0 || d.actor_batch > 65_536 {
+            return Err(err(
+                "distributed.actor_batch",
+                "must be between 1 and 65536",
+            ));
         }
-        if self.checkpoint_every == Some(0) {
-            return Err(err("checkpoint_every", "must be > 0"));
+        if d.publish_every == 0 {
+            return Err(err("distributed.publish_every", "must be > 0"));
         }
-        if self.history.is_some_and(|h| h > 1000) {
-            return Err(err("history", "must be ≤ 1000"));
-        }
-        if self.window.is_some_and(|w| w == 0 || w > 1000) {
-            return Err(err("window", "must be between 1 and 1000"));
+        if d.actors > 1024 {
+            return Err(err("distributed.actors", "must be ≤ 1024"));
         }
         Ok(())
     }
 
     /// `H`: the configured history, or `T + T_a`.
     pub fn history_len(&self) -> usize {
-        self.history
+        self.agent
+            .history
             .map_or(self.env.delay.max + self.env.action_delay, |h| h) as usize
     }
 
     /// `W`: the window of the sequence methods (configured, or `max(H, 1)`), 0 for
     /// the others.
     pub fn window_len(&self) -> usize {
-        if self.method.sequence_model().is_some() {
-            self.window
+        if self.agent.method.sequence_model().is_some() {
+            self.agent
+                .window
                 .map_or(self.history_len().max(1), |w| w as usize)
         } else {
             0
@@ -414,53 +385,67 @@ impl TrainConfig {
     /// this machine (`local_actors`: actor processes sharing the host with the
     /// learner); an error when a CUDA device is asked for and missing.
     pub fn resolved(&self, local_actors: usize) -> Result<Self, HardwareError> {
-        let device = self.device.resolve()?;
-        Ok(Self {
-            device: DeviceChoice::of(device),
-            precision: PrecisionChoice::of(self.precision.resolve(device)),
-            torch_threads: ThreadsChoice::Fixed(self.torch_threads.resolve(
-                device,
-                local_actors,
-                self.fast_path(device),
-            )),
-            ..self.clone()
-        })
+        let device = self.agent.device.resolve()?;
+        let mut out = self.clone();
+        out.agent.device = DeviceChoice::of(device);
+        out.agent.precision = PrecisionChoice::of(self.agent.precision.resolve(device));
+        out.run.torch_threads = ThreadsChoice::Fixed(self.run.torch_threads.resolve(
+            device,
+            local_actors,
+            self.fast_path(device),
+        ));
+        Ok(out)
     }
 
     /// Whether the agent would train on the CPU fast path on `device`.
     fn fast_path(&self, device: tch::Device) -> bool {
         device == tch::Device::Cpu
-            && self.method.sequence_model().is_none()
+            && self.agent.method.sequence_model().is_none()
             && crate::blas::Blas::get().is_some()
     }
 
     /// The learner's intra-op threads (`auto` resolved for a learner alone on its host).
     pub fn threads(&self) -> i32 {
-        let device = self.device.resolve().unwrap_or(tch::Device::Cpu);
-        self.torch_threads
+        let device = self.agent.device.resolve().unwrap_or(tch::Device::Cpu);
+        self.run
+            .torch_threads
             .resolve(device, 0, self.fast_path(device))
     }
 
-    /// The agent's part, on `device` in `precision`.
+    /// The agent as it is built, on `device` in `precision`.
     pub fn agent(&self, device: tch::Device, precision: Precision) -> AgentConfig {
+        let a = &self.agent;
         AgentConfig {
-            method: self.method,
-            algo: self.algo,
-            hidden: self.hidden.clone(),
-            gamma: self.gamma,
-            tau: self.tau,
-            actor_lr: self.actor_lr,
-            critic_lr: self.critic_lr,
-            alpha_lr: self.alpha_lr,
-            init_alpha: self.init_alpha,
-            aux_weight: self.aux_weight,
-            exploration_noise: self.exploration_noise,
-            target_noise: self.target_noise,
-            noise_clip: self.noise_clip,
-            policy_delay: self.policy_delay,
+            method: a.method,
+            algo: a.algo,
+            hidden: a.hidden.clone(),
+            gamma: a.gamma,
+            tau: a.tau,
+            actor_lr: a.actor_lr,
+            critic_lr: a.critic_lr,
+            alpha_lr: a.alpha_lr,
+            init_alpha: a.init_alpha,
+            aux_weight: a.aux_weight,
+            exploration_noise: a.exploration_noise,
+            target_noise: a.target_noise,
+            noise_clip: a.noise_clip,
+            policy_delay: a.policy_delay,
             max_delay: self.env.delay.max,
             device,
             precision,
+        }
+    }
+
+    /// The replay buffer a run fills (capacity: at most the run's steps).
+    pub fn replay_config(&self, obs_dim: usize, action_dim: usize) -> ReplayConfig {
+        ReplayConfig {
+            capacity: self.replay.capacity.min(self.run.total_steps + 1024) as usize,
+            obs_dim,
+            action_dim,
+            history: self.history_len(),
+            action_delay: self.env.action_delay as usize,
+            window: self.window_len(),
+            start: self.env.start,
         }
     }
 
@@ -473,6 +458,7 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::method::{Algo, Method};
     use delayrl_common::delay::DelayKind;
 
     fn set(items: &[&str]) -> Result<TrainConfig, ConfigError> {
@@ -491,15 +477,15 @@ mod tests {
             "env.obs_noise=0.1",
             "env.noisy_action=0.2",
             "env.sticky_action=0.3",
-            "method=delay-aware",
-            "algo=td3",
-            "seed=7",
-            "total_steps=5000",
-            "warmup_steps=100",
-            "eval_every=1000",
-            "eval_episodes=3",
-            "history=6",
-            "window=8",
+            "agent.method=delay-aware",
+            "agent.algo=td3",
+            "run.seed=7",
+            "run.total_steps=5000",
+            "run.warmup_steps=100",
+            "run.eval_every=1000",
+            "run.eval_episodes=3",
+            "agent.history=6",
+            "agent.window=8",
         ])
         .expect("valid overrides");
         assert_eq!(cfg.env.id, "Hopper-v4");
@@ -508,19 +494,19 @@ mod tests {
             (DelayKind::Unfixed, 4)
         );
         assert_eq!(
-            (cfg.method, cfg.algo, cfg.seed),
+            (cfg.agent.method, cfg.agent.algo, cfg.run.seed),
             (Method::DelayAware, Algo::Td3, 7)
         );
         assert_eq!(cfg.history_len(), 6);
         assert_eq!(cfg.window_len(), 0, "delay-aware reads no window");
         assert_eq!(
-            set(&["method=augmented-rnn", "window=64"])
+            set(&["agent.method=augmented-rnn", "agent.window=64"])
                 .expect("ok")
                 .window_len(),
             64
         );
         assert_eq!(
-            set(&["method=augmented-rnn", "env.delay.max=3"])
+            set(&["agent.method=augmented-rnn", "env.delay.max=3"])
                 .expect("ok")
                 .window_len(),
             3
@@ -542,17 +528,80 @@ mod tests {
     fn bad_config_names_the_key() {
         let e = set(&["seeds=1"]).expect_err("unknown key");
         assert_eq!(e.key, "seeds");
-        let e = set(&["seed=abc"]).expect_err("bad type");
-        assert!(e.key.contains("seed=abc"), "{e}");
+        let e = set(&["run.seed=abc"]).expect_err("bad type");
+        assert!(e.key.contains("run.seed=abc"), "{e}");
         let e = set(&["env.delay.max=-2"]).expect_err("negative delay");
         assert!(e.to_string().contains("delay.max"), "{e}");
-        let e = set(&["method=magic"]).expect_err("unknown method");
-        assert!(e.to_string().contains("method=magic"), "{e}");
-        let e = set(&["gamma=1.5"]).expect_err("gamma");
-        assert_eq!(e.key, "--set gamma=1.5");
-        let e = TrainConfig::from_toml("total_steps = 10\nbogus = 1").expect_err("unknown key");
+        let e = set(&["agent.method=magic"]).expect_err("unknown method");
+        assert!(e.to_string().contains("agent.method=magic"), "{e}");
+        let e = set(&["agent.gamma=1.5"]).expect_err("gamma");
+        assert_eq!(e.key, "--set agent.gamma=1.5");
+        let e =
+            TrainConfig::from_toml("[run]\ntotal_steps = 10\nbogus = 1").expect_err("unknown key");
         assert!(e.to_string().contains("unknown field `bogus`"), "{e}");
+        let e = TrainConfig::from_toml("total_steps = 10").expect_err("a flat key");
+        assert!(e.to_string().contains("unknown field `total_steps`"), "{e}");
         let e = set(&["noequals"]).expect_err("syntax");
         assert!(e.reason.contains("KEY=VALUE"));
+    }
+
+    #[test]
+    fn an_unknown_key_names_the_nearest_known_one() {
+        // A key of the old flat layout: the same name in its table.
+        let e = set(&["method=vanilla"]).expect_err("flat");
+        assert!(e.reason.contains("did you mean agent.method?"), "{e}");
+        let e = set(&["max_policy_lag=3"]).expect_err("flat");
+        assert!(
+            e.reason
+                .contains("did you mean distributed.max_policy_lag?"),
+            "{e}"
+        );
+        // A misspelling.
+        let e = set(&["agent.methd=vanilla"]).expect_err("typo");
+        assert!(e.reason.contains("did you mean agent.method?"), "{e}");
+        let e = set(&["run.total_step=3"]).expect_err("typo");
+        assert!(e.reason.contains("did you mean run.total_steps?"), "{e}");
+        // Nothing near: the known keys are listed.
+        let e = set(&["zzzzzzzzzzzzzzzzzzzz=1"]).expect_err("far");
+        assert!(
+            e.reason.contains("known: ") && e.reason.contains("agent.method"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn the_config_has_five_tables_and_derives_its_components() {
+        let cfg = set(&[
+            "replay.capacity=5000",
+            "run.total_steps=2000",
+            "agent.batch_size=64",
+            "distributed.actor_batch=16",
+            "run.in_process=true",
+        ])
+        .expect("valid");
+        let text = cfg.to_toml();
+        for table in ["[env]", "[agent]", "[replay]", "[run]", "[distributed]"] {
+            assert!(text.contains(table), "{table} in\n{text}");
+        }
+        assert!(cfg.run.in_process);
+        // The replay holds at most the run's steps (+ slack).
+        assert_eq!(cfg.replay_config(17, 6).capacity, 3024);
+        assert_eq!(
+            set(&["replay.capacity=100"])
+                .expect("ok")
+                .replay_config(3, 1)
+                .capacity,
+            100
+        );
+        let a = cfg.agent(tch::Device::Cpu, Precision::F32);
+        assert_eq!(
+            (a.method, a.max_delay),
+            (cfg.agent.method, cfg.env.delay.max)
+        );
+        let keys = cfg.known_keys();
+        assert!(
+            keys.iter().all(|k| k.contains('.')),
+            "every key lives in a table: {keys:?}"
+        );
     }
 }

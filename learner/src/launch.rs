@@ -163,6 +163,14 @@ fn supervise(
     sup
 }
 
+/// Actor processes `train` launches for `cfg` (`distributed.actors`, 0: one per core).
+pub fn actor_count(cfg: &TrainConfig) -> usize {
+    match cfg.distributed.actors {
+        0 => serve::num_cores(),
+        n => n as usize,
+    }
+}
+
 /// Runs `serve` with N supervised actor processes over shared memory.
 pub fn launch(
     cfg: &TrainConfig,

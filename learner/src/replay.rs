@@ -31,6 +31,22 @@ const HAS_ACTION: u8 = 1;
 const TERMINATED: u8 = 2;
 const TRUNCATED: u8 = 4;
 
+/// The `[replay]` table.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReplaySettings {
+    /// Steps held (at most the run's steps are allocated).
+    pub capacity: u64,
+}
+
+impl Default for ReplaySettings {
+    fn default() -> Self {
+        Self {
+            capacity: 1_000_000,
+        }
+    }
+}
+
 /// What the buffer stores and how it rebuilds inputs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReplayConfig {

@@ -46,6 +46,36 @@ use crate::trainer::{Admit, LagFilter, LagVerdict, Trainer};
 pub mod act;
 pub mod metrics;
 
+/// The `[distributed]` table: actor processes, batches, publication, lag, rate.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DistributedSettings {
+    /// Actor processes the launcher (`train`) starts; 0: one per core.
+    pub actors: u32,
+    /// Records an actor sends per batch.
+    pub actor_batch: u32,
+    /// Gradient updates between published policy snapshots.
+    pub publish_every: u64,
+    /// Records chosen by a policy more than this many versions older than the newest
+    /// published are dropped (with the rest of their episode), counted.
+    pub max_policy_lag: u64,
+    /// How many updates the trainer may owe (update ratio × inserted steps − updates
+    /// done) before it stops taking records, so actors wait.
+    pub rate_slack: u64,
+}
+
+impl Default for DistributedSettings {
+    fn default() -> Self {
+        Self {
+            actors: 0,
+            actor_batch: 32,
+            publish_every: 100,
+            max_policy_lag: 50,
+            rate_slack: 256,
+        }
+    }
+}
+
 /// The largest record batch taken, in bytes.
 pub const MAX_BATCH_BYTES: usize = 16 << 20;
 
@@ -137,8 +167,11 @@ impl LearnerServices for Board {
             ))
         })?;
         let n = self.sessions.fetch_add(1, Ordering::Relaxed);
-        let policy = SnapshotPolicy::from_snapshot(&snap, self.seed.wrapping_add(7919 * (n + 1)))
-            .map_err(|e| tonic::Status::internal(e.to_string()))?;
+        let policy = SnapshotPolicy::from_snapshot(
+            &snap,
+            delayrl_common::seed::derive(self.seed, delayrl_common::seed::Stream::ActSession(n)),
+        )
+        .map_err(|e| tonic::Status::internal(e.to_string()))?;
         Ok(Box::new(act::Session::new(
             policy,
             self.store.clone(),
@@ -332,13 +365,13 @@ impl Service {
                 ..Default::default()
             }),
             store: store.clone(),
-            seed: cfg.seed,
+            seed: cfg.run.seed,
             sessions: AtomicU64::new(0),
         });
         let mut endpoints: Vec<Box<dyn LearnerEndpoint>> = Vec::new();
         if opts.shm {
             let limits = ShmLimits {
-                max_actors: (cfg.actors as usize).max(num_cores()).max(8) + 8,
+                max_actors: (cfg.distributed.actors as usize).max(num_cores()).max(8) + 8,
                 buffer: SHM_BUFFER,
             };
             endpoints.push(Box::new(
@@ -470,15 +503,15 @@ pub fn serve(
     svc.publish(Arc::new(t.snapshot(&opts.run_id, version)));
     tracing::info!(
         run_id = %svc.ready.run_id, grpc = ?svc.ready.grpc, shm = svc.ready.shm,
-        env = %cfg.env.id, delay = %cfg.env.delay, method = %cfg.method, algo = %cfg.algo,
-        device = %cfg.device, precision = ?cfg.precision, torch_threads = cfg.threads(), fast_path = t.agent().fast(),
+        env = %cfg.env.id, delay = %cfg.env.delay, method = %cfg.agent.method, algo = %cfg.agent.algo,
+        device = %cfg.agent.device, precision = ?cfg.agent.precision, torch_threads = cfg.threads(), fast_path = t.agent().fast(),
         "serving"
     );
     if let Some(cb) = opts.on_ready.take() {
         cb(&svc.ready);
     }
     let mut intake = Intake {
-        lag: LagFilter::new(cfg.max_policy_lag),
+        lag: LagFilter::new(cfg.distributed.max_policy_lag),
         dump: opts.dump.then(|| Dump::open(run_dir)).transpose()?,
         episode_returns: HashMap::new(),
         finished: Vec::new(),
@@ -497,7 +530,7 @@ pub fn serve(
         }
         let (owed, all_in) = (t.owed(), t.all_in());
         let updated = owed > 0 && t.update();
-        if updated && t.agent().updates() - last_publish >= cfg.publish_every {
+        if updated && t.agent().updates() - last_publish >= cfg.distributed.publish_every {
             last_publish = t.agent().updates();
             version += 1;
             svc.publish(Arc::new(t.snapshot(&opts.run_id, version)));
@@ -531,9 +564,11 @@ pub fn serve(
             );
             intake.flush()?;
             if at_end {
+                t.checkpoint_if_due()?;
                 break;
             }
         }
+        t.checkpoint_if_due()?;
     }
     if opts.stop.is_cancelled() && t.state().env_steps > 0 {
         // Stopped early (SIGINT/SIGTERM): keep what was learned; `--resume` continues.

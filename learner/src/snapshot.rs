@@ -74,8 +74,8 @@ pub fn snapshot(agent: &Agent, cfg: &TrainConfig, meta: SnapshotMeta<'_>) -> v1:
             action_dim: meta.action_space.dim() as u32,
             history: cfg.history_len() as u32,
             window: cfg.window_len() as u32,
-            method: cfg.method.to_string(),
-            algo: cfg.algo.to_string(),
+            method: cfg.agent.method.to_string(),
+            algo: cfg.agent.algo.to_string(),
             env: Some((&cfg.env).into()),
             action_low: meta.action_space.low().to_vec(),
             action_high: meta.action_space.high().to_vec(),
@@ -145,15 +145,12 @@ impl SnapshotPolicy {
             .input
             .as_ref()
             .ok_or_else(|| SnapshotError::Invalid("input is missing".into()))?;
-        let cfg = TrainConfig::from_toml(&input.config_toml)
+        let mut cfg = TrainConfig::from_toml(&input.config_toml)
             .map_err(|e| SnapshotError::Config(e.to_string()))?;
         // Actors and `Act` sessions run on the CPU in f32, whatever the learner uses.
-        let cfg = TrainConfig {
-            seed,
-            device: DeviceChoice::Cpu,
-            precision: PrecisionChoice::F32,
-            ..cfg
-        };
+        cfg.run.seed = seed;
+        cfg.agent.device = DeviceChoice::Cpu;
+        cfg.agent.precision = PrecisionChoice::F32;
         let agent = build_agent(&cfg).map_err(|e| SnapshotError::Invalid(e.to_string()))?;
         let mut policy = Self {
             agent,
@@ -211,7 +208,7 @@ pub struct Loader;
 
 /// The seed of actor `actor_id` in a run seeded `seed`.
 pub fn actor_seed(seed: u64, actor_id: u32) -> u64 {
-    seed.wrapping_add(u64::from(actor_id).wrapping_mul(1_000_003))
+    delayrl_common::seed::derive(seed, delayrl_common::seed::Stream::Actor(actor_id))
 }
 
 impl SnapshotLoader for Loader {
@@ -225,14 +222,14 @@ impl SnapshotLoader for Loader {
     ) -> Result<(SnapshotPolicy, ActorSetup), String> {
         let input = s.input.as_ref().ok_or("input is missing")?;
         let cfg = TrainConfig::from_toml(&input.config_toml).map_err(|e| e.to_string())?;
-        let seed = seed.unwrap_or_else(|| actor_seed(cfg.seed, actor_id));
+        let seed = seed.unwrap_or_else(|| actor_seed(cfg.run.seed, actor_id));
         let policy = SnapshotPolicy::from_snapshot(s, seed).map_err(|e| e.to_string())?;
         let setup = ActorSetup {
             env: cfg.env.clone(),
-            num_envs: cfg.num_envs as usize,
+            num_envs: cfg.run.num_envs as usize,
             history: cfg.history_len(),
             window: cfg.window_len(),
-            batch: cfg.actor_batch as usize,
+            batch: cfg.distributed.actor_batch as usize,
             seed,
         };
         Ok((policy, setup))
@@ -251,11 +248,11 @@ mod tests {
 
     fn cfg(method: Method, algo: Algo) -> TrainConfig {
         let mut cfg = TrainConfig::from_toml(
-            "hidden = [16, 16]\nwindow = 3\n[env]\nid = \"InvertedPendulum-v4\"\ndelay = { kind = \"fixed\", max = 2 }\n",
+            "[agent]\nhidden = [16, 16]\nwindow = 3\n[env]\nid = \"InvertedPendulum-v4\"\ndelay = { kind = \"fixed\", max = 2 }\n",
         )
         .expect("config");
-        cfg.method = method;
-        cfg.algo = algo;
+        cfg.agent.method = method;
+        cfg.agent.algo = algo;
         cfg
     }
 

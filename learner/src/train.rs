@@ -26,12 +26,13 @@ use std::time::Instant;
 
 use delayrl_actor::{Actor, Policy};
 use delayrl_common::env::EnvError;
+use delayrl_common::seed::{self, Stream};
 use serde::{Deserialize, Serialize};
 
 use crate::agent::{Agent, Losses};
 use crate::config::TrainConfig;
 use crate::nets::Dims;
-use crate::replay::{Replay, ReplayConfig};
+use crate::replay::Replay;
 use crate::tensorboard::EventWriter;
 use crate::trainer::Trainer;
 
@@ -131,6 +132,50 @@ impl MetricsRow {
     }
 }
 
+/// The `[run]` table: how long, how often, seeded how, on how many threads.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunSettings {
+    /// Seed of every random stream (see `delayrl_common::seed`).
+    pub seed: u64,
+    /// Env steps to train for, all envs together.
+    pub total_steps: u64,
+    /// Env steps of uniform random actions before learning starts.
+    pub warmup_steps: u64,
+    /// Gradient updates per inserted env step.
+    pub update_ratio: f64,
+    /// Env steps between evaluations.
+    pub eval_every: u64,
+    /// Deterministic episodes per evaluation.
+    pub eval_episodes: u32,
+    /// Env steps between checkpoints; default: with every evaluation.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub checkpoint_every: Option<u64>,
+    /// libtorch intra-op threads of the learner.
+    pub torch_threads: crate::hardware::ThreadsChoice,
+    /// Envs per actor (M).
+    pub num_envs: u32,
+    /// A one-process run (`train --in-process`); recorded in the run's config.
+    pub in_process: bool,
+}
+
+impl Default for RunSettings {
+    fn default() -> Self {
+        Self {
+            seed: 0,
+            total_steps: 1_000_000,
+            warmup_steps: 10_000,
+            update_ratio: 1.0,
+            eval_every: 5_000,
+            eval_episodes: 10,
+            checkpoint_every: None,
+            torch_threads: crate::hardware::ThreadsChoice::Auto,
+            num_envs: 1,
+            in_process: false,
+        }
+    }
+}
+
 /// Counters a checkpoint carries beyond the agent.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct RunState {
@@ -191,23 +236,10 @@ pub fn evaluate(
     Ok((mean, std))
 }
 
-/// The replay buffer a run of `cfg` fills (capacity: at most the run's steps).
-pub fn replay_for(cfg: &TrainConfig, obs_dim: usize, action_dim: usize) -> Replay {
-    Replay::new(ReplayConfig {
-        capacity: cfg.replay_capacity.min(cfg.total_steps + 1024) as usize,
-        obs_dim,
-        action_dim,
-        history: cfg.history_len(),
-        action_delay: cfg.env.action_delay as usize,
-        window: cfg.window_len(),
-        start: cfg.env.start,
-    })
-}
-
 /// Builds the agent a config describes, on its device and in its precision.
 pub fn build_agent(cfg: &TrainConfig) -> Result<Agent, TrainError> {
-    let device = cfg.device.resolve()?;
-    let precision = cfg.precision.resolve(device);
+    let device = cfg.agent.device.resolve()?;
+    let precision = cfg.agent.precision.resolve(device);
     let probe = cfg.env.build(0)?;
     let dims = Dims {
         obs: probe.observation_space().dim() as i64,
@@ -219,7 +251,7 @@ pub fn build_agent(cfg: &TrainConfig) -> Result<Agent, TrainError> {
         cfg.agent(device, precision),
         dims,
         probe.action_space(),
-        cfg.seed,
+        cfg.run.seed,
     ))
 }
 
@@ -315,9 +347,9 @@ pub fn train(
 ) -> Result<TrainSummary, TrainError> {
     let mut t = Trainer::open(cfg, run_dir, opts, 0)?;
     let cfg = t.config().clone();
-    let num_envs = cfg.num_envs as usize;
+    let num_envs = cfg.run.num_envs as usize;
     // Env seeds of a resumed run move on, so it does not replay the same episodes.
-    let env_seed = cfg.seed.wrapping_add(t.state().env_steps);
+    let env_seed = seed::derive(cfg.run.seed, Stream::ResumedEnvs(t.state().env_steps));
     let mut actor = Actor::new(
         0,
         &cfg.env,
@@ -328,9 +360,9 @@ pub fn train(
     )?;
     let (obs_dim, action_dim) = (actor.obs_dim(), actor.action_dim());
     tracing::info!(
-        env = %cfg.env.id, delay = %cfg.env.delay, method = %cfg.method, algo = %cfg.algo,
+        env = %cfg.env.id, delay = %cfg.env.delay, method = %cfg.agent.method, algo = %cfg.agent.algo,
         history = cfg.history_len(), replay_mib = t.replay().config().capacity * Replay::bytes_per_step(obs_dim, action_dim) / (1 << 20),
-        device = %cfg.device, precision = ?cfg.precision, torch_threads = cfg.threads(), fast_path = t.agent().fast(),
+        device = %cfg.agent.device, precision = ?cfg.agent.precision, torch_threads = cfg.threads(), fast_path = t.agent().fast(),
         "training"
     );
     while !t.all_in() {
@@ -350,6 +382,7 @@ pub fn train(
         if t.eval_due() || t.all_in() {
             t.evaluate()?;
         }
+        t.checkpoint_if_due()?;
     }
     Ok(t.finish())
 }
@@ -410,7 +443,7 @@ impl RunLog {
         let events = EventWriter::create(run_dir).map_err(io_err(run_dir))?;
         let bar = opts
             .progress
-            .then(|| progress_bar(cfg.total_steps, state.env_steps));
+            .then(|| progress_bar(cfg.run.total_steps, state.env_steps));
         Ok(Self {
             run_dir: run_dir.to_owned(),
             metrics_path,
@@ -437,8 +470,8 @@ impl RunLog {
         }
     }
 
-    /// Evaluates the agent, writes a metrics row, TensorBoard scalars, the learning
-    /// curve and a checkpoint, and moves `state.next_eval` on.
+    /// Evaluates the agent, writes a metrics row, TensorBoard scalars and the learning
+    /// curve, and moves `state.next_eval` on.
     pub(crate) fn evaluation(
         &mut self,
         cfg: &TrainConfig,
@@ -451,8 +484,8 @@ impl RunLog {
         let (eval_return, eval_return_std) = evaluate(
             agent,
             cfg,
-            cfg.eval_episodes,
-            cfg.seed.wrapping_add(1_000_000 + state.env_steps),
+            cfg.run.eval_episodes,
+            seed::derive(cfg.run.seed, Stream::Evaluation(state.env_steps)),
         )?;
         let elapsed = self.start.elapsed().as_secs_f64();
         let row = MetricsRow {
@@ -499,7 +532,7 @@ impl RunLog {
         self.message(format!("eval {:.1}", row.eval_return));
         self.rows.push(row);
         while state.next_eval <= state.env_steps {
-            state.next_eval += cfg.eval_every;
+            state.next_eval += cfg.run.eval_every;
         }
         crate::plot::learning_curve(
             &self.metrics_path,
@@ -507,7 +540,7 @@ impl RunLog {
             &cfg.env.id,
         )
         .unwrap_or_else(|e| tracing::warn!("learning curve not drawn: {e}"));
-        save_checkpoint(&self.run_dir, agent, state)?;
+
         Ok(())
     }
 

@@ -30,7 +30,7 @@ use crate::replay::{Batch, Replay};
 use crate::snapshot::{SnapshotMeta, snapshot};
 use crate::train::{
     RunLog, RunState, TrainError, TrainOptions, TrainSummary, build_agent, load_checkpoint,
-    replay_for, save_checkpoint,
+    save_checkpoint,
 };
 
 /// The update rate rule: `ratio` updates per env step inserted after `learning_from`
@@ -183,6 +183,9 @@ pub struct Trainer {
     warmup_end: u64,
     learning_since: Option<(Instant, u64)>,
     start_steps: u64,
+    /// With `run.checkpoint_every`: the env step of the next checkpoint, and the step
+    /// of the last one written.
+    checkpoints: Option<(u64, u64)>,
     obs_dim: usize,
     action_space: BoxSpace,
 }
@@ -211,7 +214,7 @@ impl Trainer {
         std::fs::write(&config_path, cfg.to_toml()).map_err(io(&config_path))?;
         let mut agent = build_agent(&cfg)?;
         let mut state = RunState {
-            next_eval: cfg.eval_every.min(cfg.total_steps),
+            next_eval: cfg.run.eval_every.min(cfg.run.total_steps),
             ..RunState::default()
         };
         if opts.resume {
@@ -228,19 +231,27 @@ impl Trainer {
         let warmup_end = if opts.resume {
             state.env_steps
         } else {
-            cfg.warmup_steps
+            cfg.run.warmup_steps
         };
         let limiter = RateLimiter::new(
-            cfg.update_ratio,
-            cfg.rate_slack,
+            cfg.run.update_ratio,
+            cfg.distributed.rate_slack,
             agent.updates(),
             warmup_end.max(state.env_steps),
         );
+        let at = state.env_steps;
+        let checkpoints = cfg
+            .run
+            .checkpoint_every
+            .map(|every| ((at / every + 1) * every, at));
         Ok(Self {
             reconciler: Reconciler::new(obs_dim, action_dim, cfg.env.delay.max),
-            replay: replay_for(&cfg, obs_dim, action_dim),
+            replay: Replay::new(cfg.replay_config(obs_dim, action_dim)),
             log: RunLog::open(&cfg, run_dir, opts, &state)?,
-            rng: Pcg64::seed_from_u64(cfg.seed ^ 0x5EED),
+            rng: Pcg64::seed_from_u64(delayrl_common::seed::derive(
+                cfg.run.seed,
+                delayrl_common::seed::Stream::Replay,
+            )),
             batch: Batch::default(),
             start_steps: state.env_steps,
             state,
@@ -249,6 +260,7 @@ impl Trainer {
             train_returns: Vec::new(),
             warmup_end,
             learning_since: None,
+            checkpoints,
             obs_dim,
             action_space,
             run_dir: run_dir.to_owned(),
@@ -365,15 +377,16 @@ impl Trainer {
 
     /// True once every env step of the run is in.
     pub fn all_in(&self) -> bool {
-        self.state.env_steps >= self.cfg.total_steps
+        self.state.env_steps >= self.cfg.run.total_steps
     }
 
     /// One gradient update from a sampled batch; false when the replay cannot give one.
     pub fn update(&mut self) -> bool {
-        if !self
-            .replay
-            .sample_into(self.cfg.batch_size as usize, &mut self.rng, &mut self.batch)
-        {
+        if !self.replay.sample_into(
+            self.cfg.agent.batch_size as usize,
+            &mut self.rng,
+            &mut self.batch,
+        ) {
             return false;
         }
         self.agent.update(&self.batch);
@@ -396,7 +409,8 @@ impl Trainer {
     }
 
     /// Evaluates: `eval_episodes` deterministic episodes, a `metrics.csv` row,
-    /// TensorBoard scalars, the learning curve and a checkpoint.
+    /// TensorBoard scalars, the learning curve, and (without `run.checkpoint_every`) a
+    /// checkpoint.
     pub fn evaluate(&mut self) -> Result<(), TrainError> {
         let faults = self.reconciler.stats();
         let losses = self.agent.losses();
@@ -407,7 +421,26 @@ impl Trainer {
             &self.train_returns,
             &losses,
             faults.gaps + faults.duplicates + faults.malformed,
-        )
+        )?;
+        if self.checkpoints.is_none() {
+            self.checkpoint()?;
+        }
+        Ok(())
+    }
+
+    /// With `run.checkpoint_every = N`: a checkpoint each time the env steps pass a
+    /// multiple of N, and one when every step is in.
+    pub fn checkpoint_if_due(&mut self) -> Result<(), TrainError> {
+        let Some((next, last)) = self.checkpoints else {
+            return Ok(());
+        };
+        let every = self.cfg.run.checkpoint_every.unwrap_or(u64::MAX).max(1);
+        let at = self.state.env_steps;
+        if at >= next || (self.all_in() && last != at) {
+            self.checkpoint()?;
+            self.checkpoints = Some(((at / every + 1) * every, at));
+        }
+        Ok(())
     }
 
     /// A TensorBoard scalar at the current env step.

@@ -43,23 +43,23 @@ fn bad_config_names_the_key() {
         "methd: unknown key",
     );
     assert_one_error(
-        &run(&["train", "--run-dir", d, "--set", "seed=abc"]),
-        "--set seed=abc",
+        &run(&["train", "--run-dir", d, "--set", "run.seed=abc"]),
+        "--set run.seed=abc",
     );
     assert_one_error(
         &run(&["train", "--run-dir", d, "--set", "env.delay.max=-1"]),
         "delay.max",
     );
     assert_one_error(
-        &run(&["train", "--run-dir", d, "--set", "algo=ppo"]),
-        "--set algo=ppo",
+        &run(&["train", "--run-dir", d, "--set", "agent.algo=ppo"]),
+        "--set agent.algo=ppo",
     );
     assert_one_error(
         &run(&["train", "--run-dir", d, "--set", "env.id=Nope-v1"]),
         "unknown environment 'Nope-v1'",
     );
     let file = dir.with_extension("toml");
-    std::fs::write(&file, "total_steps = 100\ncolour = \"blue\"\n").expect("write");
+    std::fs::write(&file, "[run]\ntotal_steps = 100\ncolour = \"blue\"\n").expect("write");
     assert_one_error(
         &run(&[
             "train",
@@ -90,17 +90,17 @@ fn a_tiny_run_and_its_evaluation() {
         "--set",
         "env.delay.max=1",
         "--set",
-        "total_steps=300",
+        "run.total_steps=300",
         "--set",
-        "warmup_steps=200",
+        "run.warmup_steps=200",
         "--set",
-        "eval_every=150",
+        "run.eval_every=150",
         "--set",
-        "eval_episodes=2",
+        "run.eval_episodes=2",
         "--set",
-        "batch_size=32",
+        "agent.batch_size=32",
         "--set",
-        "hidden=[32, 32]",
+        "agent.hidden=[32, 32]",
     ]);
     assert!(
         out.status.success(),

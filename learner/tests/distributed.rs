@@ -76,16 +76,19 @@ fn run_args(total_steps: u64) -> Vec<String> {
         "--no-progress".to_owned(),
     ];
     for kv in [
-        format!("total_steps={total_steps}"),
-        "warmup_steps=400".into(),
-        format!("eval_every={total_steps}"),
-        "eval_episodes=1".into(),
-        "hidden=[32, 32]".into(),
-        "batch_size=64".into(),
-        "publish_every=40".into(),
-        "num_envs=2".into(),
-        "actor_batch=16".into(),
-        "max_policy_lag=100000".into(),
+        format!("run.total_steps={total_steps}"),
+        "run.warmup_steps=400".into(),
+        format!("run.eval_every={total_steps}"),
+        "run.eval_episodes=1".into(),
+        // The default [256, 256] networks and batch: a learner-bound run long enough
+        // (≈ 2.5 ms per update) that both actor processes, which take a moment to
+        // start, are there for most of it; with tiny networks the fast learner can
+        // finish before the second actor has connected.
+        "agent.batch_size=256".into(),
+        "distributed.publish_every=40".into(),
+        "run.num_envs=2".into(),
+        "distributed.actor_batch=16".into(),
+        "distributed.max_policy_lag=100000".into(),
     ] {
         args.push("--set".into());
         args.push(kv);

@@ -30,13 +30,13 @@ fn augmented_mlp_learns_inverted_pendulum_under_delay() {
         "env.id=InvertedPendulum-v4",
         "env.delay.kind=fixed",
         "env.delay.max=2",
-        "method=augmented-mlp",
-        "algo=sac",
-        "seed=0",
-        "total_steps=12000",
-        "warmup_steps=1000",
-        "eval_every=2000",
-        "eval_episodes=5",
+        "agent.method=augmented-mlp",
+        "agent.algo=sac",
+        "run.seed=0",
+        "run.total_steps=12000",
+        "run.warmup_steps=1000",
+        "run.eval_every=2000",
+        "run.eval_episodes=5",
     ]);
     let dir = run_dir("learn");
     let summary = train::train(&cfg, &dir, &TrainOptions::default()).expect("training runs");
@@ -83,9 +83,9 @@ fn augmented_mlp_learns_inverted_pendulum_under_delay() {
     // is reproducible from it.
     let resolved = TrainConfig::load(Some(&dir.join("config.toml")), &[]).expect("resolved config");
     assert_eq!(resolved, cfg.resolved(0).expect("resolves"));
-    assert_ne!(resolved.device, DeviceChoice::Auto);
-    assert_ne!(resolved.precision, PrecisionChoice::Auto);
-    assert!(matches!(resolved.torch_threads, ThreadsChoice::Fixed(n) if n >= 1));
+    assert_ne!(resolved.agent.device, DeviceChoice::Auto);
+    assert_ne!(resolved.agent.precision, PrecisionChoice::Auto);
+    assert!(matches!(resolved.run.torch_threads, ThreadsChoice::Fixed(n) if n >= 1));
     assert_eq!(
         resolved.resolved(0).expect("resolves"),
         resolved,
@@ -108,14 +108,14 @@ fn a_seeded_run_is_reproducible_and_resumes() {
         "env.id=Hopper-v4",
         "env.delay.kind=unfixed",
         "env.delay.max=3",
-        "method=delay-aware",
-        "seed=11",
-        "total_steps=1200",
-        "warmup_steps=400",
-        "eval_every=400",
-        "eval_episodes=2",
-        "batch_size=64",
-        "hidden=[64, 64]",
+        "agent.method=delay-aware",
+        "run.seed=11",
+        "run.total_steps=1200",
+        "run.warmup_steps=400",
+        "run.eval_every=400",
+        "run.eval_episodes=2",
+        "agent.batch_size=64",
+        "agent.hidden=[64, 64]",
     ];
     let cfg = config(&sets);
     let a = train::train(&cfg, &run_dir("repro-a"), &TrainOptions::default()).expect("run a");
@@ -143,7 +143,7 @@ fn a_seeded_run_is_reproducible_and_resumes() {
     assert_eq!(a.rows.len(), 3);
 
     // Resume: more steps on top of the checkpoint, counters continue.
-    let longer = config(&[&sets[..], &["total_steps=1600"]].concat());
+    let longer = config(&[&sets[..], &["run.total_steps=1600"]].concat());
     let dir = run_dir("repro-a");
     let _ = std::fs::create_dir_all(&dir);
     let first = train::train(&cfg, &dir, &TrainOptions::default()).expect("first part");
@@ -178,14 +178,14 @@ fn every_method_runs_through_the_training_loop() {
                 "env.delay.kind=unfixed",
                 "env.delay.max=2",
                 &format!("env.action_delay={action_delay}"),
-                &format!("method={method}"),
-                &format!("algo={algo}"),
-                "total_steps=240",
-                "warmup_steps=120",
-                "eval_every=120",
-                "eval_episodes=1",
-                "batch_size=16",
-                "hidden=[16, 16]",
+                &format!("agent.method={method}"),
+                &format!("agent.algo={algo}"),
+                "run.total_steps=240",
+                "run.warmup_steps=120",
+                "run.eval_every=120",
+                "run.eval_episodes=1",
+                "agent.batch_size=16",
+                "agent.hidden=[16, 16]",
             ]);
             let dir = run_dir(&format!("methods/{method}-{algo}"));
             let summary = train::train(&cfg, &dir, &TrainOptions::default())
@@ -200,4 +200,33 @@ fn every_method_runs_through_the_training_loop() {
             assert_eq!(last.record_faults, 0);
         }
     }
+}
+
+/// `run.checkpoint_every` writes checkpoints on its own schedule (the two newest
+/// kept) and one at the end; without it every evaluation writes one.
+#[test]
+fn checkpoints_follow_checkpoint_every() {
+    let sets = [
+        "env.id=InvertedPendulum-v4",
+        "run.total_steps=1000",
+        "run.warmup_steps=200",
+        "run.eval_every=1000",
+        "run.eval_episodes=1",
+        "run.checkpoint_every=300",
+        "agent.batch_size=32",
+        "agent.hidden=[16, 16]",
+    ];
+    let dir = run_dir("checkpoint-every");
+    train::train(&config(&sets), &dir, &TrainOptions::default()).expect("run");
+    let mut kept: Vec<String> = std::fs::read_dir(dir.join("checkpoints"))
+        .expect("checkpoints")
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("step-"))
+        .collect();
+    kept.sort();
+    // Written at 300, 600, 900 and 1000 (the end); the two newest are kept.
+    assert_eq!(kept, ["step-1000", "step-900"]);
+    let latest = std::fs::read_to_string(dir.join("checkpoints/latest")).expect("latest");
+    assert_eq!(latest.trim(), "step-1000");
 }

@@ -201,10 +201,10 @@ mod tests {
                 continue;
             }
             let mut cfg = TrainConfig::from_toml(
-                "hidden = [16, 16]\nwindow = 3\n[env]\nid = \"InvertedPendulum-v4\"\ndelay = { kind = \"fixed\", max = 2 }\n",
+                "[agent]\nhidden = [16, 16]\nwindow = 3\n[env]\nid = \"InvertedPendulum-v4\"\ndelay = { kind = \"fixed\", max = 2 }\n",
             )
             .expect("config");
-            cfg.method = method;
+            cfg.agent.method = method;
             let mut agent = build_agent(&cfg).expect("agent");
             let env = cfg.env.build(0).expect("env");
             let snap = snapshot(
