@@ -1,28 +1,34 @@
-//! The delayrl actor.
+//! The delayrl actor: the policy side of a run.
 //!
-//! An [`Actor`] runs M vectorised delayed environments from `delayrl-common`, keeps
-//! each env's action history, builds the policy's inputs (the delayed observation
-//! `õ_t`, its delay `δ_t` and the last `H` actions: the augmented input `s̄_t`), and turns
-//! every decision into a [`StepRecord`] for the learner: the action issued, the packets
-//! that arrived, the delay it acted under, the end flags, the policy version.
+//! - [`Actor`]: M vectorised delayed environments from `delayrl-common`, each with its
+//!   agent's [`AgentMemory`] (`õ_t`, `δ_t`, the last `H` actions, the window: the
+//!   augmented input `s̄_t`), every decision turned into a [`StepRecord`] for the
+//!   learner: the action issued, the packets that arrived, the delay it acted under,
+//!   the end flags, the policy version.
+//! - [`memory`]: that memory, also behind the learner's `Act` sessions, so a remote
+//!   controller's policy inputs are built by the same code as an actor's.
+//! - [`policy`]: the policy's typed spec ([`policy::PolicySpec`], the snapshots'
+//!   `InputSpec`), the actor network ([`policy::PolicyNet`], which the learner trains),
+//!   and [`policy::SnapshotPolicy`], that network rebuilt from a `delayrl.v1` snapshot.
+//! - [`run`], [`cli`]: the actor process (connect to a learner, take the env and
+//!   policy from its snapshots, step, batch and send records, swap policies,
+//!   reconnect) and the `delayrl-actor` binary's arguments.
 //!
 //! What an actor sends is only what a deployed agent could know; the true state never
-//! leaves it. The policy itself is behind the [`Policy`] trait, so this crate needs no
-//! tch: the learner implements it with its networks.
-//!
-//! [`run`] is the actor process's loop (connect to a learner, take the env spec and
-//! weights from its snapshots, step, batch and send records, swap policies, reconnect);
-//! the `delayrl-actor` binary (in `delayrl-learner`, which owns the networks) drives it.
+//! leaves it.
 
-use std::collections::VecDeque;
-
-use delayrl_common::delay::{DelayedStep, Packet, StartPolicy};
+use delayrl_common::delay::{DelayedStep, Packet};
 use delayrl_common::env::EnvError;
 use delayrl_common::record::{EpisodeKey, StepRecord};
 use delayrl_common::spec::EnvSpec;
 use delayrl_common::vec_env::VecEnv;
 
+pub mod cli;
+pub mod memory;
+pub mod policy;
 pub mod run;
+
+pub use memory::{AgentMemory, Lens};
 
 pub use delayrl_common::env::{Env, make};
 
@@ -44,6 +50,18 @@ pub struct PolicyInputs {
     /// The action before each of them, `a_{t−W..t−1}` (zeros before the start):
     /// `num_envs × W × action_dim`.
     pub window_actions: Vec<f64>,
+}
+
+impl PolicyInputs {
+    /// Empties the inputs (keeping their memory).
+    pub fn clear(&mut self) {
+        self.num_envs = 0;
+        self.obs.clear();
+        self.delay.clear();
+        self.history.clear();
+        self.window_seen.clear();
+        self.window_actions.clear();
+    }
 }
 
 /// Something that maps policy inputs to actions.
@@ -78,71 +96,54 @@ pub struct ActorStep {
     pub truth: Vec<(EpisodeKey, u64, Vec<f64>)>,
 }
 
-/// What one env's agent holds between steps.
+/// What one env's agent holds between steps: its [`AgentMemory`] and the episode's
+/// bookkeeping.
 #[derive(Debug)]
 struct View {
     episode_id: u64,
-    t: u64,
-    obs: Vec<f64>,
-    delay: u32,
-    /// Arrived at `t`, not yet reported.
+    memory: AgentMemory,
+    /// Arrived at the current step, not yet reported.
     packets: Vec<Packet>,
-    /// The last `max(H, W)` actions, oldest first.
-    history: VecDeque<Vec<f64>>,
-    /// The last `W` delayed observations, oldest first.
-    seen_window: VecDeque<Vec<f64>>,
     ret: f64,
     /// `s_0` of the episode (diagnostic, for [`Actor::record_truth`]).
     start_truth: Vec<f64>,
 }
 
 impl View {
-    fn start(step: DelayedStep, episode_id: u64, lens: Lens, action_dim: usize) -> Self {
-        // Before the start the agent "saw" its start view: õ_0 is it (zeros, or s_0
-        // under repeat-first, which õ_0 always equals).
-        let pad = match lens.start {
-            StartPolicy::Zeros => vec![0.0; step.obs.len()],
-            StartPolicy::RepeatFirst => step.obs.clone(),
-        };
+    fn start(step: DelayedStep, episode_id: u64, mut memory: AgentMemory) -> Self {
+        // The simulator shows its start view as õ until packet 0 arrives: s_0 under
+        // repeat-first (which the start step's obs then is), zeros otherwise.
+        memory.begin(Some(&step.obs));
         let mut view = View {
             episode_id,
-            t: 0,
-            obs: Vec::new(),
-            delay: 0,
+            memory,
             packets: Vec::new(),
-            history: std::iter::repeat_n(vec![0.0; action_dim], lens.history.max(lens.window))
-                .collect(),
-            seen_window: std::iter::repeat_n(pad, lens.window.saturating_sub(1)).collect(),
             ret: 0.0,
             start_truth: step.diagnostic().true_obs.clone(),
         };
-        view.absorb(step, lens.window);
+        view.absorb(step);
         view
     }
 
-    fn absorb(&mut self, step: DelayedStep, window: usize) {
+    /// Takes a non-final step's packets into the memory.
+    fn absorb(&mut self, step: DelayedStep) {
         self.ret += step.packets.iter().map(|p| p.reward).sum::<f64>();
-        if window > 0 {
-            if self.seen_window.len() == window {
-                self.seen_window.pop_front();
-            }
-            self.seen_window.push_back(step.obs.clone());
-        }
-        self.obs = step.obs;
-        self.delay = step.delay;
+        self.memory.receive(
+            step.packets
+                .iter()
+                .map(|p| (p.origin_step, p.obs.as_slice())),
+        );
+        debug_assert_eq!(
+            self.memory.obs(),
+            step.obs.as_slice(),
+            "the memory's õ is the env's"
+        );
         self.packets = step.packets;
     }
-}
 
-/// How much of the past an actor's inputs hold.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Lens {
-    /// `H`: actions in the augmented input.
-    pub history: usize,
-    /// `W`: steps of the `(õ_i, a_{i−1})` window (0: no window).
-    pub window: usize,
-    /// The env's start policy (what pads the window).
-    pub start: StartPolicy,
+    fn t(&self) -> u64 {
+        self.memory.step().unwrap_or(0)
+    }
 }
 
 /// An actor component: M delayed envs and their agents' state.
@@ -150,7 +151,8 @@ pub struct Lens {
 pub struct Actor {
     actor_id: u32,
     envs: VecEnv,
-    lens: Lens,
+    /// A fresh memory (cloned for every new episode).
+    memory: AgentMemory,
     views: Vec<View>,
     record_truth: bool,
 }
@@ -167,21 +169,21 @@ impl Actor {
         window: usize,
     ) -> Result<Self, EnvError> {
         let mut envs = VecEnv::new(spec, num_envs, seed)?;
-        let action_dim = envs.action_dim();
         let lens = Lens {
             history,
             window,
             start: spec.start,
         };
+        let memory = AgentMemory::new(lens, envs.obs_dim(), envs.action_dim(), spec.delay.max);
         let views = envs
             .reset()?
             .into_iter()
-            .map(|step| View::start(step, 0, lens, action_dim))
+            .map(|step| View::start(step, 0, memory.clone()))
             .collect();
         Ok(Self {
             actor_id,
             envs,
-            lens,
+            memory,
             views,
             record_truth: false,
         })
@@ -190,10 +192,9 @@ impl Actor {
     /// Restarts every env's episode (seeds `seed + env_id` again), keeping the episode
     /// ids increasing; what was in flight is abandoned.
     pub fn restart(&mut self) -> Result<(), EnvError> {
-        let action_dim = self.envs.action_dim();
         let starts = self.envs.reset()?;
         for (view, step) in self.views.iter_mut().zip(starts) {
-            *view = View::start(step, view.episode_id + 1, self.lens, action_dim);
+            *view = View::start(step, view.episode_id + 1, self.memory.clone());
         }
         Ok(())
     }
@@ -248,28 +249,18 @@ impl Actor {
 
     /// The current inputs of every env's policy.
     pub fn inputs(&self) -> PolicyInputs {
-        let (m, h, w) = (self.views.len(), self.lens.history, self.lens.window);
+        let lens = self.memory.lens();
+        let (m, obs, act) = (self.views.len(), self.obs_dim(), self.action_dim());
         let mut inputs = PolicyInputs {
-            num_envs: m,
-            obs: Vec::with_capacity(m * self.obs_dim()),
+            num_envs: 0,
+            obs: Vec::with_capacity(m * obs),
             delay: Vec::with_capacity(m),
-            history: Vec::with_capacity(m * h * self.action_dim()),
-            window_seen: Vec::with_capacity(m * w * self.obs_dim()),
-            window_actions: Vec::with_capacity(m * w * self.action_dim()),
+            history: Vec::with_capacity(m * lens.history * act),
+            window_seen: Vec::with_capacity(m * lens.window * obs),
+            window_actions: Vec::with_capacity(m * lens.window * act),
         };
         for view in &self.views {
-            inputs.obs.extend_from_slice(&view.obs);
-            inputs.delay.push(view.delay);
-            let n = view.history.len();
-            for action in view.history.range(n - h..) {
-                inputs.history.extend_from_slice(action);
-            }
-            for action in view.history.range(n - w..) {
-                inputs.window_actions.extend_from_slice(action);
-            }
-            for seen in &view.seen_window {
-                inputs.window_seen.extend_from_slice(seen);
-            }
+            view.memory.inputs_into(&mut inputs);
         }
         inputs
     }
@@ -291,24 +282,22 @@ impl Actor {
                 env_id: result.env_id,
                 episode_id: view.episode_id,
             };
+            // The decision record carries the δ the policy acted under (the memory's).
             out.records.push(StepRecord {
                 key,
-                step: view.t,
+                step: view.t(),
                 action: Some(action.to_vec()),
                 packets: std::mem::take(&mut view.packets),
-                delay: view.delay,
+                delay: view.memory.delay(),
                 terminated: false,
                 truncated: false,
                 policy_version,
             });
-            if let Some(mut slot) = view.history.pop_front() {
-                slot.copy_from_slice(action);
-                view.history.push_back(slot);
-            }
-            view.t += 1;
+            view.memory.acted(action);
+            let t = view.t();
             if self.record_truth {
                 out.truth
-                    .push((key, view.t, result.result.diagnostic().true_obs.clone()));
+                    .push((key, t, result.result.diagnostic().true_obs.clone()));
                 if let Some(next) = &result.reset {
                     let next_key = EpisodeKey {
                         episode_id: key.episode_id + 1,
@@ -318,29 +307,33 @@ impl Actor {
                         .push((next_key, 0, next.diagnostic().true_obs.clone()));
                 }
             }
-            let ended = result.result.done();
-            let (terminated, truncated) = (result.result.terminated, result.result.truncated);
-            view.absorb(result.result, self.lens.window);
-            if ended {
+            if result.result.done() {
+                // The final step flushes every packet in flight; its δ is the delay
+                // process's (what the agent would have seen next, which a truncated
+                // episode's bootstrap reads), not the age of the newest packet.
+                let step = result.result;
+                let ret = view.ret + step.packets.iter().map(|p| p.reward).sum::<f64>();
                 out.records.push(StepRecord {
                     key,
-                    step: view.t,
+                    step: t,
                     action: None,
-                    packets: std::mem::take(&mut view.packets),
-                    delay: view.delay,
-                    terminated,
-                    truncated,
+                    packets: step.packets,
+                    delay: step.delay,
+                    terminated: step.terminated,
+                    truncated: step.truncated,
                     policy_version,
                 });
                 out.finished.push(EpisodeStats {
                     key,
-                    ret: view.ret,
-                    length: view.t,
+                    ret,
+                    length: t,
                 });
                 let next = result
                     .reset
                     .expect("invariant: VecEnv resets an env whose episode ended");
-                *view = View::start(next, view.episode_id + 1, self.lens, action_dim);
+                *view = View::start(next, view.episode_id + 1, self.memory.clone());
+            } else {
+                view.absorb(result.result);
             }
         }
         Ok(out)

@@ -23,6 +23,7 @@ use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use tokio_util::sync::CancellationToken;
 
+use crate::policy::{SnapshotError, SnapshotPolicy};
 use crate::{Actor, Policy};
 
 /// What an actor builds from a snapshot.
@@ -38,24 +39,61 @@ pub struct ActorSetup {
     pub window: usize,
     /// Records per batch.
     pub batch: usize,
-    /// This actor's seed (envs `seed + env_id`, random warm-up actions).
+    /// This actor's seed (envs `seed + env_id`, random warm-up actions, the policy's
+    /// sampling noise).
     pub seed: u64,
 }
 
-/// Builds policies from snapshots (the learner crate implements it with its networks).
-pub trait SnapshotLoader {
-    /// The policy built.
-    type Policy: Policy;
-    /// A policy and the setup of actor `actor_id` from a first snapshot; `seed`
-    /// overrides the actor's seed (default: derived from the run's seed and the id).
-    fn build(
-        &mut self,
+/// The seed of actor `actor_id` in a run seeded `seed`.
+pub fn actor_seed(seed: u64, actor_id: u32) -> u64 {
+    seed::derive(seed, seed::Stream::Actor(actor_id))
+}
+
+/// Why an actor cannot run a learner's snapshot.
+#[derive(Debug, thiserror::Error)]
+pub enum SetupError {
+    /// The policy cannot be built.
+    #[error(transparent)]
+    Snapshot(#[from] SnapshotError),
+    /// The snapshot carries no env spec (a policy for clients only).
+    #[error(
+        "policy snapshot: input.env is missing: this learner's policy has no env an actor could step"
+    )]
+    NoEnv,
+    /// The env spec is wrong.
+    #[error("policy snapshot: {0}")]
+    Env(#[from] wire::WireError),
+}
+
+impl ActorSetup {
+    /// The policy and the setup of actor `actor_id` from a learner's first snapshot;
+    /// `seed` overrides the actor's seed (default: derived from the run's seed and the
+    /// id).
+    pub fn from_snapshot(
         s: &v1::PolicySnapshot,
         actor_id: u32,
         seed: Option<u64>,
-    ) -> Result<(Self::Policy, ActorSetup), String>;
-    /// Swaps a newer snapshot's weights in.
-    fn swap(&mut self, policy: &mut Self::Policy, s: &v1::PolicySnapshot) -> Result<(), String>;
+    ) -> Result<(SnapshotPolicy, Self), SetupError> {
+        let input = s.input.as_ref().ok_or(SnapshotError::MissingSpec)?;
+        let env = wire::env_spec_from_wire(input.env.clone().ok_or(SetupError::NoEnv)?)?;
+        let settings = s.actors.unwrap_or_default();
+        let seed = seed.unwrap_or_else(|| actor_seed(settings.run_seed, actor_id));
+        let policy = SnapshotPolicy::from_snapshot(s, seed)?;
+        let spec = policy.spec();
+        let setup = Self {
+            env,
+            num_envs: (settings.num_envs as usize).max(1),
+            history: spec.history,
+            window: spec.window,
+            batch: if settings.batch == 0 {
+                64
+            } else {
+                settings.batch as usize
+            },
+            seed,
+        };
+        Ok((policy, setup))
+    }
 }
 
 /// How an actor process runs.
@@ -114,8 +152,8 @@ pub enum ActorError {
     #[error("gave up: {0}")]
     GaveUp(TransportError),
     /// The snapshot cannot be used.
-    #[error("policy snapshot: {0}")]
-    Snapshot(String),
+    #[error(transparent)]
+    Setup(#[from] SetupError),
     /// The envs failed.
     #[error(transparent)]
     Env(#[from] EnvError),
@@ -140,8 +178,8 @@ fn sleep_unless(stop: &CancellationToken, d: Duration) {
     }
 }
 
-struct Running<P> {
-    policy: P,
+struct Running {
+    policy: SnapshotPolicy,
     setup: ActorSetup,
     actor: Actor,
     space: BoxSpace,
@@ -152,12 +190,9 @@ struct Running<P> {
 }
 
 /// Runs an actor until the run finishes, `max_steps` are done or `stop` is cancelled.
-pub fn run<L: SnapshotLoader>(
-    opts: &ActorOptions,
-    loader: &mut L,
-) -> Result<ActorReport, ActorError> {
+pub fn run(opts: &ActorOptions) -> Result<ActorReport, ActorError> {
     let mut report = ActorReport::default();
-    let mut running: Option<Running<L::Policy>> = None;
+    let mut running: Option<Running> = None;
     let mut backoff = Duration::from_millis(100);
     let mut away_since = Instant::now();
     let mut batch_seq = 0u64;
@@ -199,17 +234,14 @@ pub fn run<L: SnapshotLoader>(
         // same run swaps the weights and restarts the episodes.
         match running.as_mut().filter(|r| r.run_id == first.run_id) {
             Some(r) => {
-                loader
-                    .swap(&mut r.policy, &first)
-                    .map_err(ActorError::Snapshot)?;
+                r.policy.swap(&first).map_err(SetupError::from)?;
                 r.actor.restart()?;
                 r.warmup = first.warmup;
                 r.version = first.version;
             }
             None => {
-                let (policy, mut setup) = loader
-                    .build(&first, opts.actor_id, opts.seed)
-                    .map_err(ActorError::Snapshot)?;
+                let (policy, mut setup) =
+                    ActorSetup::from_snapshot(&first, opts.actor_id, opts.seed)?;
                 let seed = setup.seed;
                 setup.num_envs = opts.num_envs.unwrap_or(setup.num_envs).max(1);
                 setup.batch = opts.batch.unwrap_or(setup.batch).max(1);
@@ -252,9 +284,7 @@ pub fn run<L: SnapshotLoader>(
                     if s.run_finished {
                         report.run_finished = true;
                     } else if s.version > r.version {
-                        loader
-                            .swap(&mut r.policy, &s)
-                            .map_err(ActorError::Snapshot)?;
+                        r.policy.swap(&s).map_err(SetupError::from)?;
                         r.warmup = s.warmup;
                         r.version = s.version;
                         report.swaps += 1;

@@ -5,7 +5,8 @@
 //!   mujoco-rs with step-by-step parity to Gymnasium, plus an env checker.
 //! - [`rollout`]: scripted rollouts as JSON lines (the `delayrl-env rollout` contract)
 //!   and the action / initial-state file formats they read.
-//! - [`cli`]: the `delayrl-env` tool (`list`, `rollout`, `bench`, `report`).
+//! - [`cli`]: the `delayrl-env` tool (`list`, `rollout`, `bench`, `report`); [`process`]:
+//!   what every delayrl binary does at its start (logging, signals, the bearer token).
 //!
 //! - [`delay`], [`spec`], [`vec_env`]: the delayed-observation MDP, the env spec, M envs.
 //! - [`record`]: what an actor sends; [`wire`]: its conversion to and from `delayrl.v1`.
@@ -19,6 +20,7 @@
 pub mod cli;
 pub mod delay;
 pub mod env;
+pub mod process;
 pub mod record;
 pub mod rollout;
 pub mod seed;

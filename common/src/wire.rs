@@ -242,12 +242,27 @@ impl From<&EnvSpec> for v1::EnvSpec {
             obs_noise: s.obs_noise,
             noisy_action: s.noisy_action,
             sticky_action: s.sticky_action,
-            start: match s.start {
-                StartPolicy::RepeatFirst => v1::StartPolicy::RepeatFirst,
-                StartPolicy::Zeros => v1::StartPolicy::Zeros,
-            } as i32,
+            start: start_policy_to_wire(s.start),
             default_action: s.default_action.clone().unwrap_or_default(),
         }
+    }
+}
+
+/// A start policy on the wire (`delayrl.v1.StartPolicy`).
+pub fn start_policy_to_wire(s: StartPolicy) -> i32 {
+    let wire = match s {
+        StartPolicy::RepeatFirst => v1::StartPolicy::RepeatFirst,
+        StartPolicy::Zeros => v1::StartPolicy::Zeros,
+    };
+    wire as i32
+}
+
+/// A start policy from the wire; `None` for an unknown or unspecified value.
+pub fn start_policy_from_wire(v: i32) -> Option<StartPolicy> {
+    match v1::StartPolicy::try_from(v) {
+        Ok(v1::StartPolicy::RepeatFirst) => Some(StartPolicy::RepeatFirst),
+        Ok(v1::StartPolicy::Zeros) => Some(StartPolicy::Zeros),
+        _ => None,
     }
 }
 
@@ -263,11 +278,8 @@ pub fn env_spec_from_wire(s: v1::EnvSpec) -> Result<EnvSpec, WireError> {
             ));
         }
     };
-    let start = match v1::StartPolicy::try_from(s.start) {
-        Ok(v1::StartPolicy::RepeatFirst) => StartPolicy::RepeatFirst,
-        Ok(v1::StartPolicy::Zeros) => StartPolicy::Zeros,
-        _ => return Err(invalid("env.start", format!("unknown value {}", s.start))),
-    };
+    let start = start_policy_from_wire(s.start)
+        .ok_or_else(|| invalid("env.start", format!("unknown value {}", s.start)))?;
     EnvSpec {
         id: s.id,
         delay: DelaySpec {

@@ -11,7 +11,7 @@ cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 steps=${1:-48000}
 bin=${2:-target/release}
 if [ "$bin" = target/release ]; then
-  cargo build --release -q -p delayrl-learner --bins
+  cargo build --release -q -p delayrl-learner --bins && cargo build --release -q -p delayrl-actor --bin delayrl-actor
   cargo build --release -q -p delayrl-common --bin delayrl-env
 fi
 "$bin/delayrl-env" bench --env HalfCheetah-v4 --steps 20000 | grep -E "task step|bare"

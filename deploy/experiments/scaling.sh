@@ -8,7 +8,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 steps=${1:-20000}
 max=${2:-2}
-cargo build --release -q -p delayrl-learner --bins
+cargo build --release -q -p delayrl-learner --bins && cargo build --release -q -p delayrl-actor --bin delayrl-actor
 bin=target/release
 for k in $(seq 1 "$max"); do
   run_id="scale-$k-$$"

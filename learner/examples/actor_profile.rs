@@ -12,11 +12,12 @@
 
 use std::time::{Duration, Instant};
 
+use delayrl_actor::policy::SnapshotPolicy;
 use delayrl_actor::{Actor, Policy};
 use delayrl_common::env::{self, Env};
 use delayrl_common::wire;
 use delayrl_learner::config::TrainConfig;
-use delayrl_learner::snapshot::{SnapshotMeta, SnapshotPolicy, snapshot};
+use delayrl_learner::snapshot::{SnapshotMeta, snapshot};
 use delayrl_learner::train::build_agent;
 use prost::Message;
 use rand::SeedableRng;
@@ -51,7 +52,6 @@ fn main() {
         ])
         .expect("config");
     let learner = build_agent(&cfg).expect("agent");
-    let probe = cfg.env.build(0).expect("env");
     let snap = snapshot(
         &learner,
         &cfg,
@@ -60,8 +60,6 @@ fn main() {
             version: 2,
             env_steps: 0,
             warmup: false,
-            action_space: probe.action_space(),
-            obs_dim: probe.observation_space().dim(),
         },
     );
     let bare = bare_rate(steps);

@@ -16,7 +16,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use delayrl_actor::Actor;
-use delayrl_actor::run::SnapshotLoader;
+use delayrl_actor::policy::SnapshotPolicy;
 use delayrl_common::delay::{Packet, monotonic_ns};
 use delayrl_common::record::{EpisodeKey, StepRecord};
 use delayrl_common::transport::grpc::{ActSession, GrpcActor, GrpcEndpoint, LearnerServices};
@@ -26,7 +26,7 @@ use delayrl_common::wire;
 use delayrl_learner::config::TrainConfig;
 use delayrl_learner::reconcile::Reconciler;
 use delayrl_learner::replay::{Replay, ReplayConfig};
-use delayrl_learner::snapshot::{Loader, SnapshotMeta, snapshot};
+use delayrl_learner::snapshot::{SnapshotMeta, snapshot};
 use delayrl_learner::train::build_agent;
 use delayrl_proto::v1;
 
@@ -216,14 +216,11 @@ fn broadcast(n: usize) {
     )
     .expect("config");
     let agent = build_agent(&cfg).expect("agent");
-    let env = cfg.env.build(0).expect("env");
-    let space = env.action_space().clone();
     let run_id = format!("bench-bcast-{}", std::process::id());
     let (h, _rx) = hub(&run_id, 4);
     let store = h.policies.clone();
     let mut endpoint = ShmEndpoint::start(h, ShmLimits::default()).expect("shm");
     let mut link = ShmActor::connect(&run_id, 1).expect("actor");
-    let mut loader = Loader;
     let snap = |v: u64| {
         snapshot(
             &agent,
@@ -233,8 +230,6 @@ fn broadcast(n: usize) {
                 version: v,
                 env_steps: 0,
                 warmup: false,
-                action_space: &space,
-                obs_dim: 17,
             },
         )
     };
@@ -246,7 +241,7 @@ fn broadcast(n: usize) {
         .wait_policy(Duration::from_secs(10))
         .expect("wait")
         .expect("first");
-    let (mut policy, _) = loader.build(&got, 1, Some(0)).expect("build");
+    let mut policy = SnapshotPolicy::from_snapshot(&got, 0).expect("build");
     let bytes = prost::Message::encoded_len(&*first);
     let mut lat = Vec::new();
     for v in 2..(n as u64 + 2) {
@@ -259,7 +254,7 @@ fn broadcast(n: usize) {
                 break g;
             }
         };
-        loader.swap(&mut policy, &got).expect("swap");
+        policy.swap(&got).expect("swap");
         lat.push(t.elapsed().as_secs_f64() * 1e3);
         std::thread::sleep(Duration::from_millis(2));
     }

@@ -23,13 +23,15 @@ use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 use rand_pcg::Pcg64;
 
+use delayrl_actor::policy::{ActWork, PolicyNet, PolicySpec, normals_like};
 use delayrl_actor::{Policy, PolicyInputs};
+use delayrl_common::delay::StartPolicy;
 use delayrl_common::env::BoxSpace;
 use tch::nn::Init;
 use tch::{Device, Kind, Tensor};
 
-use crate::method::{Algo, Aux, Method};
-use crate::nets::{Dims, EnsembleMlp, Inputs, Mlp, Trunk};
+use crate::method::{Algo, Method};
+use crate::nets::{Activation, Dims, EnsembleMlp, Inputs, Trunk};
 use crate::params::{Adam, ParamBuilder, ParamError, ParamId, ParamSet, Precision, Weights};
 use crate::replay::Batch;
 
@@ -44,6 +46,8 @@ pub struct AgentSettings {
     pub algo: Algo,
     /// Hidden layers of every MLP.
     pub hidden: Vec<i64>,
+    /// The hidden layers' nonlinearity.
+    pub activation: Activation,
     /// Rows per gradient update.
     pub batch_size: u32,
     /// `H`; default `T + T_a`.
@@ -87,6 +91,7 @@ impl Default for AgentSettings {
             method: Method::AugmentedMlp,
             algo: Algo::Sac,
             hidden: vec![256, 256],
+            activation: Activation::Relu,
             batch_size: 256,
             history: None,
             window: None,
@@ -118,6 +123,8 @@ pub struct AgentConfig {
     pub algo: Algo,
     /// Hidden layers of every MLP.
     pub hidden: Vec<i64>,
+    /// The hidden layers' nonlinearity.
+    pub activation: Activation,
     /// Discount γ.
     pub gamma: f64,
     /// Target smoothing τ.
@@ -142,6 +149,9 @@ pub struct AgentConfig {
     pub policy_delay: u64,
     /// `T`, to normalise the packet age input.
     pub max_delay: u32,
+    /// The env's start policy (part of the policy's spec: what it sees before any
+    /// packet).
+    pub start: StartPolicy,
     /// Where the networks, optimiser state, batches and losses live.
     pub device: Device,
     /// The matmuls' arithmetic (see [`crate::params`]).
@@ -210,101 +220,6 @@ impl UpdateProfile {
     }
 }
 
-#[derive(Debug)]
-enum AuxNet {
-    None,
-    Predictor(Mlp),
-    Encoder { enc: Mlp, dec: Mlp },
-}
-
-/// The actor network's structure (its parameters live in a [`ParamSet`]).
-#[derive(Debug)]
-struct ActorNet {
-    trunk: Trunk,
-    aux: AuxNet,
-    detached: bool,
-    head: Mlp,
-}
-
-impl ActorNet {
-    fn new(b: &mut ParamBuilder, cfg: &AgentConfig, dims: Dims) -> Self {
-        let method = cfg.method;
-        let trunk = Trunk::new(
-            b,
-            "actor/trunk",
-            method.actor_input(),
-            method.sequence_model(),
-            dims,
-        );
-        let latent = *cfg.hidden.last().unwrap_or(&256);
-        let (aux, detached, head_in) = match method.aux() {
-            Aux::None => (AuxNet::None, false, trunk.features()),
-            Aux::Prediction { detached } => (
-                AuxNet::Predictor(Mlp::new(
-                    b,
-                    "actor/predictor",
-                    trunk.features(),
-                    &cfg.hidden,
-                    dims.obs,
-                    true,
-                )),
-                detached,
-                dims.obs,
-            ),
-            Aux::Encoding { detached } => (
-                AuxNet::Encoder {
-                    enc: Mlp::new(
-                        b,
-                        "actor/encoder",
-                        trunk.features(),
-                        &cfg.hidden,
-                        latent,
-                        true,
-                    ),
-                    dec: Mlp::new(b, "actor/decoder", latent, &cfg.hidden, dims.obs, true),
-                },
-                detached,
-                latent,
-            ),
-        };
-        let out = match cfg.algo {
-            Algo::Sac => 2 * dims.action,
-            Algo::Td3 | Algo::Ddpg => dims.action,
-        };
-        let head = Mlp::new(b, "actor/head", head_in, &cfg.hidden, out, true);
-        Self {
-            trunk,
-            aux,
-            detached,
-            head,
-        }
-    }
-
-    /// The head's raw output and, for the auxiliary methods, the reconstruction of
-    /// the true state its loss compares with `s`.
-    fn forward(&self, w: Weights<'_>, x: &Inputs) -> (Tensor, Option<Tensor>) {
-        let features = self.trunk.forward(w, x);
-        let (head_in, recon) = match &self.aux {
-            AuxNet::None => (features, None),
-            AuxNet::Predictor(f) => {
-                let s_hat = f.forward(w, &features);
-                (s_hat.shallow_clone(), Some(s_hat))
-            }
-            AuxNet::Encoder { enc, dec } => {
-                let z = enc.forward(w, &features).relu();
-                let recon = dec.forward(w, &z);
-                (z, Some(recon))
-            }
-        };
-        let head_in = if self.detached {
-            head_in.detach()
-        } else {
-            head_in
-        };
-        (self.head.forward(w, &head_in), recon)
-    }
-}
-
 /// The critics' structure: `K` members (2 for SAC and TD3, 1 for DDPG) as one
 /// ensemble; a flat trunk (input selection) is shared, a sequence trunk is per member.
 #[derive(Debug)]
@@ -329,9 +244,8 @@ impl CriticNet {
         let q = EnsembleMlp::new(
             b,
             &paths,
-            trunks[0].features() + dims.action,
-            &cfg.hidden,
-            1,
+            (trunks[0].features() + dims.action, &cfg.hidden, 1),
+            cfg.activation,
             true,
         );
         Self { trunks, q }
@@ -392,7 +306,7 @@ pub struct Agent {
     dims: Dims,
     mid: Vec<f32>,
     half: Vec<f32>,
-    actor_net: ActorNet,
+    actor_net: PolicyNet,
     actor: ParamSet,
     actor_target: Option<ParamSet>,
     critic_net: CriticNet,
@@ -417,8 +331,8 @@ pub struct Agent {
     profile: Option<(UpdateProfile, Instant)>,
     /// The fast CPU update, where it applies (see [`fast`]).
     fast: Option<fast::FastPath>,
-    /// The fast CPU path's buffers for acting.
-    act_work: Option<Box<fast::Work<f32>>>,
+    /// Buffers for acting (the fast path where it applies).
+    act_work: ActWork,
 }
 
 /// Appends `src` to `out`, each value mapped by `f`.
@@ -453,7 +367,7 @@ impl Agent {
         let (device, precision) = (cfg.device, cfg.precision);
 
         let mut ab = ParamBuilder::new();
-        let actor_net = ActorNet::new(&mut ab, &cfg, dims);
+        let actor_net = PolicyNet::new(&mut ab, policy_spec(&cfg, dims, action_space));
         let actor_builder = ab.clone();
         let actor = ab.build(device, precision, true);
         let actor_target = match cfg.algo {
@@ -476,12 +390,7 @@ impl Agent {
         );
         let alpha = alpha_b.build(device, Precision::F32, true);
 
-        let (mid, half) = action_space
-            .low()
-            .iter()
-            .zip(action_space.high())
-            .map(|(l, h)| (((l + h) / 2.0) as f32, ((h - l) / 2.0) as f32))
-            .unzip();
+        let (mid, half) = (actor_net.mid().to_vec(), actor_net.half().to_vec());
         let mut agent = Self {
             actor_opt: Adam::new(&actor, cfg.actor_lr),
             critic_opt: Adam::new(&critic, cfg.critic_lr),
@@ -509,12 +418,12 @@ impl Agent {
             last: LossTensors::default(),
             mirror: None,
             fast: None,
-            act_work: None,
+            act_work: ActWork::tensor_only(),
             actor_builder,
             profile: None,
         };
         agent.fast = agent.fast_path();
-        agent.act_work = agent.fast_act();
+        agent.act_work = ActWork::new(&agent.actor_net, &agent.actor);
         agent
     }
 
@@ -527,20 +436,25 @@ impl Agent {
     /// tests compare).
     pub fn use_autograd(&mut self) {
         self.fast = None;
-        self.act_work = None;
+        self.act_work = ActWork::tensor_only();
+    }
+
+    /// The policy's spec (what a snapshot of it carries).
+    pub fn policy_spec(&self) -> &PolicySpec {
+        self.actor_net.spec()
+    }
+
+    /// The policy network's parameters (on the agent's device; a snapshot copies
+    /// their `f32` masters).
+    pub fn policy_params(&self) -> &ParamSet {
+        &self.actor
     }
 
     /// Standard normal noise shaped like `t`, from the agent's own generator (so
     /// concurrent agents stay reproducible and the stream is checkpointed), on `t`'s
     /// device.
     fn randn_like(&self, t: &Tensor) -> Tensor {
-        let shape = t.size();
-        let n: i64 = shape.iter().product();
-        let mut rng = self.rng.borrow_mut();
-        let noise: Vec<f32> = (0..n).map(|_| rng.sample(StandardNormal)).collect();
-        Tensor::from_slice(&noise)
-            .view(shape.as_slice())
-            .to_device(t.device())
+        normals_like(t, &mut self.rng.borrow_mut())
     }
 
     /// The configuration.
@@ -624,7 +538,7 @@ impl Agent {
     }
 
     fn delay_scale(&self) -> f32 {
-        self.cfg.max_delay.max(1) as f32
+        self.actor_net.delay_scale()
     }
 
     /// Packs a batch into one host buffer (actions normalised, delays scaled), moves
@@ -709,46 +623,6 @@ impl Agent {
         (cur, nxt, act, reward, not_done, noise)
     }
 
-    /// Policy inputs as CPU tensors (actions normalised, delays scaled).
-    fn policy_inputs(&mut self, x: &PolicyInputs) -> Inputs {
-        let n = x.num_envs as i64;
-        let Dims {
-            obs,
-            action,
-            history,
-            window,
-        } = self.dims;
-        let w = if x.window_seen.is_empty() { 0 } else { window };
-        let (mid, half, a) = (&self.mid, &self.half, action as usize);
-        let norm = |i: usize, v: f64| (v as f32 - mid[i % a]) / half[i % a];
-        let scale = self.delay_scale();
-        let mut s = std::mem::take(&mut self.staging);
-        s.clear();
-        s.extend(x.obs.iter().map(|v| *v as f32));
-        s.extend(x.history.iter().enumerate().map(|(i, v)| norm(i, *v)));
-        s.extend(x.delay.iter().map(|d| *d as f32 / scale));
-        s.extend(x.window_seen.iter().map(|v| *v as f32));
-        s.extend(
-            x.window_actions
-                .iter()
-                .enumerate()
-                .map(|(i, v)| norm(i, *v)),
-        );
-        let flat = Tensor::from_slice(&s);
-        self.staging = s;
-        let mut c = Cutter { flat: &flat, at: 0 };
-        let seen = c.take(&[n, obs]);
-        Inputs {
-            // The true state is never an actor input; the slot holds õ for the shapes.
-            state: seen.shallow_clone(),
-            seen,
-            history: c.take(&[n, history * action]),
-            delay: c.take(&[n, 1]),
-            window_seen: c.take(&[n, w, obs]),
-            window_actions: c.take(&[n, w, action]),
-        }
-    }
-
     /// Normalised action, its log-probability (SAC) and the auxiliary reconstruction;
     /// the noise of a sampled action is `noise` when given (drawn with the batch),
     /// else drawn now.
@@ -759,38 +633,9 @@ impl Agent {
         deterministic: bool,
         noise: Option<&Tensor>,
     ) -> (Tensor, Tensor, Option<Tensor>) {
-        let (out, recon) = self.actor_net.forward(w, x);
-        let rows = x.seen.size()[0];
-        let zeros = || Tensor::zeros([rows, 1], (Kind::Float, out.device()));
-        match self.cfg.algo {
-            Algo::Sac => {
-                let parts = out.chunk(2, 1);
-                let (mean, log_std) = (&parts[0], parts[1].clamp(-20.0, 2.0));
-                if deterministic {
-                    return (mean.tanh(), zeros(), recon);
-                }
-                let eps = noise.map_or_else(|| self.randn_like(mean), Tensor::shallow_clone);
-                let u = mean + log_std.exp() * &eps;
-                let a = u.tanh();
-                let log_prob =
-                    (eps.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
-                        - (a.square().neg() + (1.0 + 1e-6)).log();
-                (a, log_prob.sum_dim_intlist(1, true, Kind::Float), recon)
-            }
-            Algo::Td3 | Algo::Ddpg => {
-                let a = out.tanh();
-                if deterministic {
-                    (a, zeros(), recon)
-                } else {
-                    let eps = noise.map_or_else(|| self.randn_like(&a), Tensor::shallow_clone);
-                    (
-                        (a + eps * self.cfg.exploration_noise).clamp(-1.0, 1.0),
-                        zeros(),
-                        recon,
-                    )
-                }
-            }
-        }
+        self.actor_net.sample(w, x, deterministic, |t| {
+            noise.map_or_else(|| self.randn_like(t), Tensor::shallow_clone)
+        })
     }
 
     /// One gradient update from a batch.
@@ -1065,32 +910,43 @@ impl Agent {
 
 impl Policy for Agent {
     fn act(&mut self, inputs: &PolicyInputs, deterministic: bool) -> Vec<f64> {
-        if let Some(mut w) = self.act_work.take() {
-            let a = self.act_fast(&mut w, inputs, deterministic);
-            self.act_work = Some(w);
-            return a;
-        }
-        let x = self.policy_inputs(inputs);
-        let on_cpu = self.actor.device() == Device::Cpu;
-        if !on_cpu {
+        if self.actor.device() != Device::Cpu {
             self.refresh_mirror();
         }
-        let weights = match (&self.mirror, on_cpu) {
-            (Some((_, m)), false) => m.exact(),
-            _ => self.actor.exact(),
+        let set = match &self.mirror {
+            Some((_, m)) if self.actor.device() != Device::Cpu => m,
+            _ => &self.actor,
         };
-        let a = tch::no_grad(|| self.sample(weights, &x, deterministic, None).0);
-        let flat: Vec<f32> =
-            Vec::<f32>::try_from(a.flatten(0, -1)).expect("invariant: float tensor");
-        let dim = self.dims.action as usize;
-        flat.iter()
-            .enumerate()
-            .map(|(i, v)| f64::from(self.mid[i % dim] + self.half[i % dim] * v))
-            .collect()
+        self.actor_net.act(
+            set,
+            &mut self.act_work,
+            inputs,
+            deterministic,
+            &mut self.rng.borrow_mut(),
+        )
     }
 
     fn version(&self) -> u64 {
         self.version
+    }
+}
+
+/// The policy network's spec for an agent of `cfg` on `dims` and `action_space`.
+fn policy_spec(cfg: &AgentConfig, dims: Dims, action_space: &BoxSpace) -> PolicySpec {
+    PolicySpec {
+        method: cfg.method,
+        algo: cfg.algo,
+        obs_dim: dims.obs as usize,
+        action_dim: dims.action as usize,
+        history: dims.history as usize,
+        window: dims.window as usize,
+        hidden: cfg.hidden.clone(),
+        activation: cfg.activation,
+        action_low: action_space.low().to_vec(),
+        action_high: action_space.high().to_vec(),
+        start: cfg.start,
+        max_delay: cfg.max_delay,
+        exploration_noise: cfg.exploration_noise,
     }
 }
 
@@ -1103,6 +959,8 @@ mod tests {
             method,
             algo,
             hidden: vec![16, 16],
+            activation: Activation::Relu,
+            start: StartPolicy::RepeatFirst,
             gamma: 0.99,
             tau: 0.005,
             actor_lr: 1e-3,
@@ -1201,7 +1059,7 @@ mod tests {
                     last.critic.is_finite() && last.actor.is_finite(),
                     "{method} {algo}: {last:?}"
                 );
-                let has_aux = method.aux() != Aux::None;
+                let has_aux = method.aux() != crate::method::Aux::None;
                 assert_eq!(
                     last.aux != 0.0,
                     has_aux,
@@ -1282,11 +1140,30 @@ mod tests {
         ] {
             v.iter_mut().for_each(|x| *x *= 0.3);
         }
-        for method in fast_methods() {
-            for algo in [Algo::Sac, Algo::Td3, Algo::Ddpg] {
+        for (method, algo, activation) in fast_methods().flat_map(|m| {
+            [Algo::Sac, Algo::Td3, Algo::Ddpg]
+                .into_iter()
+                .flat_map(move |a| {
+                    [Activation::Relu, Activation::Tanh]
+                        .into_iter()
+                        .map(move |f| (m, a, f))
+                })
+        }) {
+            {
+                let cfg = |method, algo| AgentConfig {
+                    activation,
+                    ..cfg(method, algo)
+                };
                 let mut fast = Agent::new(cfg(method, algo), dims(), &space(), 5);
                 let mut slow = Agent::new(cfg(method, algo), dims(), &space(), 5);
                 assert!(fast.fast(), "{method} {algo}: the fast path applies");
+                // tanh: the fused loops' rational approximation against libtorch's
+                // tanh (a few ulps apart) on top of the summation orders; measured: a
+                // relative 2.4e-4 on vanilla SAC's near-zero actor loss, ≤ 2.4e-5 elsewhere.
+                let loss_tol = match activation {
+                    Activation::Relu => 1e-4,
+                    Activation::Tanh => 1e-3,
+                };
                 slow.use_autograd();
                 for step in 0..6 {
                     fast.update(&b);
@@ -1300,18 +1177,19 @@ mod tests {
                         ("alpha", l1.alpha, l2.alpha),
                     ] {
                         assert!(
-                            rel(x, y) < 1e-4,
-                            "{method} {algo} step {step}: {name} {x} vs {y}"
+                            rel(x, y) < loss_tol,
+                            "{method} {algo} {activation:?} step {step}: {name} {x} vs {y}"
                         );
                     }
                 }
                 let da = max_diff(&fast.actor, &slow.actor);
                 let dc = max_diff(&fast.critic, &slow.critic);
                 let dt = max_diff(&fast.critic_target, &slow.critic_target);
-                // Measured: ≤ 1.2e-7 (a few f32 ulps) for every method and algorithm.
+                // Measured: ≤ 1.2e-7 (ReLU), ≤ 2.4e-7 (tanh): a few f32 ulps, for
+                // every method and algorithm.
                 assert!(
                     da < 1e-6 && dc < 1e-6 && dt < 1e-6,
-                    "{method} {algo}: weights differ by {da:e} / {dc:e} / {dt:e}"
+                    "{method} {algo} {activation:?}: weights differ by {da:e} / {dc:e} / {dt:e}"
                 );
                 // Acting: the same actions, deterministic and sampled (same noise).
                 let inputs = PolicyInputs {

@@ -4,12 +4,9 @@
 use std::io::IsTerminal;
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand};
-use delayrl_actor::run::{ActorError, ActorOptions};
-use delayrl_common::transport::LearnerAddr;
-use tokio_util::sync::CancellationToken;
+use delayrl_common::process::{read_token, shutdown_on_signals};
 
 use crate::config::{ConfigError, TrainConfig};
 use crate::launch::{self, LaunchOptions};
@@ -76,7 +73,7 @@ pub enum Cmd {
         metrics: Option<SocketAddr>,
     },
     /// Run an actor process against a learner.
-    Actor(ActorArgs),
+    Actor(delayrl_actor::cli::ActorArgs),
     /// Score a run's latest checkpoint with deterministic episodes.
     Eval {
         /// The run directory.
@@ -141,141 +138,15 @@ impl RunArgs {
     }
 }
 
-/// The actor process's arguments (`delayrl-learner actor`, `delayrl-actor`).
-#[derive(Debug, Clone, Args)]
-pub struct ActorArgs {
-    /// The learner: grpc://HOST:PORT or shm://RUN_ID.
-    #[arg(long)]
-    pub learner: String,
-    /// This actor's id, unique within the run (default: the process id).
-    #[arg(long)]
-    pub actor_id: Option<u32>,
-    /// Envs in this actor (default: the run's num_envs).
-    #[arg(long)]
-    pub envs: Option<usize>,
-    /// Records per batch (default: the run's actor_batch).
-    #[arg(long)]
-    pub batch: Option<usize>,
-    /// Seed (default: the run's seed and the actor id).
-    #[arg(long)]
-    pub seed: Option<u64>,
-    /// Stop after this many env steps.
-    #[arg(long)]
-    pub max_steps: Option<u64>,
-    /// Give up when no learner answers for this many seconds (default: never).
-    #[arg(long)]
-    pub give_up_after: Option<u64>,
-    /// A file holding the learner's bearer token (gRPC; default: $DELAYRL_TOKEN).
-    #[arg(long)]
-    pub token_file: Option<PathBuf>,
-}
-
 /// The bearer token from `--token-file`, else `$DELAYRL_TOKEN`, else none.
 fn token(file: Option<&std::path::Path>) -> Result<Option<String>, CliError> {
-    let token = match file {
-        Some(f) => Some(std::fs::read_to_string(f).map_err(|e| ConfigError {
+    read_token(file).map_err(|e| {
+        ConfigError {
             key: "--token-file".into(),
-            reason: format!("{}: {e}", f.display()),
-        })?),
-        None => std::env::var("DELAYRL_TOKEN").ok(),
-    };
-    match token.map(|t| t.trim().to_owned()) {
-        Some(t) if t.is_empty() => Err(ConfigError {
-            key: "--token-file".into(),
-            reason: "the token is empty".into(),
+            reason: e.0,
         }
-        .into()),
-        t => Ok(t),
-    }
-}
-
-/// Logs to stderr, `RUST_LOG` or the default filter (both binaries).
-pub fn init_tracing() {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-                tracing_subscriber::EnvFilter::new(delayrl_common::cli::DEFAULT_LOG_FILTER_INFO)
-            }),
-        )
-        .init();
-}
-
-/// A token cancelled by SIGINT or SIGTERM.
-pub fn shutdown_on_signals() -> CancellationToken {
-    let token = CancellationToken::new();
-    let t = token.clone();
-    let spawned = std::thread::Builder::new()
-        .name("signals".into())
-        .spawn(move || {
-            let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-                .enable_all()
-                .build()
-            else {
-                return;
-            };
-            rt.block_on(async {
-                use tokio::signal::unix::{SignalKind, signal};
-                let (Ok(mut term), Ok(mut int)) = (
-                    signal(SignalKind::terminate()),
-                    signal(SignalKind::interrupt()),
-                ) else {
-                    return;
-                };
-                tokio::select! {
-                    _ = term.recv() => {},
-                    _ = int.recv() => {},
-                }
-                tracing::info!("stopping (signal)");
-                t.cancel();
-            });
-        });
-    if let Err(e) = spawned {
-        tracing::warn!("no signal handling: {e}");
-    }
-    token
-}
-
-/// Runs an actor process.
-pub fn run_actor(args: ActorArgs) -> Result<(), CliError> {
-    let learner: LearnerAddr = args
-        .learner
-        .parse()
-        .map_err(|e: delayrl_common::transport::TransportError| CliError::Actor(e.to_string()))?;
-    tch::set_num_threads(1);
-    let opts = ActorOptions {
-        learner,
-        actor_id: args.actor_id.unwrap_or_else(std::process::id),
-        num_envs: args.envs,
-        batch: args.batch,
-        seed: args.seed,
-        max_steps: args.max_steps,
-        give_up_after: args.give_up_after.map(Duration::from_secs),
-        token: token(args.token_file.as_deref())?,
-        stop: shutdown_on_signals(),
-    };
-    let started = std::time::Instant::now();
-    let report = delayrl_actor::run::run(&opts, &mut crate::snapshot::Loader)
-        .map_err(|e: ActorError| CliError::Actor(e.to_string()))?;
-    println!(
-        "{}",
-        serde_json::json!({
-            "actor_id": opts.actor_id,
-            "env_steps": report.env_steps,
-            "episodes": report.episodes,
-            "batches": report.batches,
-            "records": report.records,
-            "swaps": report.swaps,
-            "versions": report.versions,
-            "connections": report.connections,
-            "lost_records": report.lost_records,
-            "run_finished": report.run_finished,
-            "seconds": started.elapsed().as_secs_f64(),
-            "stepping_seconds": report.stepping_seconds,
-            "env_steps_per_s": report.env_steps as f64 / report.stepping_seconds.max(1e-9),
-        })
-    );
-    Ok(())
+        .into()
+    })
 }
 
 fn default_run_dir(cfg: &TrainConfig) -> PathBuf {
@@ -315,8 +186,8 @@ pub enum CliError {
     #[error(transparent)]
     Env(#[from] delayrl_common::env::EnvError),
     /// An actor process failed.
-    #[error("actor: {0}")]
-    Actor(String),
+    #[error(transparent)]
+    Actor(#[from] delayrl_actor::cli::ActorCliError),
 }
 
 /// Runs the tool.
@@ -441,7 +312,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             print_summary(&cfg, &summary);
             Ok(())
         }
-        Cmd::Actor(args) => run_actor(args),
+        Cmd::Actor(args) => Ok(delayrl_actor::cli::run_actor(args)?),
         Cmd::Eval {
             run,
             episodes,

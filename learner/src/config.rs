@@ -19,6 +19,7 @@
 //!                              # encoding | encoding-detached | symmetric | rnn-baseline | delay-aware
 //! algo = "sac"                 # sac | td3 | ddpg
 //! hidden = [256, 256]
+//! activation = "relu"         # relu | tanh (the paper's official code: tanh)
 //! batch_size = 256
 //! # history = T + T_a          # H, actions in the augmented input
 //! # window = max(H, 1)         # W, steps the sequence methods read (e.g. 64 with batch_size = 32)
@@ -419,6 +420,8 @@ impl TrainConfig {
             method: a.method,
             algo: a.algo,
             hidden: a.hidden.clone(),
+            activation: a.activation,
+            start: self.env.start,
             gamma: a.gamma,
             tau: a.tau,
             actor_lr: a.actor_lr,

@@ -2,9 +2,11 @@
 //!
 //! - [`reconcile`]: time reconciliation of actor records into true-state steps (pure).
 //! - [`replay`]: ring storage of reconciled steps; augmented inputs rebuilt at sampling (pure).
-//! - [`method`], [`nets`], [`agent`], [`params`]: every method row as a configuration of one
-//!   actor-critic trainer (SAC, TD3, DDPG) on tch; parameters in flat buffers with fused
-//!   Adam, bf16 compute copies and batched twin critics.
+//! - [`agent`]: every method row as a configuration of one actor-critic trainer (SAC,
+//!   TD3, DDPG) on tch around the actor crate's policy network; batched twin critics, a
+//!   CPU fast path. [`method`], [`nets`], [`params`] are `delayrl-nn`'s (shared with the
+//!   actors): the method rows, the networks, parameters in flat buffers with fused Adam
+//!   and bf16 compute copies.
 //! - [`hardware`]: the `device`, `precision` and `torch_threads` keys and their `auto`.
 //! - [`trainer`]: the training core both drivers share (agent, reconciler, replay, run log,
 //!   evaluation, checkpoints; the rate limiter and the policy-lag filter).
@@ -13,19 +15,14 @@
 //!   the [`plot`] of the curve.
 //! - [`serve`], [`launch`]: the learner as a service (transports feeding the trainer,
 //!   policy publication, `Act` sessions, status, `/metrics`) and the local launcher of
-//!   actor processes; [`snapshot`]: policies as `delayrl.v1` snapshots and back.
-//! - [`cli`]: the `delayrl-learner` and `delayrl-actor` tools.
+//!   actor processes; [`snapshot`]: the agent's policy as a `delayrl.v1` snapshot.
+//! - [`cli`]: the `delayrl-learner` tool (its `actor` subcommand is the actor crate's).
 
 pub mod agent;
-pub(crate) mod blas;
 pub mod cli;
 pub mod config;
 pub mod hardware;
-pub(crate) mod kernels;
 pub mod launch;
-pub mod method;
-pub mod nets;
-pub mod params;
 pub mod plot;
 pub mod reconcile;
 pub mod replay;
@@ -34,6 +31,10 @@ pub mod snapshot;
 pub mod tensorboard;
 pub mod train;
 pub mod trainer;
+
+// The networks live in delayrl-nn (shared with the actors); the learner's paths to them.
+pub(crate) use delayrl_nn::{blas, kernels};
+pub use delayrl_nn::{method, nets, params};
 
 /// What the linked libtorch offers: the version tch was built for, whether CUDA is
 /// usable, and the number of intra-op threads.

@@ -39,9 +39,9 @@ use tokio_util::sync::CancellationToken;
 
 use crate::config::TrainConfig;
 use crate::reconcile::ReconciledStep;
-use crate::snapshot::SnapshotPolicy;
 use crate::train::{TrainError, TrainOptions, TrainSummary};
 use crate::trainer::{Admit, LagFilter, LagVerdict, Trainer};
+use delayrl_actor::policy::SnapshotPolicy;
 
 pub mod act;
 pub mod metrics;

@@ -464,8 +464,6 @@ impl Trainer {
                 version,
                 env_steps: self.state.env_steps,
                 warmup: self.warming_up(),
-                action_space: &self.action_space,
-                obs_dim: self.obs_dim,
             },
         )
     }

@@ -18,7 +18,19 @@ use delayrl_proto::v1::learner_client::LearnerClient;
 use prost::Message;
 
 const LEARNER: &str = env!("CARGO_BIN_EXE_delayrl-learner");
-const ACTOR: &str = env!("CARGO_BIN_EXE_delayrl-actor");
+
+/// `delayrl-actor`, a binary of the actor crate, beside this package's binaries (the
+/// workspace's test command builds it; run alone, this test needs
+/// `cargo build -p delayrl-actor` first).
+fn actor_bin() -> PathBuf {
+    let bin = Path::new(LEARNER).with_file_name("delayrl-actor");
+    assert!(
+        bin.exists(),
+        "{} is missing: build it with `cargo build -p delayrl-actor` (cargo test --workspace does)",
+        bin.display()
+    );
+    bin
+}
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("delayrl-dist-{name}-{}", std::process::id()));
@@ -155,7 +167,7 @@ fn serve_metrics(
 
 fn actor(url: &str, id: u32) -> Proc {
     Proc(
-        Command::new(ACTOR)
+        Command::new(actor_bin())
             .args([
                 "--learner",
                 url,
@@ -411,6 +423,7 @@ fn clients_get_policies_and_actions_and_bad_input_is_refused() {
                 reward: 1.0,
             }],
             episode_start: t == 0,
+            first_obs: Vec::new(),
         })),
     }))
     .collect::<Vec<_>>();
@@ -614,7 +627,7 @@ fn a_bearer_token_guards_the_learner() {
 
     // An actor without the token is refused at once (no retrying); with it, it trains.
     let url = format!("grpc://{addr}");
-    let out = Command::new(ACTOR)
+    let out = Command::new(actor_bin())
         .args(["--learner", &url, "--actor-id", "1"])
         .output()
         .expect("actor");
@@ -622,7 +635,7 @@ fn a_bearer_token_guards_the_learner() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("Unauthenticated"), "{err}");
     let mut a = Proc(
-        Command::new(ACTOR)
+        Command::new(actor_bin())
             .args(["--learner", &url, "--actor-id", "2", "--token-file", tf])
             .stdout(Stdio::piped())
             .stderr(Stdio::null())

@@ -8,14 +8,14 @@
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-use super::{Agent, AuxNet, Scalar};
+use super::{Agent, Scalar};
 use crate::blas::{Blas, GemmElem};
 use crate::kernels::{Act, Bf16};
 use crate::method::{Algo, Input};
 use crate::nets::fast::{RawNet, RawParams, RawTape};
 use crate::params::{ParamSet, Precision};
 use crate::replay::Batch;
-use delayrl_actor::PolicyInputs;
+use delayrl_actor::policy::{AuxNet, PolicyTape, RawPolicy};
 
 /// An activation type of the fast path, with where its weights are read.
 pub(crate) trait FastElem: GemmElem + Act + Default {
@@ -46,9 +46,7 @@ fn params<T: FastElem>(blas: Blas, set: &ParamSet) -> RawParams<'_, T> {
 /// The networks' raw descriptions (valid for a network and its target alike).
 #[derive(Debug, Clone)]
 struct Nets {
-    head: RawNet,
-    predictor: Option<RawNet>,
-    encoder: Option<(RawNet, RawNet)>,
+    policy: RawPolicy,
     critic: RawNet,
 }
 
@@ -57,17 +55,13 @@ struct Nets {
 pub(crate) struct Work<T> {
     nets: Option<Nets>,
     blas: Option<Blas>,
-    head: RawTape<T>,
-    aux: RawTape<T>,
-    dec: RawTape<T>,
+    /// The actor network's pass.
+    policy: PolicyTape<T>,
     critic: RawTape<T>,
     /// Actor inputs (f32 rows).
     x: Vec<f32>,
     /// Critic input rows `[features | action]`.
     cx: Vec<f32>,
-    out: Vec<f32>,
-    recon: Vec<f32>,
-    z: Vec<f32>,
     q: Vec<f32>,
     y: Vec<f32>,
     eps: Vec<f32>,
@@ -98,98 +92,15 @@ const HALF_LN_2PI: f32 = 0.918_938_5;
 const ONE_EPS: f32 = 1.0 + 1e-6;
 
 impl Agent {
-    /// Buffers for acting on the fast path (f32 masters, whatever the precision):
-    /// when the networks are MLPs over flat inputs on the CPU and MKL is there.
-    pub(super) fn fast_act(&self) -> Option<Box<Work<f32>>> {
-        match self.fast_path()? {
-            FastPath::F32(w) => Some(w),
-            FastPath::Bf16(w) => Some(Box::new(Work {
-                nets: w.nets.clone(),
-                blas: w.blas,
-                ..Work::default()
-            })),
-        }
-    }
-
-    /// Actions on the fast path (see [`Agent::fast_act`]): the actor's forward pass on
-    /// the f32 masters, as a policy rebuilt from a snapshot computes it.
-    pub(super) fn act_fast(
-        &self,
-        w: &mut Work<f32>,
-        x: &PolicyInputs,
-        deterministic: bool,
-    ) -> Vec<f64> {
-        let rows = x.num_envs;
-        let (obs, act) = (self.dims.obs as usize, self.dims.action as usize);
-        let h = self.dims.history as usize * act;
-        let scale = self.delay_scale();
-        let input = self.cfg.method.actor_input();
-        w.x.clear();
-        for r in 0..rows {
-            w.x.extend(x.obs[r * obs..(r + 1) * obs].iter().map(|v| *v as f32));
-            if matches!(input, Input::Augmented | Input::AugmentedDelay) {
-                w.x.extend(
-                    x.history[r * h..(r + 1) * h]
-                        .iter()
-                        .enumerate()
-                        .map(|(i, v)| (*v as f32 - self.mid[i % act]) / self.half[i % act]),
-                );
-            }
-            if input == Input::AugmentedDelay {
-                w.x.push(x.delay[r] as f32 / scale);
-            }
-        }
-        self.actor_forward(w, &self.actor, rows);
-        let sac = self.cfg.algo == Algo::Sac;
-        let mut eps = std::mem::take(&mut w.eps);
-        if !deterministic {
-            self.normals(rows * act, &mut eps);
-        }
-        let mut out = Vec::with_capacity(rows * act);
-        for r in 0..rows {
-            for j in 0..act {
-                let i = r * act + j;
-                let a = if sac {
-                    let mean = w.out[r * 2 * act + j];
-                    if deterministic {
-                        mean.tanh()
-                    } else {
-                        let ls = w.out[r * 2 * act + act + j].clamp(-20.0, 2.0);
-                        (mean + ls.exp() * eps[i]).tanh()
-                    }
-                } else {
-                    let a = w.out[i].tanh();
-                    if deterministic {
-                        a
-                    } else {
-                        (a + eps[i] * self.cfg.exploration_noise as f32).clamp(-1.0, 1.0)
-                    }
-                };
-                out.push(f64::from(self.mid[j] + self.half[j] * a));
-            }
-        }
-        w.eps = eps;
-        out
-    }
-
     /// The fast path when it applies: the CPU, MKL's products present, MLP networks
     /// over flat inputs, and (under bf16) every layer with a bf16 copy.
     pub(super) fn fast_path(&self) -> Option<FastPath> {
-        let flat = !self.actor_net.trunk.has_params() && self.critic_net.trunks.len() == 1;
         let blas = Blas::get()?;
-        if self.cfg.device != tch::Device::Cpu || !flat {
+        if self.cfg.device != tch::Device::Cpu || self.critic_net.trunks.len() != 1 {
             return None;
         }
         let nets = Nets {
-            head: self.actor_net.head.raw(&self.actor),
-            predictor: match &self.actor_net.aux {
-                AuxNet::Predictor(f) => Some(f.raw(&self.actor)),
-                _ => None,
-            },
-            encoder: match &self.actor_net.aux {
-                AuxNet::Encoder { enc, dec } => Some((enc.raw(&self.actor), dec.raw(&self.actor))),
-                _ => None,
-            },
+            policy: self.actor_net.raw(&self.actor)?,
             critic: self.critic_net.q.raw(&self.critic),
         };
         match self.cfg.precision {
@@ -250,33 +161,12 @@ impl Agent {
         }
     }
 
-    /// The actor's forward pass on `w.x` rows: head output into `w.out`, the
-    /// reconstruction (auxiliary methods) into `w.recon`.
+    /// The actor's forward pass on `w.x` rows: head output into `w.policy.out`, the
+    /// reconstruction (auxiliary methods) into `w.policy.recon`.
     fn actor_forward<T: FastElem>(&self, w: &mut Work<T>, set: &ParamSet, rows: usize) {
-        let blas = w.blas.expect("invariant: built with MKL");
         let nets = w.nets.as_ref().expect("invariant: built with its nets");
-        let p = params::<T>(blas, set);
-        let put =
-            |tape: &mut RawTape<T>, src: &[f32]| T::cast(src, tape.input(src.len(), T::default()));
-        match (&nets.predictor, &nets.encoder) {
-            (Some(f), _) => {
-                put(&mut w.aux, &w.x);
-                f.forward(p, rows, &mut w.aux, &mut w.recon);
-                put(&mut w.head, &w.recon);
-            }
-            (_, Some((enc, dec))) => {
-                put(&mut w.aux, &w.x);
-                enc.forward(p, rows, &mut w.aux, &mut w.z);
-                for v in &mut w.z {
-                    *v = v.max(0.0);
-                }
-                put(&mut w.dec, &w.z);
-                dec.forward(p, rows, &mut w.dec, &mut w.recon);
-                put(&mut w.head, &w.z);
-            }
-            _ => put(&mut w.head, &w.x),
-        }
-        nets.head.forward(p, rows, &mut w.head, &mut w.out);
+        let p = params::<T>(nets.policy.blas(), set);
+        nets.policy.forward(p, rows, &mut w.policy, &w.x);
     }
 
     /// Every critic's Q on `w.cx` rows into `w.q` (`[rows, K]`).
@@ -299,7 +189,7 @@ impl Agent {
         }
     }
 
-    /// SAC's squashed Gaussian on `w.out` with noise `w.eps`: actions into `w.a`,
+    /// SAC's squashed Gaussian on `w.policy.out` with noise `w.eps`: actions into `w.a`,
     /// log-probabilities into `w.logp`.
     fn squash<T>(&self, w: &mut Work<T>, rows: usize) {
         let a = self.dims.action as usize;
@@ -308,8 +198,8 @@ impl Agent {
         for r in 0..rows {
             let mut lp = 0.0f32;
             for j in 0..a {
-                let mean = w.out[r * 2 * a + j];
-                let ls = w.out[r * 2 * a + a + j].clamp(-20.0, 2.0);
+                let mean = w.policy.out[r * 2 * a + j];
+                let ls = w.policy.out[r * 2 * a + a + j].clamp(-20.0, 2.0);
                 let e = w.eps[r * a + j];
                 let act = (mean + ls.exp() * e).tanh();
                 w.a[r * a + j] = act;
@@ -353,7 +243,7 @@ impl Agent {
                     .expect("invariant: TD3/DDPG have a target actor");
                 self.actor_forward(w, target, rows);
                 w.a.clear();
-                w.a.extend(w.out.iter().map(|v| v.tanh()));
+                w.a.extend(w.policy.out.iter().map(|v| v.tanh()));
                 if self.cfg.algo == Algo::Td3 {
                     self.normals(rows * a_dim, &mut eps);
                     let (sigma, clip) = (self.cfg.target_noise as f32, self.cfg.noise_clip as f32);
@@ -447,7 +337,7 @@ impl Agent {
             self.squash(w, rows);
         } else {
             w.a.clear();
-            w.a.extend(w.out.iter().map(|v| v.tanh()));
+            w.a.extend(w.policy.out.iter().map(|v| v.tanh()));
         }
         // `feats` still holds the current decisions' critic features.
         let (a_new, mut cx) = (std::mem::take(&mut w.a), std::mem::take(&mut w.cx));
@@ -491,14 +381,14 @@ impl Agent {
         let width = w.dx.len() / rows;
         let features = width - a_dim;
         w.d_out.clear();
-        w.d_out.resize(w.out.len(), 0.0);
+        w.d_out.resize(w.policy.out.len(), 0.0);
         let dlogp = alpha / n;
         for r in 0..rows {
             for j in 0..a_dim {
                 let da = w.dx[r * width + features + j];
                 let act = w.a[r * a_dim + j];
                 if sac {
-                    let raw = w.out[r * 2 * a_dim + a_dim + j];
+                    let raw = w.policy.out[r * 2 * a_dim + a_dim + j];
                     let ls = raw.clamp(-20.0, 2.0);
                     let e = w.eps[r * a_dim + j];
                     let da = da + dlogp * 2.0 * act / (-(act * act) + ONE_EPS);
@@ -516,14 +406,14 @@ impl Agent {
             }
         }
         self.last.actor = Some(Scalar::Host(actor_loss / rows as f64));
-        let has_aux = !matches!(self.actor_net.aux, AuxNet::None);
+        let has_aux = !matches!(self.actor_net.aux(), AuxNet::None);
         if has_aux {
             let obs = self.dims.obs as usize;
             let scale = 2.0 * self.cfg.aux_weight as f32 / (rows * obs) as f32;
             let mut aux = 0.0f64;
             w.d_recon.resize(rows * obs, 0.0);
             for i in 0..rows * obs {
-                let d = w.recon[i] - b.state[i];
+                let d = w.policy.recon[i] - b.state[i];
                 aux += f64::from(d * d);
                 w.d_recon[i] = d * scale;
             }
@@ -550,17 +440,17 @@ impl Agent {
         let nets = w.nets.as_ref().expect("invariant: built with its nets");
         let p = params::<T>(blas, &self.actor);
         w.actor_grad.resize(self.actor.numel(), 0.0);
-        let through =
-            (nets.predictor.is_some() || nets.encoder.is_some()) && !self.actor_net.detached;
-        nets.head.backward(
+        let through = (nets.policy.predictor().is_some() || nets.policy.encoder().is_some())
+            && !self.actor_net.detached();
+        nets.policy.head().backward(
             p,
             rows,
-            &mut w.head,
+            &mut w.policy.head,
             &w.d_out,
             Some(&mut w.actor_grad),
             through.then_some(&mut w.d_head_in),
         );
-        match (&nets.predictor, &nets.encoder) {
+        match (nets.policy.predictor(), nets.policy.encoder()) {
             (Some(f), _) => {
                 if through {
                     for (d, h) in w.d_recon.iter_mut().zip(&w.d_head_in) {
@@ -570,7 +460,7 @@ impl Agent {
                 f.backward(
                     p,
                     rows,
-                    &mut w.aux,
+                    &mut w.policy.aux,
                     &w.d_recon,
                     Some(&mut w.actor_grad),
                     None,
@@ -581,7 +471,7 @@ impl Agent {
                 dec.backward(
                     p,
                     rows,
-                    &mut w.dec,
+                    &mut w.policy.dec,
                     &w.d_recon,
                     Some(&mut w.actor_grad),
                     Some(&mut dz),
@@ -591,12 +481,19 @@ impl Agent {
                         *d += h;
                     }
                 }
-                for (d, z) in dz.iter_mut().zip(&w.z) {
+                for (d, z) in dz.iter_mut().zip(&w.policy.z) {
                     if *z <= 0.0 {
                         *d = 0.0;
                     }
                 }
-                enc.backward(p, rows, &mut w.aux, &dz, Some(&mut w.actor_grad), None);
+                enc.backward(
+                    p,
+                    rows,
+                    &mut w.policy.aux,
+                    &dz,
+                    Some(&mut w.actor_grad),
+                    None,
+                );
                 w.dx = dz;
             }
             _ => {}

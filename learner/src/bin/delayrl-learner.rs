@@ -7,7 +7,7 @@ use delayrl_learner::cli::{self, Cli};
 
 fn main() -> ExitCode {
     let args = Cli::parse();
-    cli::init_tracing();
+    delayrl_common::process::init_tracing();
     match cli::run(args) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -1,19 +1,17 @@
 //! `Act` sessions: a remote controller sends the packets that arrived at each of its
-//! steps; the session keeps what an actor keeps for one env (the newest packet as
-//! `õ_t`, its delay, the last `H` actions, the sequence window) and answers the
-//! augmented policy's action. The controller needs no network code of its own.
+//! steps; the session keeps what an actor keeps for one env (an
+//! [`AgentMemory`]: the newest packet as `õ_t`, its age `δ_t`, the last `H` actions,
+//! the sequence window) and answers the augmented policy's action. The controller needs
+//! no network code of its own, and its policy reads what an actor's would.
 
-use std::collections::VecDeque;
 use std::sync::Arc;
 
-use delayrl_actor::{Policy, PolicyInputs};
-use delayrl_common::delay::StartPolicy;
+use delayrl_actor::policy::SnapshotPolicy;
+use delayrl_actor::{AgentMemory, Policy, PolicyInputs};
 use delayrl_common::transport::PolicyStore;
 use delayrl_common::transport::grpc::ActSession;
 use delayrl_proto::v1;
 use tonic::Status;
-
-use crate::snapshot::SnapshotPolicy;
 
 /// One controller's session.
 #[derive(Debug)]
@@ -22,18 +20,8 @@ pub struct Session {
     store: Arc<PolicyStore>,
     follow: bool,
     deterministic: bool,
-    obs_dim: usize,
-    action_dim: usize,
-    history: usize,
-    window: usize,
-    max_delay: u32,
-    start: StartPolicy,
-    /// The next step expected (`None`: no episode started).
-    next: Option<u64>,
-    obs: Vec<f64>,
-    origin: Option<u64>,
-    actions: VecDeque<Vec<f64>>,
-    seen: VecDeque<Vec<f64>>,
+    memory: AgentMemory,
+    inputs: PolicyInputs,
 }
 
 impl Session {
@@ -45,54 +33,28 @@ impl Session {
         follow: bool,
         deterministic: bool,
     ) -> Self {
-        let cfg = policy.config();
-        let probe = cfg.env.build(0).ok();
-        let (obs_dim, action_dim) = probe.as_ref().map_or((0, 0), |e| {
-            (e.observation_space().dim(), e.action_space().dim())
-        });
+        let spec = policy.spec();
+        let memory = AgentMemory::new(spec.lens(), spec.obs_dim, spec.action_dim, spec.max_delay);
         Self {
-            history: cfg.history_len(),
-            window: cfg.window_len(),
-            max_delay: cfg.env.delay.max,
-            start: cfg.env.start,
-            obs_dim,
-            action_dim,
             policy,
             store,
             follow,
             deterministic,
-            next: None,
-            obs: Vec::new(),
-            origin: None,
-            actions: VecDeque::new(),
-            seen: VecDeque::new(),
+            memory,
+            inputs: PolicyInputs::default(),
         }
-    }
-
-    fn begin(&mut self, first: Option<&[f64]>) {
-        let pad = match (self.start, first) {
-            (StartPolicy::RepeatFirst, Some(obs)) => obs.to_vec(),
-            _ => vec![0.0; self.obs_dim],
-        };
-        self.obs = pad.clone();
-        self.origin = None;
-        self.actions =
-            std::iter::repeat_n(vec![0.0; self.action_dim], self.history.max(self.window))
-                .collect();
-        self.seen = std::iter::repeat_n(pad, self.window.saturating_sub(1)).collect();
-        self.next = Some(0);
     }
 }
 
 impl ActSession for Session {
     fn act(&mut self, o: &v1::ActObservation) -> Result<v1::ActResponse, Status> {
         let bad = |m: String| Err(Status::invalid_argument(m));
+        let obs_dim = self.policy.spec().obs_dim;
         for (j, p) in o.packets.iter().enumerate() {
-            if p.obs.len() != self.obs_dim {
+            if p.obs.len() != obs_dim {
                 return bad(format!(
-                    "packets[{j}].obs: width {}, the policy's env has {}",
+                    "packets[{j}].obs: width {}, the policy's env has {obs_dim}",
                     p.obs.len(),
-                    self.obs_dim
                 ));
             }
             if let Some(i) = p.obs.iter().position(|v| !v.is_finite()) {
@@ -105,14 +67,35 @@ impl ActSession for Session {
                 ));
             }
         }
+        if !o.first_obs.is_empty() {
+            if !o.episode_start {
+                return bad("first_obs is only read with episode_start".into());
+            }
+            if o.first_obs.len() != obs_dim {
+                return bad(format!(
+                    "first_obs: width {}, the policy's env has {obs_dim}",
+                    o.first_obs.len()
+                ));
+            }
+            if let Some(i) = o.first_obs.iter().position(|v| !v.is_finite()) {
+                return bad(format!("first_obs[{i}] is not finite"));
+            }
+        }
         if o.episode_start {
             if o.step != 0 {
                 return bad(format!("an episode starts at step 0, not {}", o.step));
             }
-            let first = o.packets.iter().min_by_key(|p| p.origin_step);
-            self.begin(first.map(|p| p.obs.as_slice()));
+            let first = if o.first_obs.is_empty() {
+                o.packets
+                    .iter()
+                    .min_by_key(|p| p.origin_step)
+                    .map(|p| p.obs.as_slice())
+            } else {
+                Some(o.first_obs.as_slice())
+            };
+            self.memory.begin(first);
         }
-        match self.next {
+        match self.memory.step() {
             None => return bad("the first observation must have episode_start set".into()),
             Some(t) if t != o.step => {
                 return bad(format!("step {} out of order (expected {t})", o.step));
@@ -129,54 +112,17 @@ impl ActSession for Session {
                 .swap(&s)
                 .map_err(|e| Status::internal(e.to_string()))?;
         }
-        if let Some(p) = o
-            .packets
-            .iter()
-            .filter(|p| self.origin.is_none_or(|old| p.origin_step > old))
-            .max_by_key(|p| p.origin_step)
-        {
-            self.obs.clone_from(&p.obs);
-            self.origin = Some(p.origin_step);
-        }
-        // δ_t = t − origin of the newest packet; T before the first one (as the
-        // simulator reports it), never above T.
-        let delay = self
-            .origin
-            .map_or(u64::from(self.max_delay), |origin| o.step - origin)
-            .min(u64::from(self.max_delay)) as u32;
-        if self.window > 0 {
-            if self.seen.len() == self.window {
-                self.seen.pop_front();
-            }
-            self.seen.push_back(self.obs.clone());
-        }
-        let n = self.actions.len();
-        let mut inputs = PolicyInputs {
-            num_envs: 1,
-            obs: self.obs.clone(),
-            delay: vec![delay],
-            ..PolicyInputs::default()
-        };
-        for a in self.actions.range(n - self.history..) {
-            inputs.history.extend_from_slice(a);
-        }
-        for a in self.actions.range(n - self.window..) {
-            inputs.window_actions.extend_from_slice(a);
-        }
-        for s in &self.seen {
-            inputs.window_seen.extend_from_slice(s);
-        }
-        let action = self.policy.act(&inputs, self.deterministic);
-        if let Some(mut slot) = self.actions.pop_front() {
-            slot.copy_from_slice(&action);
-            self.actions.push_back(slot);
-        }
-        self.next = Some(o.step + 1);
+        self.memory
+            .receive(o.packets.iter().map(|p| (p.origin_step, p.obs.as_slice())));
+        self.inputs.clear();
+        self.memory.inputs_into(&mut self.inputs);
+        let action = self.policy.act(&self.inputs, self.deterministic);
+        self.memory.acted(&action);
         Ok(v1::ActResponse {
             step: o.step,
             action,
             policy_version: self.policy.version(),
-            delay,
+            delay: self.memory.delay(),
         })
     }
 }
@@ -190,23 +136,21 @@ mod tests {
     use crate::train::build_agent;
     use delayrl_actor::Actor;
 
-    /// A controller that sends an `Act` session the packets its env delivered gets the
-    /// actions the learner's own actor component would have taken.
+    /// A controller that sends an `Act` session the packets its env delivered (and
+    /// `s_0` as the start view) gets the actions, and the delays, the learner's own
+    /// actor component acted with: every method, fixed and unfixed delays.
     #[test]
     fn a_session_fed_the_packets_acts_like_the_actor() {
-        for method in Method::ALL {
-            if method == Method::DelayAware {
-                // Its input includes δ, which the session knows only from packets: it
-                // differs from the simulator's in the first T steps (before packet 0).
-                continue;
-            }
-            let mut cfg = TrainConfig::from_toml(
-                "[agent]\nhidden = [16, 16]\nwindow = 3\n[env]\nid = \"InvertedPendulum-v4\"\ndelay = { kind = \"fixed\", max = 2 }\n",
-            )
+        for (method, delay) in Method::ALL
+            .into_iter()
+            .flat_map(|m| ["fixed", "unfixed"].map(move |d| (m, d)))
+        {
+            let mut cfg = TrainConfig::from_toml(&format!(
+                "[agent]\nhidden = [16, 16]\nwindow = 3\n[env]\nid = \"InvertedPendulum-v4\"\ndelay = {{ kind = \"{delay}\", max = 3 }}\n"
+            ))
             .expect("config");
             cfg.agent.method = method;
             let mut agent = build_agent(&cfg).expect("agent");
-            let env = cfg.env.build(0).expect("env");
             let snap = snapshot(
                 &agent,
                 &cfg,
@@ -215,8 +159,6 @@ mod tests {
                     version: 1,
                     env_steps: 0,
                     warmup: false,
-                    action_space: env.action_space(),
-                    obs_dim: env.observation_space().dim(),
                 },
             );
             let store = Arc::new(PolicyStore::default());
@@ -237,35 +179,92 @@ mod tests {
             }
             let mut episodes = 0;
             for (r, start_view) in records.iter().zip(&starts) {
-                let mut wire: Vec<v1::Packet> = r.packets.iter().map(v1::Packet::from).collect();
-                if r.step == 0 {
-                    episodes += 1;
-                    if wire.is_empty() {
-                        // The start view the env shows before packet 0 arrives.
-                        wire.push(v1::Packet {
-                            origin_step: 0,
-                            sensed_at_ns: 0,
-                            obs: start_view.clone(),
-                            reward: 0.0,
-                        });
-                    }
-                }
+                let start = r.step == 0;
+                episodes += usize::from(start);
                 let got = session
                     .act(&v1::ActObservation {
                         step: r.step,
-                        packets: wire,
-                        episode_start: r.step == 0,
+                        packets: r.packets.iter().map(v1::Packet::from).collect(),
+                        episode_start: start,
+                        // Under repeat-first the start view is s_0.
+                        first_obs: if start {
+                            start_view.clone()
+                        } else {
+                            Vec::new()
+                        },
                     })
                     .expect("act");
-                assert_eq!(
-                    Some(got.action),
-                    r.action.clone(),
-                    "{method} at step {}",
-                    r.step
-                );
+                let at = format!("{method} {delay} at step {}", r.step);
+                assert_eq!(Some(got.action), r.action.clone(), "{at}");
+                assert_eq!(got.delay, r.delay, "{at}");
             }
             assert_eq!(records.len(), 150);
             assert!(episodes > 1, "{method}: the test crosses an episode start");
         }
+    }
+
+    #[test]
+    fn bad_observations_are_refused_and_the_session_goes_on() {
+        let cfg = TrainConfig::from_toml(
+            "[agent]\nhidden = [16, 16]\n[env]\nid = \"InvertedPendulum-v4\"\ndelay = { kind = \"fixed\", max = 1 }\n",
+        )
+        .expect("config");
+        let agent = build_agent(&cfg).expect("agent");
+        let meta = SnapshotMeta {
+            run_id: "t",
+            version: 1,
+            env_steps: 0,
+            warmup: false,
+        };
+        let policy =
+            SnapshotPolicy::from_snapshot(&snapshot(&agent, &cfg, meta), 0).expect("policy");
+        let mut session = Session::new(policy, Arc::new(PolicyStore::default()), false, true);
+        let obs = |step: u64, start: bool, first_obs: Vec<f64>, packets: Vec<v1::Packet>| {
+            v1::ActObservation {
+                step,
+                packets,
+                episode_start: start,
+                first_obs,
+            }
+        };
+        let packet = |origin_step: u64, obs: Vec<f64>| v1::Packet {
+            origin_step,
+            sensed_at_ns: 0,
+            obs,
+            reward: 0.0,
+        };
+        for (bad, needle) in [
+            (obs(0, false, vec![], vec![]), "episode_start"),
+            (obs(0, true, vec![0.0; 3], vec![]), "first_obs: width 3"),
+            (
+                obs(0, true, vec![f64::NAN; 4], vec![]),
+                "first_obs[0] is not finite",
+            ),
+            (obs(1, true, vec![], vec![]), "starts at step 0"),
+            (
+                obs(0, true, vec![], vec![packet(1, vec![0.0; 4])]),
+                "after step 0",
+            ),
+        ] {
+            let e = session.act(&bad).expect_err(needle);
+            assert_eq!(e.code(), tonic::Code::InvalidArgument);
+            assert!(e.message().contains(needle), "{}", e.message());
+        }
+        let first = session
+            .act(&obs(0, true, vec![0.1; 4], vec![]))
+            .expect("a good start after refusals");
+        assert_eq!(first.delay, 1);
+        let e = session
+            .act(&obs(5, false, vec![], vec![]))
+            .expect_err("order");
+        assert!(
+            e.message().contains("out of order (expected 1)"),
+            "{}",
+            e.message()
+        );
+        let second = session
+            .act(&obs(1, false, vec![], vec![packet(0, vec![0.1; 4])]))
+            .expect("in order");
+        assert_eq!((second.step, second.delay), (1, 1));
     }
 }

@@ -18,7 +18,7 @@
 
 use super::{EnsembleMlp, Mlp};
 use crate::blas::{Blas, GemmElem, Mat};
-use crate::kernels::Act;
+use crate::kernels::{Act, Nonlinearity};
 use crate::params::ParamSet;
 
 /// One layer: offsets of its weight `[K, out, in]` and bias `[K, out]` in the set.
@@ -32,25 +32,30 @@ struct RawLayer {
 
 /// `K` MLPs of one shape, described by offsets into their parameter set.
 #[derive(Debug, Clone)]
-pub(crate) struct RawNet {
+pub struct RawNet {
     members: usize,
     layers: Vec<RawLayer>,
+    /// After every layer but the last.
+    act: Nonlinearity,
 }
 
 /// The parameters a [`RawNet`] reads: the whole set's weights in the compute kind and
 /// its f32 masters (for the biases).
 #[derive(Debug, Clone, Copy)]
-pub(crate) struct RawParams<'a, T> {
-    pub(crate) blas: Blas,
-    pub(crate) weights: &'a [T],
-    pub(crate) masters: &'a [f32],
+pub struct RawParams<'a, T> {
+    /// MKL's products.
+    pub blas: Blas,
+    /// The set's weights in the compute kind.
+    pub weights: &'a [T],
+    /// The set's f32 masters.
+    pub masters: &'a [f32],
 }
 
 /// Buffers of one forward pass kept for its backward pass (and reused).
 #[derive(Debug, Default)]
-pub(crate) struct RawTape<T> {
+pub struct RawTape<T> {
     /// The input of every layer (`xs[0]`: the net's input, set by the caller).
-    pub(crate) xs: Vec<Vec<T>>,
+    pub xs: Vec<Vec<T>>,
     y: Vec<f32>,
     dh: Vec<f32>,
     dh_next: Vec<f32>,
@@ -60,7 +65,7 @@ pub(crate) struct RawTape<T> {
 
 impl<T: Copy> RawTape<T> {
     /// The input buffer, sized `rows × width` (contents: whatever it held).
-    pub(crate) fn input(&mut self, len: usize, zero: T) -> &mut Vec<T> {
+    pub fn input(&mut self, len: usize, zero: T) -> &mut Vec<T> {
         if self.xs.is_empty() {
             self.xs.push(Vec::new());
         }
@@ -71,9 +76,10 @@ impl<T: Copy> RawTape<T> {
 
 impl Mlp {
     /// The raw description of this network in `set`.
-    pub(crate) fn raw(&self, set: &ParamSet) -> RawNet {
+    pub fn raw(&self, set: &ParamSet) -> RawNet {
         RawNet {
             members: 1,
+            act: self.activation.nonlinearity(),
             layers: self
                 .layers
                 .iter()
@@ -96,9 +102,10 @@ impl Mlp {
 
 impl EnsembleMlp {
     /// The raw description of this ensemble in `set`.
-    pub(crate) fn raw(&self, set: &ParamSet) -> RawNet {
+    pub fn raw(&self, set: &ParamSet) -> RawNet {
         RawNet {
             members: self.members as usize,
+            act: self.activation.nonlinearity(),
             layers: self
                 .layers
                 .iter()
@@ -115,13 +122,13 @@ impl EnsembleMlp {
 
 impl RawNet {
     /// Width of the output, all members: `K · out`.
-    pub(crate) fn output_width(&self) -> usize {
+    pub fn output_width(&self) -> usize {
         self.members * self.layers[self.layers.len() - 1].output
     }
 
     /// The forward pass over `rows` rows: the input in `tape.xs[0]` (`rows × in`), the
     /// output (`rows × K·out`, f32, member-major within a row) into `out`.
-    pub(crate) fn forward<T: GemmElem + Act + Default>(
+    pub fn forward<T: GemmElem + Act + Default>(
         &self,
         p: RawParams<'_, T>,
         rows: usize,
@@ -169,10 +176,10 @@ impl RawNet {
                 let _ = head;
                 let next = &mut tail[0];
                 next.resize(rows * width, T::default());
-                T::bias_act(&tape.y, b, next, true);
+                T::bias_act(&tape.y, b, next, self.act);
             } else {
                 out.resize(rows * width, 0.0);
-                f32::bias_act(&tape.y, b, out, false);
+                f32::bias_act(&tape.y, b, out, Nonlinearity::Identity);
             }
         }
     }
@@ -180,7 +187,7 @@ impl RawNet {
     /// The backward pass from `dout` (`rows × K·out`, f32): weight and bias gradients
     /// written at their offsets into `grad` when given; the input's gradient
     /// (`rows × in`, summed over members, f32) into `dx` when given.
-    pub(crate) fn backward<T: GemmElem + Act + Default>(
+    pub fn backward<T: GemmElem + Act + Default>(
         &self,
         p: RawParams<'_, T>,
         rows: usize,
@@ -199,12 +206,16 @@ impl RawNet {
             let width = k * l.output;
             tape.dz.resize(rows * width, T::default());
             tape.db.resize(width, 0.0);
-            let h: &[T] = if i == last { &[] } else { &tape.xs[i + 1] };
+            let (h, f): (&[T], _) = if i == last {
+                (&[], Nonlinearity::Identity)
+            } else {
+                (&tape.xs[i + 1], self.act)
+            };
             match grad.as_deref_mut() {
                 Some(g) => {
-                    T::mask_colsum(&tape.dh, h, &mut tape.dz, &mut g[l.bias..l.bias + width])
+                    T::mask_colsum(&tape.dh, h, &mut tape.dz, &mut g[l.bias..l.bias + width], f)
                 }
-                None => T::mask_colsum(&tape.dh, h, &mut tape.dz, &mut tape.db),
+                None => T::mask_colsum(&tape.dh, h, &mut tape.dz, &mut tape.db, f),
             }
             let w = &p.weights[l.weight..l.weight + k * l.output * l.input];
             if let Some(g) = grad.as_deref_mut() {

@@ -1,7 +1,7 @@
 //! The README's client: fetch the newest policy from a learner and run it for one
-//! episode. `cargo run --release -p delayrl-learner --example fetch_policy [HOST:PORT]`
+//! episode. `cargo run --release -p delayrl-actor --example fetch_policy [HOST:PORT]`
+use delayrl_actor::run::ActorSetup;
 use delayrl_actor::{Actor, Policy};
-use delayrl_learner::snapshot::SnapshotPolicy;
 use delayrl_proto::v1::{GetPolicyRequest, learner_client::LearnerClient};
 
 #[tokio::main]
@@ -16,9 +16,9 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
         .get_policy(GetPolicyRequest::default())
         .await?
         .into_inner();
-    let mut policy = SnapshotPolicy::from_snapshot(&snap, 0)?; // the network, from the snapshot alone
-    let cfg = policy.config().clone();
-    let mut env = Actor::new(0, &cfg.env, 1, 7, cfg.history_len(), cfg.window_len())?; // same delay
+    // The network and its env, from the snapshot's typed spec alone.
+    let (mut policy, setup) = ActorSetup::from_snapshot(&snap, 0, Some(7))?;
+    let mut env = Actor::new(0, &setup.env, 1, 7, setup.history, setup.window)?; // same delay
     let episode = loop {
         let action = policy.act(&env.inputs(), true);
         if let Some(done) = env.step(&action, policy.version())?.finished.pop() {

@@ -11,22 +11,24 @@
 
 /// Adam's scalars for one step (see [`super::Adam`]).
 #[derive(Debug, Clone, Copy)]
-pub(crate) struct AdamStep {
+pub struct AdamStep {
     /// `1 − β₁`, computed in f64 (as PyTorch passes it).
-    pub(crate) one_minus_beta1: f32,
-    pub(crate) beta2: f32,
+    pub one_minus_beta1: f32,
+    /// `β₂`.
+    pub beta2: f32,
     /// `1 − β₂`, computed in f64.
-    pub(crate) one_minus_beta2: f32,
-    pub(crate) eps: f32,
+    pub one_minus_beta2: f32,
+    /// `ε`.
+    pub eps: f32,
     /// `lr / (1 − β₁ᵗ)`.
-    pub(crate) step_size: f32,
+    pub step_size: f32,
     /// `√(1 − β₂ᵗ)`.
-    pub(crate) bc2_sqrt: f32,
+    pub bc2_sqrt: f32,
 }
 
 /// `f32` → `bf16` bits, round to nearest even (NaN stays a quiet NaN).
 #[inline(always)]
-pub(crate) fn bf16_bits(x: f32) -> u16 {
+pub fn bf16_bits(x: f32) -> u16 {
     let b = x.to_bits();
     // Branch-free, so loops over it vectorise.
     let rounded = (b.wrapping_add(0x7FFF + ((b >> 16) & 1)) >> 16) as u16;
@@ -36,7 +38,7 @@ pub(crate) fn bf16_bits(x: f32) -> u16 {
 
 /// `bf16` bits → `f32` (exact).
 #[inline(always)]
-pub(crate) fn bf16_value(h: u16) -> f32 {
+pub fn bf16_value(h: u16) -> f32 {
     f32::from_bits(u32::from(h) << 16)
 }
 
@@ -98,7 +100,8 @@ fn lerp_body(t: &mut [f32], s: &[f32], w: f32) {
 /// One function compiled for AVX-512, AVX2 and the baseline, dispatched at run time.
 macro_rules! multiversion {
     ($name:ident ( $($arg:ident : $ty:ty),* ) => $body:expr) => {
-        pub(crate) fn $name($($arg: $ty),*) {
+        #[doc = concat!("`", stringify!($body), "`, on the widest vector unit this CPU has.")]
+        pub fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f")]
@@ -128,9 +131,12 @@ multiversion!(adam_bf16(k: &AdamStep, p: &mut [f32], g: &[Bf16], m: &mut [f32], 
 multiversion!(lerp(t: &mut [f32], s: &[f32], w: f32) => lerp_body);
 
 /// An element type of the activation kernels: `f32`, or bf16 bits.
-pub(crate) trait Elem: Copy {
+pub trait Elem: Copy {
+    /// The libtorch kind of the same bits.
     const KIND: tch::Kind;
+    /// The value as f32.
     fn get(self) -> f32;
+    /// `v` in this kind (see [`bf16_bits`] for the rounding).
     fn put(v: f32) -> Self;
 }
 
@@ -149,7 +155,7 @@ impl Elem for f32 {
 /// bf16 bits.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 #[repr(transparent)]
-pub(crate) struct Bf16(pub(crate) u16);
+pub struct Bf16(pub u16);
 
 impl Elem for Bf16 {
     const KIND: tch::Kind = tch::Kind::BFloat16;
@@ -163,43 +169,111 @@ impl Elem for Bf16 {
     }
 }
 
-/// `out[r, c] = act(y[r, c] + bias[c])` over rows of `bias.len()` columns; `act` =
-/// ReLU or identity; the result in the next layer's input kind.
+/// `tanh(x)` as a rational function (odd degree-13 numerator over even degree-6
+/// denominator, a minimax fit on `[-7.9, 7.9]`, beyond which `tanh` is ±1 in f32; the
+/// form Eigen uses), exactly ±1 beyond 9: within a few ulps of the libm value, and
+/// branch-free so loops over
+/// it vectorise (libm's `tanhf` is a call per element).
 #[inline(always)]
-fn bias_act_body<O: Elem>(y: &[f32], bias: &[f32], out: &mut [O], relu: bool) {
+pub fn tanh_f32(x: f32) -> f32 {
+    const CLAMP: f32 = 7.905_311;
+    let c = x.clamp(-CLAMP, CLAMP);
+    let x2 = c * c;
+    let mut p = x2 * -2.760_768_5e-16 + 2.000_188e-13;
+    p = x2 * p + -8.604_672e-11;
+    p = x2 * p + 5.122_297e-8;
+    p = x2 * p + 1.485_722_4e-5;
+    p = x2 * p + 6.372_619e-4;
+    p = x2 * p + 4.893_524_6e-3;
+    p *= c;
+    let mut q = x2 * 1.198_258_4e-6 + 1.185_347_1e-4;
+    q = x2 * q + 2.268_434_6e-3;
+    q = x2 * q + 4.893_525e-3;
+    // Tiny inputs: tanh(x) = x to f32 precision (and the ratio would lose its bits);
+    // beyond 9, tanh(x) rounds to ±1 in f32 (the clamped ratio is 1 ulp below).
+    let r = if x.abs() < 4e-4 { x } else { p / q };
+    if x.abs() >= 9.0 {
+        1.0f32.copysign(x)
+    } else {
+        r
+    }
+}
+
+/// What sits after a layer's product and bias.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Nonlinearity {
+    /// Nothing (output layers).
+    Identity,
+    /// `max(x, 0)`.
+    Relu,
+    /// `tanh(x)`.
+    Tanh,
+}
+
+/// `out[r, c] = f(y[r, c] + bias[c])` over rows of `bias.len()` columns; the result in
+/// the next layer's input kind.
+#[inline(always)]
+fn bias_act_body<O: Elem>(y: &[f32], bias: &[f32], out: &mut [O], f: Nonlinearity) {
     let cols = bias.len();
     let rows = y.len() / cols;
-    let floor = if relu { 0.0 } else { f32::NEG_INFINITY };
     for r in 0..rows {
         let yr = &y[r * cols..(r + 1) * cols];
         let or = &mut out[r * cols..(r + 1) * cols];
-        for c in 0..cols {
-            or[c] = O::put((yr[c] + bias[c]).max(floor));
+        match f {
+            Nonlinearity::Identity => {
+                for c in 0..cols {
+                    or[c] = O::put(yr[c] + bias[c]);
+                }
+            }
+            Nonlinearity::Relu => {
+                for c in 0..cols {
+                    or[c] = O::put((yr[c] + bias[c]).max(0.0));
+                }
+            }
+            Nonlinearity::Tanh => {
+                for c in 0..cols {
+                    or[c] = O::put(tanh_f32(yr[c] + bias[c]));
+                }
+            }
         }
     }
 }
 
-/// ReLU's backward and the bias gradient: `dz[r, c] = dh[r, c] · [h[r, c] > 0]` (no
-/// mask when `h` is empty), `db[c] = Σ_r dz[r, c]` (summed in f32, overwritten).
+/// The nonlinearity's backward and the bias gradient: `dz[r, c] = dh[r, c] · f′`, with
+/// `f′` from the layer's output `h` (`[h > 0]` for ReLU, `1 − h²` for tanh; `h` unused
+/// and may be empty for the identity), and `db[c] = Σ_r dz[r, c]` (summed in f32,
+/// overwritten).
 #[inline(always)]
-fn mask_colsum_body<T: Elem>(dh: &[f32], h: &[T], dz: &mut [T], db: &mut [f32]) {
+fn mask_colsum_body<T: Elem>(dh: &[f32], h: &[T], dz: &mut [T], db: &mut [f32], f: Nonlinearity) {
     let cols = db.len();
     let rows = dh.len() / cols;
     db.fill(0.0);
     for r in 0..rows {
         let gr = &dh[r * cols..(r + 1) * cols];
         let zr = &mut dz[r * cols..(r + 1) * cols];
-        if h.is_empty() {
-            for c in 0..cols {
-                zr[c] = T::put(gr[c]);
-                db[c] += gr[c];
+        match f {
+            Nonlinearity::Identity => {
+                for c in 0..cols {
+                    zr[c] = T::put(gr[c]);
+                    db[c] += gr[c];
+                }
             }
-        } else {
-            let hr = &h[r * cols..(r + 1) * cols];
-            for c in 0..cols {
-                let v = if hr[c].get() > 0.0 { gr[c] } else { 0.0 };
-                zr[c] = T::put(v);
-                db[c] += v;
+            Nonlinearity::Relu => {
+                let hr = &h[r * cols..(r + 1) * cols];
+                for c in 0..cols {
+                    let v = if hr[c].get() > 0.0 { gr[c] } else { 0.0 };
+                    zr[c] = T::put(v);
+                    db[c] += v;
+                }
+            }
+            Nonlinearity::Tanh => {
+                let hr = &h[r * cols..(r + 1) * cols];
+                for c in 0..cols {
+                    let t = hr[c].get();
+                    let v = gr[c] * (1.0 - t * t);
+                    zr[c] = T::put(v);
+                    db[c] += v;
+                }
             }
         }
     }
@@ -214,28 +288,28 @@ fn cast_body<O: Elem>(src: &[f32], dst: &mut [O]) {
     }
 }
 
-multiversion!(bias_act_f32(y: &[f32], bias: &[f32], out: &mut [f32], relu: bool) => bias_act_body::<f32>);
-multiversion!(bias_act_bf16(y: &[f32], bias: &[f32], out: &mut [Bf16], relu: bool) => bias_act_body::<Bf16>);
-multiversion!(mask_colsum_f32(dh: &[f32], h: &[f32], dz: &mut [f32], db: &mut [f32]) => mask_colsum_body::<f32>);
-multiversion!(mask_colsum_bf16(dh: &[f32], h: &[Bf16], dz: &mut [Bf16], db: &mut [f32]) => mask_colsum_body::<Bf16>);
+multiversion!(bias_act_f32(y: &[f32], bias: &[f32], out: &mut [f32], f: Nonlinearity) => bias_act_body::<f32>);
+multiversion!(bias_act_bf16(y: &[f32], bias: &[f32], out: &mut [Bf16], f: Nonlinearity) => bias_act_body::<Bf16>);
+multiversion!(mask_colsum_f32(dh: &[f32], h: &[f32], dz: &mut [f32], db: &mut [f32], f: Nonlinearity) => mask_colsum_body::<f32>);
+multiversion!(mask_colsum_bf16(dh: &[f32], h: &[Bf16], dz: &mut [Bf16], db: &mut [f32], f: Nonlinearity) => mask_colsum_body::<Bf16>);
 multiversion!(cast_bf16(src: &[f32], dst: &mut [Bf16]) => cast_body::<Bf16>);
 
 /// An element type the activation kernels write: `f32`, or bf16 bits.
-pub(crate) trait Act: Elem {
+pub trait Act: Elem {
     /// See [`bias_act_body`].
-    fn bias_act(y: &[f32], bias: &[f32], out: &mut [Self], relu: bool);
+    fn bias_act(y: &[f32], bias: &[f32], out: &mut [Self], f: Nonlinearity);
     /// See [`mask_colsum_body`].
-    fn mask_colsum(dh: &[f32], h: &[Self], dz: &mut [Self], db: &mut [f32]);
+    fn mask_colsum(dh: &[f32], h: &[Self], dz: &mut [Self], db: &mut [f32], f: Nonlinearity);
     /// `dst = src` in this kind.
     fn cast(src: &[f32], dst: &mut [Self]);
 }
 
 impl Act for f32 {
-    fn bias_act(y: &[f32], bias: &[f32], out: &mut [Self], relu: bool) {
-        bias_act_f32(y, bias, out, relu);
+    fn bias_act(y: &[f32], bias: &[f32], out: &mut [Self], f: Nonlinearity) {
+        bias_act_f32(y, bias, out, f);
     }
-    fn mask_colsum(dh: &[f32], h: &[Self], dz: &mut [Self], db: &mut [f32]) {
-        mask_colsum_f32(dh, h, dz, db);
+    fn mask_colsum(dh: &[f32], h: &[Self], dz: &mut [Self], db: &mut [f32], f: Nonlinearity) {
+        mask_colsum_f32(dh, h, dz, db, f);
     }
     fn cast(src: &[f32], dst: &mut [Self]) {
         dst[..src.len()].copy_from_slice(src);
@@ -243,11 +317,11 @@ impl Act for f32 {
 }
 
 impl Act for Bf16 {
-    fn bias_act(y: &[f32], bias: &[f32], out: &mut [Self], relu: bool) {
-        bias_act_bf16(y, bias, out, relu);
+    fn bias_act(y: &[f32], bias: &[f32], out: &mut [Self], f: Nonlinearity) {
+        bias_act_bf16(y, bias, out, f);
     }
-    fn mask_colsum(dh: &[f32], h: &[Self], dz: &mut [Self], db: &mut [f32]) {
-        mask_colsum_bf16(dh, h, dz, db);
+    fn mask_colsum(dh: &[f32], h: &[Self], dz: &mut [Self], db: &mut [f32], f: Nonlinearity) {
+        mask_colsum_bf16(dh, h, dz, db, f);
     }
     fn cast(src: &[f32], dst: &mut [Self]) {
         cast_bf16(src, dst);
@@ -268,7 +342,7 @@ fn check(t: &tch::Tensor, kind: tch::Kind, n: usize) {
 ///
 /// # Safety
 /// No other live reference may write to the tensor's memory while the slice lives.
-pub(crate) unsafe fn slice_elem<T: Elem>(t: &tch::Tensor, n: usize) -> &[T] {
+pub unsafe fn slice_elem<T: Elem>(t: &tch::Tensor, n: usize) -> &[T] {
     check(t, T::KIND, n);
     // SAFETY: checked above; `T` is `f32` or a `repr(transparent)` u16 of bf16 bits.
     unsafe { std::slice::from_raw_parts(t.data_ptr() as *const T, n) }
@@ -278,7 +352,7 @@ pub(crate) unsafe fn slice_elem<T: Elem>(t: &tch::Tensor, n: usize) -> &[T] {
 ///
 /// # Safety
 /// No other live reference may read or write the tensor's memory while the slice lives.
-pub(crate) unsafe fn slice_elem_mut<T: Elem>(t: &mut tch::Tensor, n: usize) -> &mut [T] {
+pub unsafe fn slice_elem_mut<T: Elem>(t: &mut tch::Tensor, n: usize) -> &mut [T] {
     check(t, T::KIND, n);
     // SAFETY: as above; exclusive by the caller's contract.
     unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut T, n) }
@@ -287,6 +361,22 @@ pub(crate) unsafe fn slice_elem_mut<T: Elem>(t: &mut tch::Tensor, n: usize) -> &
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_rational_tanh_is_within_a_few_ulps_of_libm() {
+        let mut worst = 0.0f64;
+        for i in -200_000..=200_000 {
+            let x = i as f32 * 5e-5;
+            for x in [x, x * 100.0] {
+                let (got, want) = (tanh_f32(x), x.tanh());
+                let err = f64::from((got - want).abs()) / f64::from(want.abs().max(1e-30));
+                worst = worst.max(err);
+            }
+        }
+        assert!(worst < 5e-7, "relative error {worst:e}");
+        assert_eq!(tanh_f32(100.0), 1.0);
+        assert_eq!(tanh_f32(-100.0), -1.0);
+    }
 
     #[test]
     fn bf16_rounding_matches_libtorch() {

@@ -1,12 +1,12 @@
 //! `delayrl-actor`: an actor process. Connects to a learner (`--learner
-//! grpc://HOST:PORT` or `shm://RUN_ID`), takes the env spec and weights from its
-//! policy snapshots, and streams records until the run ends or SIGINT/SIGTERM.
-//! The logic lives in [`delayrl_actor::run`] and [`delayrl_learner::cli::run_actor`].
+//! grpc://HOST:PORT` or `shm://RUN_ID`), takes the env spec and the policy from its
+//! snapshots, and streams records until the run ends or SIGINT/SIGTERM. The logic
+//! lives in [`delayrl_actor::run`] and [`delayrl_actor::cli`].
 
 use std::process::ExitCode;
 
 use clap::Parser;
-use delayrl_learner::cli::{self, ActorArgs};
+use delayrl_actor::cli::{ActorArgs, run_actor};
 
 /// `delayrl-actor`: step delayed envs for a learner.
 #[derive(Debug, Parser)]
@@ -18,8 +18,8 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    cli::init_tracing();
-    match cli::run_actor(cli.args) {
+    delayrl_common::process::init_tracing();
+    match run_actor(cli.args) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");

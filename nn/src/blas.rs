@@ -48,7 +48,7 @@ const TRANS: i32 = 112;
 
 /// The two products, resolved once.
 #[derive(Debug, Clone, Copy)]
-pub(crate) struct Blas {
+pub struct Blas {
     sgemm: SgemmFn,
     gemm_bf16: GemmBf16Fn,
 }
@@ -61,7 +61,7 @@ fn lookup(name: &std::ffi::CStr) -> Option<*mut libc::c_void> {
 
 impl Blas {
     /// The products, when the loaded libtorch exports them.
-    pub(crate) fn get() -> Option<Blas> {
+    pub fn get() -> Option<Blas> {
         static BLAS: OnceLock<Option<Blas>> = OnceLock::new();
         *BLAS.get_or_init(|| {
             // Make sure libtorch_cpu is loaded (it is linked, but be explicit).
@@ -82,14 +82,18 @@ impl Blas {
 /// A row-major matrix operand: the slice starts at its first element; `ld` is the
 /// distance between rows; `trans` reads it transposed.
 #[derive(Debug, Clone, Copy)]
-pub(crate) struct Mat<'a, T> {
-    pub(crate) data: &'a [T],
-    pub(crate) ld: usize,
-    pub(crate) trans: bool,
+pub struct Mat<'a, T> {
+    /// The elements, from the first.
+    pub data: &'a [T],
+    /// Elements between the starts of two rows.
+    pub ld: usize,
+    /// Read transposed.
+    pub trans: bool,
 }
 
 impl<'a, T> Mat<'a, T> {
-    pub(crate) fn new(data: &'a [T], ld: usize) -> Self {
+    /// `data` as rows `ld` elements apart.
+    pub fn new(data: &'a [T], ld: usize) -> Self {
         Self {
             data,
             ld,
@@ -97,7 +101,8 @@ impl<'a, T> Mat<'a, T> {
         }
     }
 
-    pub(crate) fn t(self) -> Self {
+    /// The same operand, transposed.
+    pub fn t(self) -> Self {
         Self {
             trans: !self.trans,
             ..self
@@ -116,7 +121,7 @@ impl<'a, T> Mat<'a, T> {
 }
 
 /// An element type the products take: `f32` or bf16 bits.
-pub(crate) trait GemmElem: crate::kernels::Elem {
+pub trait GemmElem: crate::kernels::Elem {
     /// `c[m×n] (ldc) = a[m×k] · b[k×n] + beta · c`.
     #[allow(clippy::too_many_arguments)]
     fn gemm(

@@ -54,7 +54,7 @@ impl std::fmt::Display for Precision {
 
 /// Holds libtorch's global generator while weights are drawn: agents (or sets) built
 /// on other threads at the same time must not interleave their draws.
-pub(crate) fn init_lock() -> std::sync::MutexGuard<'static, ()> {
+pub fn init_lock() -> std::sync::MutexGuard<'static, ()> {
     static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
     INIT.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
@@ -137,6 +137,12 @@ impl ParamBuilder {
     /// compute weights require grad.
     pub fn build(self, device: Device, precision: Precision, trainable: bool) -> ParamSet {
         self.make(device, precision, trainable, true)
+    }
+
+    /// A set of these declarations with every weight zero, nothing drawn from the
+    /// generator (for weights about to be loaded, e.g. from a snapshot).
+    pub fn build_zeroed(self, device: Device, precision: Precision, trainable: bool) -> ParamSet {
+        self.make(device, precision, trainable, false)
     }
 
     /// A set of these declarations holding a copy of `source`'s weights (a target, a
@@ -350,7 +356,7 @@ impl ParamSet {
     }
 
     /// The f32 master weights as one slice (CPU sets only).
-    pub(crate) fn master_slice(&self) -> &[f32] {
+    pub fn master_slice(&self) -> &[f32] {
         // SAFETY: the flat buffer is this set's own contiguous CPU f32 tensor; it is
         // written only through `&mut self` (Adam, soft update, load), which the borrow
         // of `self` excludes while the slice lives.
@@ -359,7 +365,7 @@ impl ParamSet {
 
     /// The bf16 copy as one slice (covering the low parameters, at their master
     /// offsets); empty when the set has none.
-    pub(crate) fn shadow_slice(&self) -> &[kernels::Bf16] {
+    pub fn shadow_slice(&self) -> &[kernels::Bf16] {
         match &self.shadow {
             // SAFETY: as for `master_slice`.
             Some(s) => unsafe { kernels::slice_elem::<kernels::Bf16>(s, self.low_numel) },
@@ -368,7 +374,7 @@ impl ParamSet {
     }
 
     /// True when every parameter is low (so the bf16 copy covers all weights).
-    pub(crate) fn all_low(&self) -> bool {
+    pub fn all_low(&self) -> bool {
         self.entries.iter().all(|e| e.low)
     }
 

@@ -3,7 +3,8 @@
 //! name. A network holds only [`ParamId`]s; its forward pass takes the [`Weights`] to
 //! read, so one structure serves a network, its target and a CPU copy alike.
 //!
-//! - [`Mlp`]: linear layers with ReLU between them (`[256, 256]` by default). Under
+//! - [`Mlp`]: linear layers with ReLU (or tanh, [`Activation`]) between them (`[256, 256]`
+//!   by default). Under
 //!   bf16 precision every layer's matmul reads bf16 copies of the weights (one cast of
 //!   the input); on the CPU fast path ([`fast`]) the products accumulate and return f32,
 //!   so Q values, action means and log-stds reach the losses in full precision.
@@ -15,13 +16,41 @@
 //! - [`Trunk`]: what turns an [`Inputs`] into features for a head: the method's input
 //!   selection, then optionally a sequence encoder.
 
-pub(crate) mod fast;
+pub mod fast;
 
 use tch::nn::Init;
 use tch::{Kind, Tensor};
 
 use crate::method::{Input, SequenceModel};
 use crate::params::{ParamBuilder, ParamId, Weights, linear_inits};
+
+/// The hidden layers' nonlinearity (`agent.activation`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    /// `max(x, 0)` (the default).
+    #[default]
+    Relu,
+    /// `tanh(x)` (the paper's official code).
+    Tanh,
+}
+
+impl Activation {
+    fn apply(self, x: &Tensor) -> Tensor {
+        match self {
+            Activation::Relu => x.relu(),
+            Activation::Tanh => x.tanh(),
+        }
+    }
+
+    /// The fused kernels' form.
+    pub fn nonlinearity(self) -> crate::kernels::Nonlinearity {
+        match self {
+            Activation::Relu => crate::kernels::Nonlinearity::Relu,
+            Activation::Tanh => crate::kernels::Nonlinearity::Tanh,
+        }
+    }
+}
 
 /// Casts `x` to `kind` unless it has it already.
 fn as_kind(x: &Tensor, kind: Kind) -> Tensor {
@@ -65,10 +94,11 @@ fn widths(input: i64, hidden: &[i64], output: i64) -> Vec<i64> {
     w
 }
 
-/// ReLU MLP; no activation after the last layer. `f32` in, `f32` out.
+/// An MLP (ReLU or tanh between layers, none after the last). `f32` in, `f32` out.
 #[derive(Debug)]
 pub struct Mlp {
     layers: Vec<Linear>,
+    activation: Activation,
 }
 
 impl Mlp {
@@ -77,9 +107,8 @@ impl Mlp {
     pub fn new(
         b: &mut ParamBuilder,
         path: &str,
-        input: i64,
-        hidden: &[i64],
-        output: i64,
+        (input, hidden, output): (i64, &[i64], i64),
+        activation: Activation,
         low: bool,
     ) -> Self {
         let layers = widths(input, hidden, output)
@@ -87,7 +116,7 @@ impl Mlp {
             .enumerate()
             .map(|(i, d)| Linear::new(b, &format!("{path}/l{i}"), d[0], d[1], low))
             .collect();
-        Self { layers }
+        Self { layers, activation }
     }
 
     /// The forward pass.
@@ -97,7 +126,7 @@ impl Mlp {
         for (i, layer) in self.layers.iter().enumerate() {
             x = layer.forward(w, &x);
             if i < last {
-                x = x.relu();
+                x = self.activation.apply(&x);
             }
         }
         as_kind(&x, Kind::Float)
@@ -119,6 +148,7 @@ struct StackedLinear {
 pub struct EnsembleMlp {
     members: i64,
     layers: Vec<StackedLinear>,
+    activation: Activation,
 }
 
 impl EnsembleMlp {
@@ -126,9 +156,8 @@ impl EnsembleMlp {
     pub fn new(
         b: &mut ParamBuilder,
         paths: &[String],
-        input: i64,
-        hidden: &[i64],
-        output: i64,
+        (input, hidden, output): (i64, &[i64], i64),
+        activation: Activation,
         low: bool,
     ) -> Self {
         let layers = widths(input, hidden, output)
@@ -150,6 +179,7 @@ impl EnsembleMlp {
         Self {
             members: paths.len() as i64,
             layers,
+            activation,
         }
     }
 
@@ -181,7 +211,7 @@ impl EnsembleMlp {
                 bias.unsqueeze(1).baddbmm(&h, &weight.transpose(1, 2), 1, 1)
             };
             if i < last {
-                h = h.relu();
+                h = self.activation.apply(&h);
             }
         }
         as_kind(&h, Kind::Float)
@@ -196,7 +226,7 @@ impl EnsembleMlp {
             let weight = w.get(l.weight).select(0, member);
             h = as_kind(&h, weight.kind()).linear(&weight, Some(&w.get(l.bias).select(0, member)));
             if i < last {
-                h = h.relu();
+                h = self.activation.apply(&h);
             }
         }
         as_kind(&h, Kind::Float)
@@ -227,7 +257,13 @@ impl AttentionBlock {
             qkv: Linear::new(b, &format!("{p}/qkv"), dim, 3 * dim, false),
             out: Linear::new(b, &format!("{p}/out"), dim, dim, false),
             norm1: layer_norm(b, &format!("{p}/norm1"), dim),
-            ff: Mlp::new(b, &format!("{p}/ff"), dim, &[dim], dim, false),
+            ff: Mlp::new(
+                b,
+                &format!("{p}/ff"),
+                (dim, &[dim], dim),
+                Activation::Relu,
+                false,
+            ),
             norm2: layer_norm(b, &format!("{p}/norm2"), dim),
             dim,
         }
