@@ -8,6 +8,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let fds = protox::compile([proto], ["."])?;
     let grpc = std::env::var_os("CARGO_FEATURE_GRPC").is_some();
     tonic_prost_build::configure()
+        // prost's codec plus the decoded-size check of `limits` (src/codec.rs).
+        .codec_path("crate::codec::BoundedCodec")
         .build_server(grpc)
         .build_client(grpc)
         .compile_fds(fds)?;

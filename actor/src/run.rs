@@ -1,7 +1,8 @@
 //! The actor process's loop.
 //!
 //! 1. Connect to the learner (`grpc://HOST:PORT` or `shm://RUN_ID`), retrying with
-//!    exponential backoff (100 ms to 5 s) while it is away.
+//!    exponential backoff (100 ms to 5 s, each wait ±25 % jitter so actors that lost
+//!    their learner together do not come back together) while it is away.
 //! 2. Wait for its newest policy snapshot: it carries the env spec, `H`, `W` and the
 //!    weights, so an actor needs no configuration of its own.
 //! 3. Step M delayed envs: uniform random actions while the snapshot says `warmup`,
@@ -19,7 +20,7 @@ use delayrl_common::spec::EnvSpec;
 use delayrl_common::transport::{self, ActorLink, LearnerAddr, TransportError};
 use delayrl_common::wire;
 use delayrl_proto::v1;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 use tokio_util::sync::CancellationToken;
 
@@ -171,6 +172,11 @@ fn episode_base() -> u64 {
     secs << 20
 }
 
+/// `d` scaled by a factor in [0.75, 1.25), from `u` ∈ [0, 1).
+pub fn jittered(d: Duration, u: f64) -> Duration {
+    d.mul_f64(0.75 + 0.5 * u.clamp(0.0, 1.0))
+}
+
 fn sleep_unless(stop: &CancellationToken, d: Duration) {
     let until = Instant::now() + d;
     while Instant::now() < until && !stop.is_cancelled() {
@@ -194,6 +200,10 @@ pub fn run(opts: &ActorOptions) -> Result<ActorReport, ActorError> {
     let mut report = ActorReport::default();
     let mut running: Option<Running> = None;
     let mut backoff = Duration::from_millis(100);
+    // Jitter only: nothing depends on it, so the clock and the id seed it.
+    let mut jitter = Pcg64::seed_from_u64(
+        episode_base() ^ u64::from(opts.actor_id) ^ u64::from(std::process::id()),
+    );
     let mut away_since = Instant::now();
     let mut batch_seq = 0u64;
     let mut stepping_since: Option<Instant> = None;
@@ -209,8 +219,9 @@ pub fn run(opts: &ActorOptions) -> Result<ActorReport, ActorError> {
                 {
                     return Err(ActorError::GaveUp(e));
                 }
-                tracing::info!("learner not reachable, retrying in {backoff:?}: {e}");
-                sleep_unless(&opts.stop, backoff);
+                let wait = jittered(backoff, jitter.random());
+                tracing::info!("learner not reachable, retrying in {wait:.1?}: {e}");
+                sleep_unless(&opts.stop, wait);
                 backoff = (backoff * 2).min(Duration::from_secs(5));
                 continue;
             }
@@ -219,7 +230,7 @@ pub fn run(opts: &ActorOptions) -> Result<ActorReport, ActorError> {
             Ok(Some(s)) => s,
             Ok(None) | Err(_) => {
                 tracing::info!("connected, but no policy came; reconnecting");
-                sleep_unless(&opts.stop, backoff);
+                sleep_unless(&opts.stop, jittered(backoff, jitter.random()));
                 continue;
             }
         };
@@ -351,4 +362,21 @@ pub fn run(opts: &ActorOptions) -> Result<ActorReport, ActorError> {
         report.stepping_seconds = t.elapsed().as_secs_f64();
     }
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reconnect_waits_are_jittered_within_a_quarter() {
+        let d = Duration::from_millis(400);
+        assert_eq!(jittered(d, 0.0), Duration::from_millis(300));
+        assert_eq!(jittered(d, 0.5), d);
+        assert!(jittered(d, 0.999_999) < Duration::from_millis(500));
+        let mut rng = Pcg64::seed_from_u64(1);
+        let waits: std::collections::BTreeSet<Duration> =
+            (0..20).map(|_| jittered(d, rng.random())).collect();
+        assert!(waits.len() > 10, "jitter spreads the waits: {waits:?}");
+    }
 }

@@ -17,7 +17,8 @@ pub fn init_tracing() {
         .init();
 }
 
-/// A token cancelled by SIGINT or SIGTERM.
+/// A token cancelled by SIGINT or SIGTERM; a second signal exits the process at once
+/// with status 130.
 pub fn shutdown_on_signals() -> CancellationToken {
     let token = CancellationToken::new();
     let t = token.clone();
@@ -42,8 +43,15 @@ pub fn shutdown_on_signals() -> CancellationToken {
                     _ = term.recv() => {},
                     _ = int.recv() => {},
                 }
-                tracing::info!("stopping (signal)");
+                tracing::info!("stopping (signal; a second one exits at once)");
                 t.cancel();
+                // A second signal while stopping: out now, as shells expect of Ctrl-C.
+                tokio::select! {
+                    _ = term.recv() => {},
+                    _ = int.recv() => {},
+                }
+                eprintln!("error: interrupted again while stopping: exiting now");
+                std::process::exit(130);
             });
         });
     if let Err(e) = spawned {

@@ -222,6 +222,11 @@ pub fn decode_batch(bytes: &[u8], limit: usize) -> Result<Batch, WireError> {
             limit,
         });
     }
+    delayrl_proto::limits::check_record_batch(bytes).map_err(|e| WireError::TooLarge {
+        what: "decoded RecordBatch",
+        size: e.decoded,
+        limit: e.limit,
+    })?;
     let wire = v1::RecordBatch::decode(bytes).map_err(|e| WireError::Decode {
         what: "RecordBatch",
         reason: e.to_string(),

@@ -101,8 +101,11 @@ pub struct RunArgs {
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
     /// Continue from the run directory's latest checkpoint.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "overwrite")]
     pub resume: bool,
+    /// Start anew in a run directory that holds a run (its run files are removed).
+    #[arg(long)]
+    pub overwrite: bool,
     /// No progress bar even on a terminal.
     #[arg(long)]
     pub no_progress: bool,
@@ -126,14 +129,30 @@ impl RunArgs {
         } else {
             TrainConfig::load(self.config.as_deref(), &self.set)?
         };
-        let run_dir = self
-            .run_dir
-            .clone()
-            .unwrap_or_else(|| default_run_dir(&cfg));
+        let run_dir = match &self.run_dir {
+            Some(dir) => dir.clone(),
+            // The default name is made unique: a second run of the same command gets
+            // `…-2`, `…-3`, … instead of meeting the first one's files.
+            None => {
+                let base = default_run_dir(&cfg);
+                let mut dir = base.clone();
+                let mut n = 1;
+                while !self.resume && !self.overwrite && train::holds_a_run(&dir) {
+                    n += 1;
+                    dir = PathBuf::from(format!("{}-{n}", base.display()));
+                }
+                dir
+            }
+        };
         let opts = TrainOptions {
             progress: !self.no_progress && std::io::stderr().is_terminal(),
             resume: self.resume,
+            overwrite: self.overwrite,
         };
+        // Refused before anything is printed or started (the trainer checks again).
+        if !self.print_config && !self.resume && !self.overwrite && train::holds_a_run(&run_dir) {
+            return Err(TrainError::RunDirTaken(run_dir).into());
+        }
         Ok((cfg, run_dir, opts))
     }
 }
@@ -242,6 +261,8 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                         token,
                         train: opts,
                         stop: shutdown_on_signals(),
+                        actor_exe: None,
+                        restart: launch::RestartPolicy::default(),
                     },
                 )?;
                 println!(

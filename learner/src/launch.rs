@@ -1,9 +1,11 @@
 //! The local launcher behind `delayrl-learner train`: `serve` in this process (shared
 //! memory, and gRPC too when asked) plus N actor processes (this executable's `actor`
-//! subcommand), supervised: an actor that dies is restarted (after a short pause),
-//! and every actor is stopped (SIGTERM, then SIGKILL after 5 s) when the run ends.
-//! Children also get SIGTERM if the launcher itself dies (`PR_SET_PDEATHSIG`).
-//! Their logs go to `<run-dir>/actors/actor-<id>.log`.
+//! subcommand), supervised: an actor that dies is restarted after a jittered,
+//! doubling wait ([`RestartPolicy`]); one that keeps dying fails the run with its last
+//! error ([`ActorFailure`]). Every actor runs in its own process group, which is
+//! stopped (SIGTERM, then SIGKILL after 5 s) when the run ends; children also get
+//! SIGTERM if the launcher itself dies (`PR_SET_PDEATHSIG`). Their logs go to
+//! `<run-dir>/actors/actor-<id>.log`.
 
 use std::net::SocketAddr;
 use std::os::unix::process::CommandExt;
@@ -12,6 +14,8 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
 use tokio_util::sync::CancellationToken;
 
 use crate::config::TrainConfig;
@@ -31,6 +35,60 @@ pub struct LaunchOptions {
     pub train: TrainOptions,
     /// Cancel to stop the run.
     pub stop: CancellationToken,
+    /// The actor executable, run as `EXE actor --learner … --actor-id …` (default:
+    /// this executable).
+    pub actor_exe: Option<PathBuf>,
+    /// How dying actors are restarted.
+    pub restart: RestartPolicy,
+}
+
+/// How the supervisor restarts a dying actor: after `first`, doubling up to `max`
+/// (each wait ±25 % jitter, so actors that died together do not restart together);
+/// after `budget` deaths in a row (an actor that ran for `healthy` counts as alive
+/// again) the run fails with that actor's last error.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RestartPolicy {
+    /// The first wait.
+    pub first: Duration,
+    /// The longest wait.
+    pub max: Duration,
+    /// Deaths in a row an actor may have.
+    pub budget: u32,
+    /// A run this long resets an actor's count.
+    pub healthy: Duration,
+}
+
+impl Default for RestartPolicy {
+    fn default() -> Self {
+        Self {
+            first: Duration::from_millis(500),
+            max: Duration::from_secs(30),
+            budget: 5,
+            healthy: Duration::from_secs(60),
+        }
+    }
+}
+
+impl RestartPolicy {
+    /// The wait before restart number `n` (1-based) of a row, jittered by `u` ∈ [0, 1).
+    pub fn wait(&self, n: u32, u: f64) -> Duration {
+        let base = self.first.saturating_mul(1 << n.saturating_sub(1).min(20));
+        base.min(self.max).mul_f64(0.75 + 0.5 * u)
+    }
+}
+
+/// An actor process that kept dying.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("actor {id} died {deaths} times in a row (last: {status}); its last words: {last_error}")]
+pub struct ActorFailure {
+    /// The actor.
+    pub id: u32,
+    /// Deaths in a row.
+    pub deaths: u32,
+    /// How it last ended.
+    pub status: String,
+    /// The last `error:` line of its log (or its last line).
+    pub last_error: String,
 }
 
 /// What the supervisor did.
@@ -82,7 +140,9 @@ fn spawn_actor(exe: &Path, run_id: &str, id: u32, log_dir: &Path) -> std::io::Re
     ])
     .stdin(Stdio::null())
     .stdout(log.try_clone()?)
-    .stderr(log);
+    .stderr(log)
+    // Its own process group: stopping it stops whatever it started too.
+    .process_group(0);
     // SAFETY: prctl is async-signal-safe; the closure allocates nothing.
     unsafe {
         cmd.pre_exec(|| {
@@ -93,15 +153,20 @@ fn spawn_actor(exe: &Path, run_id: &str, id: u32, log_dir: &Path) -> std::io::Re
     cmd.spawn()
 }
 
-fn terminate(children: &mut [(u32, Child)]) {
-    for (_, c) in children.iter() {
-        // SAFETY: kill with a child's pid; at worst the process is already gone.
-        unsafe {
-            libc::kill(c.id() as libc::pid_t, libc::SIGTERM);
-        }
+/// Sends `signal` to the process group of `child` (its pid: see `process_group(0)`).
+fn signal_group(child: &Child, signal: libc::c_int) {
+    // SAFETY: kill with a negative pid signals that process group; at worst it is gone.
+    unsafe {
+        libc::kill(-(child.id() as libc::pid_t), signal);
+    }
+}
+
+fn terminate(slots: &mut [Slot]) {
+    for c in slots.iter().filter_map(|s| s.child.as_ref()) {
+        signal_group(c, libc::SIGTERM);
     }
     let deadline = Instant::now() + Duration::from_secs(5);
-    for (_, c) in children.iter_mut() {
+    for c in slots.iter_mut().filter_map(|s| s.child.as_mut()) {
         while Instant::now() < deadline {
             if matches!(c.try_wait(), Ok(Some(_))) {
                 break;
@@ -109,58 +174,128 @@ fn terminate(children: &mut [(u32, Child)]) {
             std::thread::sleep(Duration::from_millis(20));
         }
         if !matches!(c.try_wait(), Ok(Some(_))) {
-            let _ = c.kill();
+            signal_group(c, libc::SIGKILL);
             let _ = c.wait();
         }
     }
 }
 
-fn supervise(
+/// The last `error:` line of an actor's log, else its last line.
+fn last_words(log: &Path) -> String {
+    let text = std::fs::read_to_string(log).unwrap_or_default();
+    let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+    let line = lines
+        .iter()
+        .rev()
+        .find(|l| l.starts_with("error:"))
+        .or(lines.last())
+        .map_or("(nothing in its log)", |l| l);
+    line.chars().take(300).collect()
+}
+
+/// One actor's process and restart state.
+#[derive(Debug)]
+struct Slot {
+    id: u32,
+    child: Option<Child>,
+    started_at: Instant,
+    deaths: u32,
+    restart_at: Option<Instant>,
+}
+
+/// Where the supervisor's actors come from and go.
+struct Actors {
     exe: PathBuf,
     run_id: String,
-    n: usize,
     log_dir: PathBuf,
+    policy: RestartPolicy,
+}
+
+fn supervise(
+    actors: Actors,
+    n: usize,
     ready: mpsc::Receiver<Ready>,
     done: CancellationToken,
-) -> Supervision {
+    fail: CancellationToken,
+) -> Result<Supervision, ActorFailure> {
     let mut sup = Supervision::default();
     if ready.recv().is_err() {
-        return sup;
+        return Ok(sup);
     }
-    let mut children: Vec<(u32, Child)> = Vec::new();
-    for id in 1..=n as u32 {
-        match spawn_actor(&exe, &run_id, id, &log_dir) {
-            Ok(c) => {
-                sup.started += 1;
-                children.push((id, c));
-            }
-            Err(e) => tracing::error!("cannot start actor {id}: {e}"),
-        }
-    }
-    tracing::info!(actors = children.len(), "actors started");
-    while !done.is_cancelled() {
-        std::thread::sleep(Duration::from_millis(200));
-        for (id, child) in children.iter_mut() {
-            if let Ok(Some(status)) = child.try_wait() {
+    // Jitter only: no run depends on it, so the clock seeds it.
+    let mut rng = Pcg64::seed_from_u64(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64),
+    );
+    let now = Instant::now();
+    let mut slots: Vec<Slot> = (1..=n as u32)
+        .map(|id| Slot {
+            id,
+            child: None,
+            started_at: now,
+            deaths: 0,
+            restart_at: Some(now),
+        })
+        .collect();
+    let mut failure = None;
+    while !done.is_cancelled() && failure.is_none() {
+        for slot in &mut slots {
+            if let Some(child) = &mut slot.child
+                && let Ok(Some(status)) = child.try_wait()
+            {
+                slot.child = None;
                 if done.is_cancelled() || status.success() {
                     // Exit 0: the learner said the run is over.
                     continue;
                 }
-                tracing::warn!("actor {id} exited ({status}); restarting it");
-                std::thread::sleep(Duration::from_millis(500));
-                match spawn_actor(&exe, &run_id, *id, &log_dir) {
+                if slot.started_at.elapsed() >= actors.policy.healthy {
+                    slot.deaths = 0;
+                }
+                slot.deaths += 1;
+                if slot.deaths > actors.policy.budget {
+                    let log = actors.log_dir.join(format!("actor-{}.log", slot.id));
+                    failure = Some(ActorFailure {
+                        id: slot.id,
+                        deaths: slot.deaths,
+                        status: status.to_string(),
+                        last_error: last_words(&log),
+                    });
+                    fail.cancel();
+                    break;
+                }
+                let wait = actors.policy.wait(slot.deaths, rng.random());
+                tracing::warn!(
+                    "actor {} exited ({status}); restarting it in {wait:.1?}",
+                    slot.id
+                );
+                slot.restart_at = Some(Instant::now() + wait);
+            }
+            if slot.child.is_none() && slot.restart_at.is_some_and(|t| Instant::now() >= t) {
+                slot.restart_at = None;
+                match spawn_actor(&actors.exe, &actors.run_id, slot.id, &actors.log_dir) {
                     Ok(c) => {
-                        *child = c;
+                        slot.child = Some(c);
+                        slot.started_at = Instant::now();
+                        sup.restarts += u64::from(sup.started >= n as u64);
                         sup.started += 1;
-                        sup.restarts += 1;
                     }
-                    Err(e) => tracing::error!("cannot restart actor {id}: {e}"),
+                    Err(e) => {
+                        tracing::error!("cannot start actor {}: {e}", slot.id);
+                        slot.deaths += 1;
+                        slot.restart_at =
+                            Some(Instant::now() + actors.policy.wait(slot.deaths, rng.random()));
+                    }
                 }
             }
         }
+        std::thread::sleep(Duration::from_millis(50));
     }
-    terminate(&mut children);
-    sup
+    terminate(&mut slots);
+    match failure {
+        Some(f) => Err(f),
+        None => Ok(sup),
+    }
 }
 
 /// Actor processes `train` launches for `cfg` (`distributed.actors`, 0: one per core).
@@ -182,10 +317,13 @@ pub fn launch(
     } else {
         opts.actors
     };
-    let exe = std::env::current_exe().map_err(|source| TrainError::Io {
-        path: PathBuf::from("/proc/self/exe"),
-        source,
-    })?;
+    let exe = match opts.actor_exe {
+        Some(exe) => exe,
+        None => std::env::current_exe().map_err(|source| TrainError::Io {
+            path: PathBuf::from("/proc/self/exe"),
+            source,
+        })?,
+    };
     let log_dir = run_dir.join("actors");
     std::fs::create_dir_all(&log_dir).map_err(|source| TrainError::Io {
         path: log_dir.clone(),
@@ -194,9 +332,17 @@ pub fn launch(
     let run_id = run_id_for(run_dir);
     let (ready_tx, ready_rx) = mpsc::channel();
     let done = CancellationToken::new();
+    // Stopped by the caller, or by the supervisor when an actor keeps dying.
+    let stop = opts.stop.child_token();
     let supervisor = {
-        let (run_id, done) = (run_id.clone(), done.clone());
-        std::thread::spawn(move || supervise(exe, run_id, n, log_dir, ready_rx, done))
+        let actors = Actors {
+            exe,
+            run_id: run_id.clone(),
+            log_dir,
+            policy: opts.restart,
+        };
+        let (done, fail) = (done.clone(), stop.clone());
+        std::thread::spawn(move || supervise(actors, n, ready_rx, done, fail))
     };
     tracing::info!(actors = n, %run_id, "launching");
     let result = serve::serve(
@@ -207,7 +353,7 @@ pub fn launch(
             shm: true,
             run_id,
             train: opts.train,
-            stop: opts.stop,
+            stop,
             on_ready: Some(Box::new(move |r: &Ready| {
                 let _ = ready_tx.send(r.clone());
             })),
@@ -218,6 +364,91 @@ pub fn launch(
         },
     );
     done.cancel();
-    let sup = supervisor.join().unwrap_or_default();
+    // A panicked supervisor is an error, not an empty report.
+    let sup = supervisor.join().map_err(|_| TrainError::Supervisor)??;
     result.map(|s| (s, sup))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::PermissionsExt;
+
+    #[test]
+    fn restart_waits_double_up_to_the_cap_with_jitter() {
+        let p = RestartPolicy {
+            first: Duration::from_millis(100),
+            max: Duration::from_millis(500),
+            budget: 3,
+            healthy: Duration::from_secs(1),
+        };
+        assert_eq!(p.wait(1, 0.5), Duration::from_millis(100));
+        assert_eq!(p.wait(2, 0.5), Duration::from_millis(200));
+        assert_eq!(p.wait(3, 0.5), Duration::from_millis(400));
+        assert_eq!(p.wait(9, 0.5), Duration::from_millis(500));
+        assert_eq!(p.wait(u32::MAX, 0.5), Duration::from_millis(500));
+        assert_eq!(p.wait(1, 0.0), Duration::from_millis(75));
+        assert!(p.wait(1, 0.999) < Duration::from_millis(125));
+    }
+
+    #[test]
+    fn an_actor_that_keeps_dying_fails_the_run_with_its_last_error() {
+        let dir = std::env::temp_dir().join(format!("delayrl-launch-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let exe = dir.join("broken-actor");
+        std::fs::write(
+            &exe,
+            "#!/bin/sh\necho \"error: this actor cannot start (test)\" >&2\nexit 3\n",
+        )
+        .expect("script");
+        std::fs::set_permissions(&exe, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+        let cfg = TrainConfig::from_toml(
+            "[agent]\nhidden = [8, 8]\n[env]\nid = \"InvertedPendulum-v4\"\n[run]\ntotal_steps = 2000\n",
+        )
+        .expect("config");
+        let run_dir = dir.join("run");
+        let (tx, rx) = mpsc::channel();
+        let started = Instant::now();
+        std::thread::spawn(move || {
+            let out = launch(
+                &cfg,
+                &run_dir,
+                LaunchOptions {
+                    actors: 1,
+                    listen: None,
+                    token: None,
+                    train: TrainOptions::default(),
+                    stop: CancellationToken::new(),
+                    actor_exe: Some(exe),
+                    restart: RestartPolicy {
+                        first: Duration::from_millis(20),
+                        max: Duration::from_millis(100),
+                        budget: 3,
+                        healthy: Duration::from_secs(60),
+                    },
+                },
+            );
+            let _ = tx.send(out);
+        });
+        let out = rx
+            .recv_timeout(Duration::from_secs(60))
+            .expect("the run ends instead of restarting the actor forever");
+        match out {
+            Err(TrainError::ActorsFailed(f)) => {
+                assert_eq!((f.id, f.deaths), (1, 4), "{f}");
+                assert!(f.last_error.contains("cannot start (test)"), "{f}");
+                assert!(f.status.contains('3'), "{f}");
+            }
+            other => panic!("expected the actor's failure, got {other:?}"),
+        }
+        let log = std::fs::read_to_string(dir.join("run/actors/actor-1.log")).expect("log");
+        assert_eq!(
+            log.lines().count(),
+            4,
+            "one start and three restarts: {log}"
+        );
+        assert!(started.elapsed() < Duration::from_secs(30));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

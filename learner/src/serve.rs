@@ -470,6 +470,7 @@ impl Service {
             malformed: rs.malformed + c.malformed.load(Ordering::Relaxed),
             stale: intake.lag.stale(),
             rejected_batches: c.rejected_batches.load(Ordering::Relaxed),
+            internal_errors: c.internal_errors.load(Ordering::Relaxed),
         });
         self.rate = (Instant::now(), env_steps, updates);
     }

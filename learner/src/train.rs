@@ -63,6 +63,18 @@ pub enum TrainError {
     /// The run directory holds nothing to resume or evaluate.
     #[error("{0}")]
     Missing(String),
+    /// An actor process kept dying; the run was stopped.
+    #[error(transparent)]
+    ActorsFailed(#[from] crate::launch::ActorFailure),
+    /// The launcher's actor supervisor panicked (its actors may not have been stopped).
+    #[error("the actor supervisor failed (a bug); actor processes may still be running")]
+    Supervisor,
+    /// A new run was pointed at a run directory that holds a run.
+    #[error(
+        "run directory {} already holds a run: --resume continues it, --overwrite starts it anew, or choose another --run-dir",
+        .0.display()
+    )]
+    RunDirTaken(PathBuf),
     /// The configured device cannot be used here.
     #[error(transparent)]
     Hardware(#[from] crate::hardware::HardwareError),
@@ -194,6 +206,8 @@ pub struct TrainOptions {
     pub progress: bool,
     /// Continue from the run directory's latest checkpoint.
     pub resume: bool,
+    /// Start anew in a run directory that holds a run (its files are removed first).
+    pub overwrite: bool,
 }
 
 /// What a finished run reports.
@@ -310,11 +324,81 @@ pub(crate) fn save_checkpoint(
             Some((n, e.path()))
         })
         .collect();
+    // Keep the one just written (what `latest` names) and the newest other one.
     old.sort();
-    for (_, path) in old.iter().rev().skip(2) {
+    for (_, path) in old
+        .iter()
+        .rev()
+        .filter(|(n, _)| *n != state.env_steps)
+        .skip(1)
+    {
         let _ = fs::remove_dir_all(path);
     }
     Ok(dir)
+}
+
+/// What a run writes into its directory (`actors/` logs aside, which a new run's
+/// actors overwrite).
+const RUN_FILES: [&str; 6] = [
+    "config.toml",
+    "metrics.csv",
+    "checkpoints",
+    "learning_curve.png",
+    "ingest.pb",
+    "transitions.jsonl",
+];
+
+/// True when `run_dir` holds (part of) a run: its config, metrics, checkpoints or events.
+pub fn holds_a_run(run_dir: &Path) -> bool {
+    RUN_FILES.iter().any(|f| run_dir.join(f).exists())
+        || fs::read_dir(run_dir).is_ok_and(|entries| {
+            entries.flatten().any(|e| {
+                e.file_name()
+                    .to_string_lossy()
+                    .starts_with("events.out.tfevents.")
+            })
+        })
+}
+
+/// Readies the run directory of a run that does not resume: a directory that holds a
+/// run is refused ([`TrainError::RunDirTaken`]) unless `opts.overwrite`, which removes
+/// that run's files (and nothing else) first.
+pub fn prepare_run_dir(run_dir: &Path, opts: &TrainOptions) -> Result<(), TrainError> {
+    if opts.resume || !holds_a_run(run_dir) {
+        return Ok(());
+    }
+    if !opts.overwrite {
+        return Err(TrainError::RunDirTaken(run_dir.to_owned()));
+    }
+    for f in RUN_FILES {
+        let path = run_dir.join(f);
+        let removed = if path.is_dir() {
+            fs::remove_dir_all(&path)
+        } else {
+            fs::remove_file(&path)
+        };
+        match removed {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(TrainError::Io { path, source: e });
+            }
+            _ => {}
+        }
+    }
+    remove_events(run_dir)
+}
+
+/// Removes the TensorBoard event files of `run_dir`.
+fn remove_events(run_dir: &Path) -> Result<(), TrainError> {
+    for entry in fs::read_dir(run_dir).map_err(io_err(run_dir))?.flatten() {
+        if entry
+            .file_name()
+            .to_string_lossy()
+            .starts_with("events.out.tfevents.")
+        {
+            fs::remove_file(entry.path()).map_err(io_err(&entry.path()))?;
+        }
+    }
+    Ok(())
 }
 
 /// Loads the run's latest checkpoint into `agent`; returns its counters.
@@ -430,15 +514,7 @@ impl RunLog {
         if !append {
             writeln!(metrics, "{CSV_HEADER}").map_err(io_err(&metrics_path))?;
             // The old run's TensorBoard events would mix with this one's.
-            for entry in fs::read_dir(run_dir).map_err(io_err(run_dir))?.flatten() {
-                if entry
-                    .file_name()
-                    .to_string_lossy()
-                    .starts_with("events.out.tfevents.")
-                {
-                    fs::remove_file(entry.path()).map_err(io_err(&entry.path()))?;
-                }
-            }
+            remove_events(run_dir)?;
         }
         let events = EventWriter::create(run_dir).map_err(io_err(run_dir))?;
         let bar = opts
@@ -570,4 +646,82 @@ fn progress_bar(total: u64, at: u64) -> indicatif::ProgressBar {
     );
     bar.set_position(at);
     bar
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_checkpoint_latest_names_is_never_pruned() {
+        let dir = std::env::temp_dir().join(format!("delayrl-prune-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        let cfg = TrainConfig::from_toml(
+            "[agent]\nhidden = [8, 8]\n[env]\nid = \"InvertedPendulum-v4\"\n",
+        )
+        .expect("config");
+        let agent = build_agent(&cfg).expect("agent");
+        let at = |env_steps| RunState {
+            env_steps,
+            ..RunState::default()
+        };
+        // An older run's checkpoints numbered above the new one's.
+        for n in [300, 400] {
+            save_checkpoint(&dir, &agent, &at(n)).expect("save");
+        }
+        let written = save_checkpoint(&dir, &agent, &at(100)).expect("save");
+        assert!(written.exists(), "the checkpoint just written stays");
+        assert_eq!(
+            latest_checkpoint(&dir).expect("latest"),
+            dir.join("checkpoints/step-100")
+        );
+        let mut other = build_agent(&cfg).expect("agent");
+        assert_eq!(
+            load_checkpoint(&dir, &mut other).expect("load").env_steps,
+            100
+        );
+        // It and the newest other one are kept.
+        assert!(dir.join("checkpoints/step-400").exists());
+        assert!(!dir.join("checkpoints/step-300").exists());
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn overwriting_removes_only_the_runs_files() {
+        let dir = std::env::temp_dir().join(format!("delayrl-overwrite-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        fs::create_dir_all(dir.join("checkpoints/step-5")).expect("dir");
+        fs::create_dir_all(dir.join("actors")).expect("dir");
+        for f in [
+            "metrics.csv",
+            "config.toml",
+            "events.out.tfevents.1.host",
+            "notes.txt",
+        ] {
+            fs::write(dir.join(f), "x").expect("file");
+        }
+        let fresh = TrainOptions::default();
+        assert!(matches!(
+            prepare_run_dir(&dir, &fresh),
+            Err(TrainError::RunDirTaken(_))
+        ));
+        assert!(
+            dir.join("metrics.csv").exists(),
+            "a refusal removes nothing"
+        );
+        let resume = TrainOptions {
+            resume: true,
+            ..TrainOptions::default()
+        };
+        prepare_run_dir(&dir, &resume).expect("resuming is allowed");
+        let overwrite = TrainOptions {
+            overwrite: true,
+            ..TrainOptions::default()
+        };
+        prepare_run_dir(&dir, &overwrite).expect("overwrite");
+        assert!(!holds_a_run(&dir));
+        assert!(dir.join("notes.txt").exists() && dir.join("actors").exists());
+        prepare_run_dir(&dir, &fresh).expect("an empty directory takes a new run");
+        let _ = fs::remove_dir_all(&dir);
+    }
 }

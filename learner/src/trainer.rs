@@ -209,6 +209,7 @@ impl Trainer {
             let path = path.to_owned();
             move |source| TrainError::Io { path, source }
         };
+        crate::train::prepare_run_dir(run_dir, opts)?;
         std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
         let config_path = run_dir.join("config.toml");
         std::fs::write(&config_path, cfg.to_toml()).map_err(io(&config_path))?;

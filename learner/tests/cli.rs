@@ -129,3 +129,162 @@ fn a_tiny_run_and_its_evaluation() {
     assert_eq!(missing.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&missing.stderr).starts_with("error: "));
 }
+
+/// A tiny one-process run (`extra`: more arguments), run from `cwd`.
+fn tiny(cwd: &std::path::Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "train",
+        "--in-process",
+        "--no-progress",
+        "--set",
+        "env.id=InvertedPendulum-v4",
+        "--set",
+        "env.delay.max=1",
+        "--set",
+        "run.warmup_steps=100",
+        "--set",
+        "run.eval_every=100",
+        "--set",
+        "run.eval_episodes=1",
+        "--set",
+        "agent.batch_size=16",
+        "--set",
+        "agent.hidden=[16, 16]",
+    ];
+    args.extend_from_slice(extra);
+    Command::new(env!("CARGO_BIN_EXE_delayrl-learner"))
+        .args(&args)
+        .current_dir(cwd)
+        .env("RUST_LOG", "error")
+        .output()
+        .expect("delayrl-learner starts")
+}
+
+fn checkpoints(dir: &std::path::Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir.join("checkpoints"))
+        .expect("checkpoints")
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("step-"))
+        .collect();
+    names.sort();
+    names
+}
+
+#[test]
+fn a_run_directory_holding_a_run_is_refused_unless_resumed_or_overwritten() {
+    let cwd = scratch("run-dirs");
+    std::fs::create_dir_all(&cwd).expect("cwd");
+    let dir = cwd.join("mine");
+    let d = dir.to_str().expect("utf-8");
+    let ok = |out: &Output| {
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        )
+    };
+    ok(&tiny(
+        &cwd,
+        &["--run-dir", d, "--set", "run.total_steps=400"],
+    ));
+    assert_eq!(checkpoints(&dir), ["step-300", "step-400"]);
+    // Again without --resume: refused, one line, nothing of the first run touched.
+    let before = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics");
+    let out = tiny(&cwd, &["--run-dir", d, "--set", "run.total_steps=200"]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.trim().starts_with("error: ") && err.contains("already holds a run"),
+        "{err}"
+    );
+    assert!(
+        err.contains("--resume") && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics"),
+        before
+    );
+    // --overwrite starts anew: the old run's higher checkpoints are gone, `latest`
+    // names one that exists, and eval and --resume work from it.
+    ok(&tiny(
+        &cwd,
+        &[
+            "--run-dir",
+            d,
+            "--overwrite",
+            "--set",
+            "run.total_steps=200",
+        ],
+    ));
+    assert_eq!(checkpoints(&dir), ["step-100", "step-200"]);
+    let latest = std::fs::read_to_string(dir.join("checkpoints/latest")).expect("latest");
+    assert_eq!(latest.trim(), "step-200");
+    ok(&run(&["eval", "--run", d, "--episodes", "1"]));
+    ok(&tiny(
+        &cwd,
+        &["--run-dir", d, "--resume", "--set", "run.total_steps=300"],
+    ));
+    assert_eq!(checkpoints(&dir), ["step-200", "step-300"]);
+    // The default run directory is made unique instead.
+    for _ in 0..2 {
+        ok(&tiny(&cwd, &["--set", "run.total_steps=100"]));
+    }
+    let runs: Vec<String> = {
+        let mut r: Vec<String> = std::fs::read_dir(cwd.join("runs"))
+            .expect("runs")
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        r.sort();
+        r
+    };
+    assert_eq!(
+        runs,
+        [
+            "InvertedPendulum-v4-fixed-1-augmented-mlp-seed0",
+            "InvertedPendulum-v4-fixed-1-augmented-mlp-seed0-2"
+        ]
+    );
+}
+
+#[test]
+fn a_second_interrupt_exits_at_once_with_130() {
+    use std::io::{BufRead, BufReader};
+    let dir = scratch("interrupt");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_delayrl-learner"))
+        .args(["serve", "--no-shm", "--listen", "127.0.0.1:0", "--run-dir"])
+        .arg(&dir)
+        .args([
+            "--set",
+            "env.id=InvertedPendulum-v4",
+            "--set",
+            "agent.hidden=[8, 8]",
+        ])
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("serve starts");
+    let mut lines = BufReader::new(child.stderr.take().expect("stderr")).lines();
+    let serving = lines
+        .by_ref()
+        .map_while(Result::ok)
+        .any(|l| l.contains("serving"));
+    assert!(serving, "serve came up");
+    let pid = child.id() as libc::pid_t;
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(pid, libc::SIGINT) };
+    std::thread::sleep(std::time::Duration::from_millis(30));
+    // SAFETY: as above.
+    unsafe { libc::kill(pid, libc::SIGINT) };
+    let rest: Vec<String> = lines.map_while(Result::ok).collect();
+    let status = child.wait().expect("wait");
+    assert_eq!(status.code(), Some(130), "{rest:?}");
+    assert!(
+        rest.iter()
+            .any(|l| l.starts_with("error: interrupted again")),
+        "{rest:?}"
+    );
+}

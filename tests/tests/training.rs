@@ -151,8 +151,8 @@ fn a_seeded_run_is_reproducible_and_resumes() {
         &longer,
         &dir,
         &TrainOptions {
-            progress: false,
             resume: true,
+            ..TrainOptions::default()
         },
     )
     .expect("resume");

@@ -166,7 +166,8 @@ impl StreamCheck {
             let prev = seen.get(&slot).or_else(|| self.last.get(&slot)).copied();
             if let Some((episode, last, ended)) = prev.filter(|_| !self.unordered) {
                 let in_order = if r.key.episode_id == episode {
-                    !ended && r.step == last + 1
+                    // `last` came from a client: no arithmetic that can overflow.
+                    !ended && last.checked_add(1) == Some(r.step)
                 } else {
                     r.key.episode_id > episode
                 };
@@ -188,5 +189,64 @@ impl StreamCheck {
             records: b.records,
             via,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::EpisodeKey;
+
+    fn batch(steps: &[u64]) -> v1::RecordBatch {
+        wire::batch_to_wire(&wire::Batch {
+            run_id: "r".into(),
+            actor_id: 1,
+            batch_seq: 0,
+            records: steps
+                .iter()
+                .map(|&step| StepRecord {
+                    key: EpisodeKey {
+                        actor_id: 1,
+                        env_id: 0,
+                        episode_id: 0,
+                    },
+                    step,
+                    action: Some(vec![0.0]),
+                    packets: Vec::new(),
+                    delay: 0,
+                    terminated: false,
+                    truncated: false,
+                    policy_version: 0,
+                })
+                .collect(),
+        })
+    }
+
+    #[test]
+    fn client_chosen_steps_at_the_edge_of_u64_are_refused_not_overflowed() {
+        let spec = IngestSpec {
+            run_id: "r".into(),
+            obs_dim: 1,
+            action_dim: 1,
+            max_delay: 2,
+            max_batch_bytes: 1 << 20,
+        };
+        let mut check = StreamCheck::new();
+        check
+            .check(&spec, batch(&[u64::MAX]), 10, "test")
+            .expect("a first step is taken as it comes");
+        // The next step after u64::MAX does not exist: out of order, no panic.
+        for next in [0, u64::MAX] {
+            assert!(matches!(
+                check.check(&spec, batch(&[next]), 10, "test"),
+                Err(Rejection::OutOfOrder { .. })
+            ));
+        }
+        // Within one batch too.
+        let mut fresh = StreamCheck::new();
+        assert!(matches!(
+            fresh.check(&spec, batch(&[u64::MAX - 1, u64::MAX, 0]), 10, "test"),
+            Err(Rejection::OutOfOrder { .. })
+        ));
     }
 }

@@ -285,7 +285,15 @@ fn a_refused_batch_is_counted_and_the_learner_goes_on(kind: Kind) {
     let other_run = batch("another-run", 1, 0, 2);
     let mut out_of_order = batch(&run, 1, 0, 3);
     out_of_order.records.swap(1, 2);
-    let mut bad = vec![wrong_width, nan, other_run];
+    // 100 000 empty records: 200 kB on the wire, ~60× that decoded (refused on the
+    // bytes over shm and gRPC, before decoding; malformed in-process).
+    let flood = v1::RecordBatch {
+        run_id: run.clone(),
+        actor_id: 1,
+        batch_seq: 0,
+        records: vec![v1::StepRecord::default(); 100_000],
+    };
+    let mut bad = vec![wrong_width, nan, other_run, flood];
     if !matches!(kind, Kind::Shm) {
         // Shared memory leaves step order to the reconciler (`StreamCheck::unordered`):
         // checked below that such a batch is passed on.
@@ -311,7 +319,7 @@ fn a_refused_batch_is_counted_and_the_learner_goes_on(kind: Kind) {
         }
     }
     assert_eq!(counters.unknown_run.load(Ordering::Relaxed), 1);
-    let malformed = if matches!(kind, Kind::Shm) { 2 } else { 3 };
+    let malformed = if matches!(kind, Kind::Shm) { 3 } else { 4 };
     assert_eq!(counters.malformed.load(Ordering::Relaxed), malformed);
     if matches!(kind, Kind::Shm) {
         let mut link = (s.connect)(3);
@@ -400,4 +408,81 @@ fn busy_actors_share_the_learner(kind: Kind) {
     for t in senders {
         t.join().expect("sender");
     }
+}
+
+/// An `Act` session that panics at step 1, for the test below.
+struct Panicky;
+
+impl ActSession for Panicky {
+    fn act(&mut self, o: &v1::ActObservation) -> Result<v1::ActResponse, tonic::Status> {
+        assert!(o.step == 0, "a bug in the session at step {}", o.step);
+        Ok(v1::ActResponse {
+            step: o.step,
+            action: vec![0.0; ACT],
+            policy_version: 1,
+            delay: 0,
+        })
+    }
+}
+
+struct PanickyServices;
+
+impl LearnerServices for PanickyServices {
+    fn status(&self) -> v1::StatusResponse {
+        v1::StatusResponse::default()
+    }
+    fn act_session(&self, _: &v1::ActStart) -> Result<Box<dyn ActSession>, tonic::Status> {
+        Ok(Box::new(Panicky))
+    }
+}
+
+#[test]
+fn a_panic_in_an_act_session_answers_internal_and_the_server_goes_on() {
+    let s = setup(Kind::InProc, 4);
+    let endpoint = GrpcEndpoint::start(
+        s.hub.clone(),
+        "127.0.0.1:0".parse().expect("addr"),
+        Arc::new(PanickyServices),
+    )
+    .expect("grpc endpoint");
+    let url = format!("http://{}", endpoint.local_addr());
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    let steps = |n: u64| {
+        let start = v1::ActRequest {
+            kind: Some(v1::act_request::Kind::Start(v1::ActStart::default())),
+        };
+        let obs = (0..n).map(|step| v1::ActRequest {
+            kind: Some(v1::act_request::Kind::Observation(v1::ActObservation {
+                step,
+                episode_start: step == 0,
+                ..Default::default()
+            })),
+        });
+        std::iter::once(start).chain(obs).collect::<Vec<_>>()
+    };
+    rt.block_on(async {
+        let mut client = v1::learner_client::LearnerClient::connect(url)
+            .await
+            .expect("connect");
+        for _ in 0..2 {
+            // Step 0 is answered, step 1 panics inside the session: INTERNAL, stream over.
+            let mut answers = client
+                .act(tokio_stream::iter(steps(3)))
+                .await
+                .expect("act")
+                .into_inner();
+            assert_eq!(
+                answers.message().await.expect("step 0").map(|a| a.step),
+                Some(0)
+            );
+            let e = answers.message().await.expect_err("step 1");
+            assert_eq!(e.code(), tonic::Code::Internal, "{e}");
+            // The server still answers other calls.
+            client
+                .status(v1::StatusRequest::default())
+                .await
+                .expect("status after a panic");
+        }
+    });
+    assert_eq!(s.hub.counters.internal_errors.load(Ordering::Relaxed), 2);
 }

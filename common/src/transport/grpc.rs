@@ -106,10 +106,10 @@ impl Learner for Service {
                 let size = batch.encoded_len();
                 // The hub's queue is a blocking one: wait for room off the async threads.
                 let taken = {
-                    let hub = hub.clone();
+                    let taker = hub.clone();
                     let mut c = std::mem::take(&mut check);
                     let out = tokio::task::spawn_blocking(move || {
-                        let r = hub.take(&mut c, batch, size, "grpc");
+                        let r = taker.take(&mut c, batch, size, "grpc");
                         (r, c)
                     })
                     .await;
@@ -118,7 +118,20 @@ impl Learner for Service {
                             check = c;
                             r
                         }
-                        Err(_) => return,
+                        Err(e) => {
+                            // A panic while taking the batch: answer, count, end only
+                            // this stream.
+                            hub.counters
+                                .internal_errors
+                                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                            tracing::error!("grpc: ingest failed: {e}");
+                            let _ = tx
+                                .send(Err(Status::internal(
+                                    "the learner failed to take this batch",
+                                )))
+                                .await;
+                            return;
+                        }
                     }
                 };
                 let reply = match taken {
@@ -212,9 +225,17 @@ impl Learner for Service {
         };
         self.check_run(&start.run_id)?;
         let services = self.services.clone();
+        let hub = self.hub.clone();
+        let internal = move |what: &str, e: tokio::task::JoinError| {
+            hub.counters
+                .internal_errors
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            tracing::error!("grpc: {what} failed: {e}");
+            Status::internal(format!("the learner failed to {what}"))
+        };
         let mut session = tokio::task::spawn_blocking(move || services.act_session(&start))
             .await
-            .map_err(|e| Status::internal(e.to_string()))??;
+            .map_err(|e| internal("start an Act session", e))??;
         let (tx, out) = mpsc::channel(4);
         tokio::spawn(async move {
             while let Some(item) = inbound.next().await {
@@ -222,14 +243,22 @@ impl Learner for Service {
                     Ok(v1::ActRequest {
                         kind: Some(v1::act_request::Kind::Observation(obs)),
                     }) => {
-                        let (r, s) = tokio::task::spawn_blocking(move || {
+                        let done = tokio::task::spawn_blocking(move || {
                             let r = session.act(&obs);
                             (r, session)
                         })
-                        .await
-                        .unwrap_or_else(|e| panic!("act session panicked: {e}"));
-                        session = s;
-                        r
+                        .await;
+                        match done {
+                            Ok((r, s)) => {
+                                session = s;
+                                r
+                            }
+                            // The session is gone with its panic: answer and end.
+                            Err(e) => {
+                                let _ = tx.send(Err(internal("answer an observation", e))).await;
+                                return;
+                            }
+                        }
                     }
                     Ok(_) => Err(Status::invalid_argument(
                         "after `start`, an Act stream carries observations only",
@@ -359,7 +388,8 @@ impl GrpcEndpoint {
                 reason: e.to_string(),
             })?;
         let policy_rx = hub.policies.subscribe();
-        let max_decode = 2 * hub.spec.max_batch_bytes + 1024;
+        // The documented batch limit, on the wire; the codec bounds the decoded size.
+        let max_decode = hub.spec.max_batch_bytes;
         let service = LearnerServer::new(Service {
             hub,
             policy_rx,

@@ -26,6 +26,9 @@ pub struct Counters {
     pub unknown_run: AtomicU64,
     /// Payload bytes taken.
     pub bytes: AtomicU64,
+    /// Calls that failed inside the learner (a panic in an ingest task or an `Act`
+    /// session), answered `INTERNAL`; other streams go on.
+    pub internal_errors: AtomicU64,
 }
 
 impl Counters {
@@ -114,6 +117,13 @@ impl Hub {
                 what: "RecordBatch",
                 size: bytes.len(),
                 limit,
+            }))
+        } else if let Err(e) = delayrl_proto::limits::check_record_batch(bytes) {
+            // Bounded in memory, not only on the wire (empty sub-messages).
+            Err(Rejection::Malformed(WireError::TooLarge {
+                what: "decoded RecordBatch",
+                size: e.decoded,
+                limit: e.limit,
             }))
         } else {
             use prost::Message;

@@ -93,6 +93,12 @@ pub fn render(st: &v1::StatusResponse) -> String {
         "Batches refused whole.",
         c.rejected_batches as f64,
     );
+    put(
+        "internal_errors_total",
+        "counter",
+        "Calls that failed inside the learner (answered INTERNAL).",
+        c.internal_errors as f64,
+    );
     out
 }
 
@@ -159,6 +165,7 @@ mod tests {
             policy_version: 3,
             counters: Some(v1::RecordCounters {
                 stale: 2,
+                internal_errors: 1,
                 ..Default::default()
             }),
             ..Default::default()
@@ -170,6 +177,7 @@ mod tests {
         );
         assert!(text.contains("delayrl_policy_version{run_id=\"r\\\"1\"} 3\n"));
         assert!(text.contains("delayrl_records_stale_total{run_id=\"r\\\"1\"} 2\n"));
-        assert_eq!(text.matches("# TYPE ").count(), 12);
+        assert!(text.contains("delayrl_internal_errors_total{run_id=\"r\\\"1\"} 1\n"));
+        assert_eq!(text.matches("# TYPE ").count(), 13);
     }
 }
