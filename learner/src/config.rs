@@ -60,6 +60,7 @@
 //! publish_every = 100          # gradient updates between policy snapshots
 //! max_policy_lag = 50          # versions; older records are dropped (counted)
 //! rate_slack = 256             # updates the trainer may owe before actors must wait
+//! max_act_sessions = 64        # Act streams served at once (more: RESOURCE_EXHAUSTED)
 //! ```
 
 use std::path::Path;
@@ -353,6 +354,9 @@ impl TrainConfig {
                 "distributed.actor_batch",
                 "must be between 1 and 65536",
             ));
+        }
+        if d.max_act_sessions == 0 {
+            return Err(err("distributed.max_act_sessions", "must be > 0"));
         }
         if d.publish_every == 0 {
             return Err(err("distributed.publish_every", "must be > 0"));

@@ -69,7 +69,17 @@ pub struct ReconcileStats {
     pub incomplete: u64,
     /// Steps not emitted because their episode broke.
     pub dropped_steps: u64,
+    /// Open episodes forgotten: idle for [`IDLE_RECORDS`] records (an actor that
+    /// stopped mid-episode), or the least recently fed when more than
+    /// [`MAX_OPEN_EPISODES`] were open (actor and env ids are the sender's choice).
+    pub evicted: u64,
 }
+
+/// Open episodes a reconciler holds at most.
+pub const MAX_OPEN_EPISODES: usize = 65_536;
+
+/// An open episode that got no record while this many records came in is forgotten.
+pub const IDLE_RECORDS: u64 = 1 << 22;
 
 #[derive(Debug)]
 struct Pending {
@@ -98,6 +108,8 @@ struct Episode {
     ended: bool,
     /// A gap was found: ignore the rest of the episode.
     broken: bool,
+    /// `stats.records` when it last got a record.
+    touched: u64,
 }
 
 /// Why an episode broke.
@@ -117,6 +129,8 @@ pub struct Reconciler {
     /// One open episode per (actor, env).
     open: HashMap<(u32, u32), Episode>,
     stats: ReconcileStats,
+    max_open: usize,
+    idle_records: u64,
 }
 
 impl Reconciler {
@@ -128,6 +142,51 @@ impl Reconciler {
             max_delay,
             open: HashMap::new(),
             stats: ReconcileStats::default(),
+            max_open: MAX_OPEN_EPISODES,
+            idle_records: IDLE_RECORDS,
+        }
+    }
+
+    /// The same with other bounds on open episodes (tests).
+    pub fn with_limits(mut self, max_open: usize, idle_records: u64) -> Self {
+        self.max_open = max_open.max(1);
+        self.idle_records = idle_records.max(1);
+        self
+    }
+
+    /// Forgets `env`'s open episode (counted as evicted, its waiting steps dropped).
+    fn evict(&mut self, env: (u32, u32)) {
+        if let Some(e) = self.open.remove(&env) {
+            self.stats.evicted += 1;
+            self.stats.dropped_steps += e.records.len() as u64;
+        }
+    }
+
+    /// Keeps the open episodes within bounds: every `idle_records / 4` records, those
+    /// idle for `idle_records`; at any time, the least recently fed beyond `max_open`.
+    fn bound_open(&mut self) {
+        let now = self.stats.records;
+        if now.is_multiple_of((self.idle_records / 4).max(1)) {
+            let idle: Vec<(u32, u32)> = self
+                .open
+                .iter()
+                .filter(|(_, e)| now - e.touched >= self.idle_records)
+                .map(|(k, _)| *k)
+                .collect();
+            for env in idle {
+                self.evict(env);
+            }
+        }
+        while self.open.len() > self.max_open {
+            let Some(oldest) = self
+                .open
+                .iter()
+                .min_by_key(|(_, e)| e.touched)
+                .map(|(k, _)| *k)
+            else {
+                break;
+            };
+            self.evict(oldest);
         }
     }
 
@@ -170,10 +229,24 @@ impl Reconciler {
         self.stats.records += 1;
         let env = (record.key.actor_id, record.key.env_id);
         let ep_id = record.key.episode_id;
-        let episode = self.open.entry(env).or_insert_with(|| Episode {
-            episode_id: ep_id,
-            ..Episode::default()
+        let now = self.stats.records;
+        let mut opened = false;
+        self.open.entry(env).or_insert_with(|| {
+            opened = true;
+            Episode {
+                episode_id: ep_id,
+                touched: now,
+                ..Episode::default()
+            }
         });
+        if opened || now.is_multiple_of((self.idle_records / 4).max(1)) {
+            self.bound_open();
+        }
+        let Some(episode) = self.open.get_mut(&env) else {
+            // Just evicted (it was the least recently fed): nothing more to do.
+            return;
+        };
+        episode.touched = now;
         if ep_id > episode.episode_id {
             // A newer episode of this env: the old one will never finish.
             if !(episode.ended && episode.records.is_empty()) {
@@ -182,6 +255,7 @@ impl Reconciler {
             }
             *episode = Episode {
                 episode_id: ep_id,
+                touched: now,
                 ..Episode::default()
             };
         } else if ep_id < episode.episode_id {
@@ -448,5 +522,43 @@ mod tests {
             1,
             "records of an abandoned episode are refused"
         );
+    }
+
+    fn record_of(env_id: u32, step: u64) -> StepRecord {
+        StepRecord {
+            key: EpisodeKey { env_id, ..key(0) },
+            ..record(step, step..step + 1, false)
+        }
+    }
+
+    #[test]
+    fn open_episodes_are_bounded_and_the_least_recently_fed_go_first() {
+        let mut r = Reconciler::new(1, 1, 1).with_limits(4, 1 << 20);
+        let mut out = Vec::new();
+        for env in 0..10 {
+            r.push(record_of(env, 0), &mut out);
+        }
+        assert_eq!(r.open_episodes(), 4);
+        assert_eq!(r.stats().evicted, 6);
+        // The four kept are the newest: they go on.
+        for env in 6..10 {
+            r.push(record_of(env, 1), &mut out);
+        }
+        assert_eq!(r.stats().gaps, 0);
+        assert_eq!(out.len(), 4, "step 0 of each kept episode is complete");
+    }
+
+    #[test]
+    fn an_episode_whose_actor_stopped_is_forgotten_after_a_bounded_intake() {
+        let mut r = Reconciler::new(1, 1, 1).with_limits(100, 8);
+        let mut out = Vec::new();
+        // Env 0 stops mid-episode, env 1 goes on.
+        r.push(record_of(0, 0), &mut out);
+        for step in 0..12 {
+            r.push(record_of(1, step), &mut out);
+        }
+        assert_eq!(r.open_episodes(), 1, "only env 1 is still open");
+        assert_eq!(r.stats().evicted, 1);
+        assert!(r.buffered() <= 4);
     }
 }

@@ -62,6 +62,9 @@ pub struct DistributedSettings {
     /// How many updates the trainer may owe (update ratio × inserted steps − updates
     /// done) before it stops taking records, so actors wait.
     pub rate_slack: u64,
+    /// `Act` streams served at once (each holds a policy network); more are refused
+    /// with `RESOURCE_EXHAUSTED` until one ends.
+    pub max_act_sessions: u32,
 }
 
 impl Default for DistributedSettings {
@@ -72,6 +75,7 @@ impl Default for DistributedSettings {
             publish_every: 100,
             max_policy_lag: 50,
             rate_slack: 256,
+            max_act_sessions: 64,
         }
     }
 }
@@ -149,6 +153,30 @@ struct Board {
     store: Arc<PolicyStore>,
     seed: u64,
     sessions: AtomicU64,
+    /// `Act` sessions open now, and the most allowed.
+    open: Arc<AtomicU64>,
+    max_open: u64,
+}
+
+/// One open `Act` session's place; freed when the session (and its stream) ends.
+#[derive(Debug)]
+pub(crate) struct SessionSlot(Arc<AtomicU64>);
+
+impl SessionSlot {
+    /// A place among at most `max` open ones, if one is free.
+    fn take(open: &Arc<AtomicU64>, max: u64) -> Option<Self> {
+        open.fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| {
+            (n < max).then_some(n + 1)
+        })
+        .ok()
+        .map(|_| Self(open.clone()))
+    }
+}
+
+impl Drop for SessionSlot {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
 }
 
 impl LearnerServices for Board {
@@ -166,18 +194,27 @@ impl LearnerServices for Board {
                 start.policy_version
             ))
         })?;
+        let slot = SessionSlot::take(&self.open, self.max_open).ok_or_else(|| {
+            tonic::Status::resource_exhausted(format!(
+                "{} Act sessions are open, the most this learner serves (distributed.max_act_sessions)",
+                self.max_open
+            ))
+        })?;
         let n = self.sessions.fetch_add(1, Ordering::Relaxed);
         let policy = SnapshotPolicy::from_snapshot(
             &snap,
             delayrl_common::seed::derive(self.seed, delayrl_common::seed::Stream::ActSession(n)),
         )
         .map_err(|e| tonic::Status::internal(e.to_string()))?;
-        Ok(Box::new(act::Session::new(
-            policy,
-            self.store.clone(),
-            start.policy_version == 0,
-            start.deterministic,
-        )))
+        Ok(Box::new(
+            act::Session::new(
+                policy,
+                self.store.clone(),
+                start.policy_version == 0,
+                start.deterministic,
+            )
+            .holding(slot),
+        ))
     }
 }
 
@@ -317,9 +354,22 @@ impl Intake {
         for ret in self.finished.drain(..) {
             trainer.episode_finished(ret);
         }
+        // Keyed by the senders' ids: bounded. Returns of episodes the reconciler can
+        // no longer finish go with them; actors unheard of for a minute are forgotten.
+        if self.episode_returns.len() > crate::reconcile::MAX_OPEN_EPISODES {
+            self.episode_returns.clear();
+        }
+        if self.last_seen.len() > MAX_TRACKED_ACTORS {
+            let now = Instant::now();
+            self.last_seen
+                .retain(|_, t| now.duration_since(*t) < Duration::from_secs(60));
+        }
         Ok(())
     }
 }
+
+/// Actors whose last contact `Intake` remembers before it forgets the silent ones.
+const MAX_TRACKED_ACTORS: usize = 4096;
 
 /// The transports a learner serves on, the policy store they publish from and the
 /// status board its gRPC services and `/metrics` read.
@@ -367,6 +417,8 @@ impl Service {
             store: store.clone(),
             seed: cfg.run.seed,
             sessions: AtomicU64::new(0),
+            open: Arc::default(),
+            max_open: u64::from(cfg.distributed.max_act_sessions),
         });
         let mut endpoints: Vec<Box<dyn LearnerEndpoint>> = Vec::new();
         if opts.shm {
@@ -471,6 +523,7 @@ impl Service {
             stale: intake.lag.stale(),
             rejected_batches: c.rejected_batches.load(Ordering::Relaxed),
             internal_errors: c.internal_errors.load(Ordering::Relaxed),
+            evicted_episodes: rs.evicted,
         });
         self.rate = (Instant::now(), env_steps, updates);
     }
@@ -598,4 +651,47 @@ pub fn serve(
 /// Cores of this machine.
 pub fn num_cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::snapshot::{SnapshotMeta, snapshot};
+    use crate::train::build_agent;
+
+    #[test]
+    fn act_sessions_are_capped_and_an_ended_one_frees_its_place() {
+        let cfg = TrainConfig::from_toml(
+            "[agent]\nhidden = [8, 8]\n[env]\nid = \"InvertedPendulum-v4\"\n",
+        )
+        .expect("config");
+        let agent = build_agent(&cfg).expect("agent");
+        let store = Arc::new(PolicyStore::default());
+        store.put(Arc::new(snapshot(
+            &agent,
+            &cfg,
+            SnapshotMeta {
+                run_id: "r",
+                version: 1,
+                env_steps: 0,
+                warmup: false,
+            },
+        )));
+        let board = Board {
+            status: Mutex::default(),
+            store,
+            seed: 0,
+            sessions: AtomicU64::new(0),
+            open: Arc::default(),
+            max_open: 2,
+        };
+        let start = v1::ActStart::default();
+        let a = board.act_session(&start).expect("first");
+        let _b = board.act_session(&start).expect("second");
+        let e = board.act_session(&start).err().expect("a third is refused");
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        assert!(e.message().contains("max_act_sessions"), "{}", e.message());
+        drop(a);
+        board.act_session(&start).expect("a place was freed");
+    }
 }

@@ -113,6 +113,10 @@ pub enum LagVerdict {
 pub struct LagFilter {
     max_lag: u64,
     abandoned: HashSet<EpisodeKey>,
+    /// The abandoned episodes in the order they were abandoned, to forget the oldest
+    /// beyond `max_abandoned` (episode keys are the sender's choice).
+    order: std::collections::VecDeque<EpisodeKey>,
+    max_abandoned: usize,
     stale: u64,
     lag_sum: u64,
     lag_count: u64,
@@ -123,8 +127,22 @@ impl LagFilter {
     pub fn new(max_lag: u64) -> Self {
         Self {
             max_lag,
+            max_abandoned: crate::reconcile::MAX_OPEN_EPISODES,
             ..Self::default()
         }
+    }
+
+    /// The same remembering at most `n` abandoned episodes (the oldest are forgotten:
+    /// their later records then reach the reconciler, which has forgotten the episode
+    /// too and counts them as gaps).
+    pub fn remembering(mut self, n: usize) -> Self {
+        self.max_abandoned = n.max(1);
+        self
+    }
+
+    /// Abandoned episodes remembered.
+    pub fn abandoned(&self) -> usize {
+        self.abandoned.len()
     }
 
     /// The verdict on `r` when `newest` is the newest published version.
@@ -139,8 +157,19 @@ impl LagFilter {
         let lag = newest.saturating_sub(r.policy_version);
         if lag > self.max_lag {
             self.stale += 1;
-            if !r.is_final() {
-                self.abandoned.insert(r.key);
+            if !r.is_final() && self.abandoned.insert(r.key) {
+                self.order.push_back(r.key);
+                while self.abandoned.len() > self.max_abandoned {
+                    let Some(old) = self.order.pop_front() else {
+                        break;
+                    };
+                    self.abandoned.remove(&old);
+                }
+                if self.order.len() > 2 * self.max_abandoned {
+                    // Keys whose episode ended since: forget them here too.
+                    let held = &self.abandoned;
+                    self.order.retain(|k| held.contains(k));
+                }
             }
             return LagVerdict::Abandon;
         }
@@ -577,5 +606,25 @@ mod tests {
         // A stale final record abandons nothing further.
         assert_eq!(f.check(&record(3, 9, 0, true), 6), LagVerdict::Abandon);
         assert_eq!(f.check(&record(3, 0, 6, false), 6), LagVerdict::Keep);
+    }
+
+    #[test]
+    fn the_lag_filter_remembers_a_bounded_number_of_abandoned_episodes() {
+        let mut f = LagFilter::new(0).remembering(3);
+        // Ten episodes abandoned (stale at their first record), none ever finishing.
+        for ep in 0..10 {
+            assert_eq!(f.check(&record(ep, 0, 0, false), 5), LagVerdict::Abandon);
+        }
+        assert_eq!(f.abandoned(), 3);
+        // The newest three are still dropped; the oldest were forgotten.
+        assert_eq!(f.check(&record(9, 1, 5, false), 5), LagVerdict::Drop);
+        assert_eq!(f.check(&record(0, 1, 5, false), 5), LagVerdict::Keep);
+        // Episodes that end are forgotten at once, and their order entries with them.
+        for ep in 100..200 {
+            f.check(&record(ep, 0, 0, false), 5);
+            f.check(&record(ep, 1, 5, true), 5);
+        }
+        assert!(f.abandoned() <= 3);
+        assert!(f.order.len() <= 6 + 1, "{}", f.order.len());
     }
 }

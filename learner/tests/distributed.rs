@@ -165,7 +165,9 @@ fn serve_metrics(
     (proc, grpc.expect("grpc"), metrics)
 }
 
-fn actor(url: &str, id: u32) -> Proc {
+/// An actor process; its log (stderr, RUST_LOG=info) goes to `<dir>/actor-<id>.log`.
+fn actor(url: &str, id: u32, dir: &Path) -> Proc {
+    let log = std::fs::File::create(dir.join(format!("actor-{id}.log"))).expect("actor log");
     Proc(
         Command::new(actor_bin())
             .args([
@@ -176,11 +178,17 @@ fn actor(url: &str, id: u32) -> Proc {
                 "--give-up-after",
                 "30",
             ])
+            .env("RUST_LOG", "info")
             .stdout(Stdio::piped())
-            .stderr(Stdio::null())
+            .stderr(log)
             .spawn()
             .expect("spawn actor"),
     )
+}
+
+/// An actor's log (for failure messages).
+fn actor_log(dir: &Path, id: usize) -> String {
+    std::fs::read_to_string(dir.join(format!("actor-{id}.log"))).unwrap_or_default()
 }
 
 fn actor_report(p: &mut Proc) -> serde_json::Value {
@@ -214,7 +222,7 @@ fn two_actors(transport: &str) {
         "shm" => format!("shm://{run_id}"),
         _ => format!("grpc://{addr}"),
     };
-    let mut actors: Vec<Proc> = (1..=2).map(|id| actor(&url, id)).collect();
+    let mut actors: Vec<Proc> = (1..=2).map(|id| actor(&url, id, &dir)).collect();
     let status = learner.wait_for(Duration::from_secs(300));
     assert!(status.success(), "learner: {status}");
 
@@ -229,7 +237,12 @@ fn two_actors(transport: &str) {
             .map(|v| v.as_u64().expect("u64"))
             .collect();
         assert!(versions.len() >= 3, "actor {}: {r}", i + 1);
-        assert!(versions.windows(2).all(|w| w[0] < w[1]), "{versions:?}");
+        assert!(
+            versions.windows(2).all(|w| w[0] < w[1]),
+            "actor {}: {versions:?}\n{}",
+            i + 1,
+            actor_log(&dir, i + 1)
+        );
         assert!(r["records"].as_u64().expect("records") > 0);
     }
 
@@ -360,7 +373,7 @@ fn clients_get_policies_and_actions_and_bad_input_is_refused() {
     let run_id = format!("dist-clients-{}", std::process::id());
     let (mut learner, addr, metrics) =
         serve_metrics(&dir, &run_id, 100_000_000, &["--metrics", "127.0.0.1:0"]);
-    let mut trainer = actor(&format!("shm://{run_id}"), 1);
+    let mut trainer = actor(&format!("shm://{run_id}"), 1, &dir);
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     let mut client = rt
         .block_on(LearnerClient::connect(format!("http://{addr}")))

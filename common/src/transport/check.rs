@@ -23,6 +23,9 @@ pub struct IngestSpec {
     pub max_batch_bytes: usize,
 }
 
+/// The (actor, env) pairs one ordered stream may use.
+pub const MAX_STREAM_ENVS: usize = 65_536;
+
 /// A checked batch on its way to the learner.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Inbound {
@@ -71,6 +74,20 @@ pub enum Rejection {
         last: u64,
         /// The step that came.
         got: u64,
+    },
+    /// Another connection pushes records for this actor id.
+    #[error("actor id {actor_id} is pushing on another connection")]
+    ActorIdTaken {
+        /// The id.
+        actor_id: u32,
+    },
+    /// A stream bound to one actor id sent a batch for another.
+    #[error("this stream pushes for actor {bound}, not {got}")]
+    ActorIdChanged {
+        /// The stream's actor.
+        bound: u32,
+        /// The batch's.
+        got: u32,
     },
 }
 
@@ -155,6 +172,16 @@ impl StreamCheck {
                     .into());
                 }
             }
+            if r.key.actor_id != b.actor_id {
+                return Err(WireError::Invalid {
+                    field: format!("{}.key.actor_id", field()),
+                    reason: format!(
+                        "{} is not the batch's actor {} (an actor writes only its own episodes)",
+                        r.key.actor_id, b.actor_id
+                    ),
+                }
+                .into());
+            }
             if r.delay > spec.max_delay {
                 return Err(WireError::Invalid {
                     field: format!("{}.delay", field()),
@@ -180,7 +207,18 @@ impl StreamCheck {
                     });
                 }
             }
-            seen.insert(slot, (r.key.episode_id, r.step, r.is_final()));
+            if !self.unordered {
+                seen.insert(slot, (r.key.episode_id, r.step, r.is_final()));
+            }
+        }
+        // The (actor, env) pairs of a stream are the sender's choice: bounded.
+        let new = seen.keys().filter(|k| !self.last.contains_key(k)).count();
+        if self.last.len() + new > MAX_STREAM_ENVS {
+            return Err(WireError::Invalid {
+                field: "records".into(),
+                reason: format!("more than {MAX_STREAM_ENVS} (actor, env) pairs on one stream"),
+            }
+            .into());
         }
         self.last.extend(seen);
         Ok(Inbound {
@@ -248,5 +286,39 @@ mod tests {
             fresh.check(&spec, batch(&[u64::MAX - 1, u64::MAX, 0]), 10, "test"),
             Err(Rejection::OutOfOrder { .. })
         ));
+    }
+
+    #[test]
+    fn a_stream_holds_a_bounded_number_of_envs() {
+        let spec = IngestSpec {
+            run_id: "r".into(),
+            obs_dim: 1,
+            action_dim: 1,
+            max_delay: 2,
+            max_batch_bytes: 64 << 20,
+        };
+        let many = |first: u32, n: u32| {
+            let mut b = batch(&vec![0; n as usize]);
+            for (r, env) in b.records.iter_mut().zip(first..) {
+                r.key.as_mut().expect("key").env_id = env;
+            }
+            b
+        };
+        let mut check = StreamCheck::new();
+        check
+            .check(&spec, many(0, MAX_STREAM_ENVS as u32), 10, "test")
+            .expect("up to the bound");
+        let e = check
+            .check(&spec, many(MAX_STREAM_ENVS as u32, 1), 10, "test")
+            .expect_err("one more is refused");
+        assert!(e.to_string().contains("(actor, env) pairs"), "{e}");
+        // A known env is still checked: its step 0 again is out of order.
+        check
+            .check(&spec, many(5, 1), 10, "test")
+            .expect_err("step 0 again is out of order");
+        // Unordered (shared memory) checks remember nothing.
+        let mut shm = StreamCheck::unordered();
+        shm.check(&spec, many(0, 1000), 10, "test").expect("taken");
+        assert!(shm.last.is_empty());
     }
 }

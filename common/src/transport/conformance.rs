@@ -486,3 +486,62 @@ fn a_panic_in_an_act_session_answers_internal_and_the_server_goes_on() {
     });
     assert_eq!(s.hub.counters.internal_errors.load(Ordering::Relaxed), 2);
 }
+
+#[test]
+fn a_grpc_stream_is_bound_to_one_actor_id() {
+    let s = setup(Kind::Grpc, 64);
+    let run = s.hub.spec.run_id.clone();
+    // The error a link reports once the server has ended its stream.
+    let refusal = |link: &mut Box<dyn ActorLink>, b: &v1::RecordBatch| {
+        let first = link.send(b).err();
+        first
+            .or_else(|| {
+                (0..200).find_map(|_| {
+                    std::thread::sleep(Duration::from_millis(10));
+                    link.send(&batch(&run, 9, 99, 1)).err()
+                })
+            })
+            .expect("the stream was ended")
+    };
+    let mut one = (s.connect)(1);
+    one.send(&batch(&run, 1, 0, 2)).expect("actor 1");
+    recv_n(&s.rx, 1);
+    // A second connection claiming actor 1 is refused, retryably (it may be actor 1's
+    // own previous connection, not yet gone).
+    let mut impostor = (s.connect)(1);
+    let e = refusal(&mut impostor, &batch(&run, 1, 1, 2));
+    assert!(
+        matches!(&e, TransportError::Disconnected(m) if m.contains("another connection")),
+        "{e}"
+    );
+    // The first connection goes on; a batch for another actor on it is refused.
+    one.send(&batch(&run, 1, 1, 2)).expect("actor 1 again");
+    recv_n(&s.rx, 1);
+    let e = refusal(&mut one, &batch(&run, 2, 0, 2));
+    assert!(matches!(e, TransportError::Rejected(_)), "{e}");
+    // Records of another actor inside a batch are refused on every stream.
+    let mut mixed = batch(&run, 3, 0, 2);
+    mixed.records[1].key.as_mut().expect("key").actor_id = 1;
+    let mut three = (s.connect)(3);
+    let e = refusal(&mut three, &mixed);
+    assert!(
+        matches!(&e, TransportError::Rejected(m) if m.contains("key.actor_id")),
+        "{e}"
+    );
+    // Once actor 1's stream has ended, its id is free again.
+    drop(one);
+    let mut again = (s.connect)(1);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let sent = again.send(&batch(&run, 1, 0, 1));
+        if sent.is_ok() && s.rx.recv_timeout(Duration::from_millis(200)).is_ok() {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "actor 1's id stays taken: {sent:?}"
+        );
+        again = (s.connect)(1);
+    }
+    assert!(s.hub.counters.rejected_batches.load(Ordering::Relaxed) >= 3);
+}

@@ -46,16 +46,48 @@ pub trait ActSession: Send {
     fn act(&mut self, obs: &v1::ActObservation) -> Result<v1::ActResponse, Status>;
 }
 
+/// An actor id claimed by one `PushTransitions` stream; released when it ends.
+struct Claim {
+    id: u32,
+    claims: Arc<std::sync::Mutex<std::collections::HashSet<u32>>>,
+}
+
+impl Claim {
+    fn take(
+        claims: &Arc<std::sync::Mutex<std::collections::HashSet<u32>>>,
+        id: u32,
+    ) -> Option<Self> {
+        let mut held = claims.lock().unwrap_or_else(|p| p.into_inner());
+        held.insert(id).then(|| Self {
+            id,
+            claims: claims.clone(),
+        })
+    }
+}
+
+impl Drop for Claim {
+    fn drop(&mut self) {
+        self.claims
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(&self.id);
+    }
+}
+
 /// The status a refusal travels as.
 pub fn status_of(r: &Rejection) -> Status {
     match r {
         Rejection::UnknownRun { .. } => Status::not_found(r.to_string()),
+        // Retryable: the other connection may be this actor's previous, not yet gone.
+        Rejection::ActorIdTaken { .. } => Status::already_exists(r.to_string()),
         _ => Status::invalid_argument(r.to_string()),
     }
 }
 
 struct Service {
     hub: Hub,
+    /// Actor ids with a live `PushTransitions` stream: one connection per actor.
+    claims: Arc<std::sync::Mutex<std::collections::HashSet<u32>>>,
     policy_rx: watch::Receiver<Option<Arc<v1::PolicySnapshot>>>,
     services: Arc<dyn LearnerServices>,
 }
@@ -85,9 +117,12 @@ impl Learner for Service {
     ) -> Result<Response<Self::PushTransitionsStream>, Status> {
         let mut inbound = request.into_inner();
         let hub = self.hub.clone();
+        let claims = self.claims.clone();
         let (tx, rx) = mpsc::channel(16);
         tokio::spawn(async move {
             let mut check = StreamCheck::new();
+            // The actor id this stream pushes for, claimed by its first batch.
+            let mut bound: Option<Claim> = None;
             while let Some(item) = inbound.next().await {
                 let batch = match item {
                     Ok(b) => b,
@@ -98,10 +133,33 @@ impl Learner for Service {
                             reason: status.message().to_owned(),
                         });
                         hub.counters.reject(&r);
+                        drop(bound.take());
                         let _ = tx.send(Err(status_of(&r))).await;
                         return;
                     }
                 };
+                let id = batch.actor_id;
+                let refused = match &bound {
+                    Some(c) if c.id != id => Some(Rejection::ActorIdChanged {
+                        bound: c.id,
+                        got: id,
+                    }),
+                    Some(_) => None,
+                    None => match Claim::take(&claims, id) {
+                        Some(c) => {
+                            bound = Some(c);
+                            None
+                        }
+                        None => Some(Rejection::ActorIdTaken { actor_id: id }),
+                    },
+                };
+                if let Some(r) = refused {
+                    drop(bound.take());
+                    hub.counters.reject(&r);
+                    tracing::warn!("grpc: refused a batch: {r}");
+                    let _ = tx.send(Err(status_of(&r))).await;
+                    return;
+                }
                 let (seq, n) = (batch.batch_seq, batch.records.len() as u64);
                 let size = batch.encoded_len();
                 // The hub's queue is a blocking one: wait for room off the async threads.
@@ -125,6 +183,7 @@ impl Learner for Service {
                                 .internal_errors
                                 .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                             tracing::error!("grpc: ingest failed: {e}");
+                            drop(bound.take());
                             let _ = tx
                                 .send(Err(Status::internal(
                                     "the learner failed to take this batch",
@@ -153,6 +212,11 @@ impl Learner for Service {
                     }
                 };
                 let end = reply.is_err();
+                if end {
+                    // Free the actor id before the sender hears of the refusal: its
+                    // next stream may claim it at once.
+                    drop(bound.take());
+                }
                 if tx.send(reply).await.is_err() || end {
                     return;
                 }
@@ -348,6 +412,10 @@ pub struct GrpcEndpoint {
     server: Option<tokio::task::JoinHandle<()>>,
 }
 
+/// HTTP/2 streams one connection may have open (an actor uses two: records and
+/// policies).
+pub const MAX_STREAMS_PER_CONNECTION: u32 = 16;
+
 impl GrpcEndpoint {
     /// Binds `listen` (port 0: any free port) and serves until dropped, to anyone.
     pub fn start(
@@ -392,6 +460,7 @@ impl GrpcEndpoint {
         let max_decode = hub.spec.max_batch_bytes;
         let service = LearnerServer::new(Service {
             hub,
+            claims: Arc::default(),
             policy_rx,
             services,
         })
@@ -410,6 +479,12 @@ impl GrpcEndpoint {
                 .initial_stream_window_size(Some(4 << 20))
                 .initial_connection_window_size(Some(16 << 20))
                 .tcp_nodelay(true)
+                // Limits for peers that hold on: streams per connection, and pings
+                // that drop a connection whose peer stopped answering.
+                .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
+                .http2_keepalive_interval(Some(Duration::from_secs(20)))
+                .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+                .tcp_keepalive(Some(Duration::from_secs(60)))
                 .add_service(service)
                 .serve_with_incoming_shutdown(TcpListenerStream::new(listener), token.cancelled())
                 .await;

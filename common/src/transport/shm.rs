@@ -19,7 +19,7 @@
 
 use std::sync::Arc;
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use delayrl_proto::v1;
 use iceoryx2::port::publisher::Publisher;
@@ -364,30 +364,39 @@ impl ShmActor {
 
 impl ActorLink for ShmActor {
     fn send(&mut self, batch: &v1::RecordBatch) -> Result<(), TransportError> {
-        if !self.learner_alive() {
-            return Err(TransportError::Disconnected(format!(
-                "the learner of shm://{} is gone",
-                self.run_id
-            )));
-        }
         let bytes = batch.encode_to_vec();
-        let sample = self
-            .publisher
-            .loan_slice_uninit(bytes.len())
-            .map_err(|e| shm_err("loaning a record sample")(&e))?;
-        let delivered = sample.write_from_slice(&bytes).send().map_err(|e| {
-            TransportError::Disconnected(format!(
-                "sending records: {e:?} (the learner took nothing for {:?})",
-                self.stall_limit
-            ))
-        })?;
-        if delivered == 0 {
-            return Err(TransportError::Disconnected(format!(
-                "the learner of shm://{} took nothing",
-                self.run_id
-            )));
+        let since = Instant::now();
+        loop {
+            if !self.learner_alive() {
+                return Err(TransportError::Disconnected(format!(
+                    "the learner of shm://{} is gone",
+                    self.run_id
+                )));
+            }
+            let sample = self
+                .publisher
+                .loan_slice_uninit(bytes.len())
+                .map_err(|e| shm_err("loaning a record sample")(&e))?;
+            let delivered = sample.write_from_slice(&bytes).send().map_err(|e| {
+                TransportError::Disconnected(format!(
+                    "sending records: {e:?} (the learner took nothing for {:?})",
+                    self.stall_limit
+                ))
+            })?;
+            if delivered > 0 {
+                return Ok(());
+            }
+            // A learner is there but not yet connected to this (new) publisher: a busy
+            // learner attaches it on its next receive. Send again rather than give up
+            // the connection (each reconnection restarts every episode).
+            if since.elapsed() >= self.stall_limit {
+                return Err(TransportError::Disconnected(format!(
+                    "the learner of shm://{} took nothing for {:?}",
+                    self.run_id, self.stall_limit
+                )));
+            }
+            std::thread::sleep(Duration::from_millis(5));
         }
-        Ok(())
     }
 
     fn poll_policy(&mut self) -> Result<Option<Arc<v1::PolicySnapshot>>, TransportError> {

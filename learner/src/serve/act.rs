@@ -22,6 +22,8 @@ pub struct Session {
     deterministic: bool,
     memory: AgentMemory,
     inputs: PolicyInputs,
+    /// Its place among the learner's open sessions (freed on drop).
+    _slot: Option<super::SessionSlot>,
 }
 
 impl Session {
@@ -42,7 +44,14 @@ impl Session {
             deterministic,
             memory,
             inputs: PolicyInputs::default(),
+            _slot: None,
         }
+    }
+
+    /// The session holding `slot` (freed with the session).
+    pub(crate) fn holding(mut self, slot: super::SessionSlot) -> Self {
+        self._slot = Some(slot);
+        self
     }
 }
 

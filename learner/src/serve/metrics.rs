@@ -99,6 +99,12 @@ pub fn render(st: &v1::StatusResponse) -> String {
         "Calls that failed inside the learner (answered INTERNAL).",
         c.internal_errors as f64,
     );
+    put(
+        "episodes_evicted_total",
+        "counter",
+        "Open episodes forgotten (idle too long, or too many open).",
+        c.evicted_episodes as f64,
+    );
     out
 }
 
@@ -178,6 +184,6 @@ mod tests {
         assert!(text.contains("delayrl_policy_version{run_id=\"r\\\"1\"} 3\n"));
         assert!(text.contains("delayrl_records_stale_total{run_id=\"r\\\"1\"} 2\n"));
         assert!(text.contains("delayrl_internal_errors_total{run_id=\"r\\\"1\"} 1\n"));
-        assert_eq!(text.matches("# TYPE ").count(), 13);
+        assert_eq!(text.matches("# TYPE ").count(), 14);
     }
 }
