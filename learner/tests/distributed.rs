@@ -507,7 +507,11 @@ fn clients_get_policies_and_actions_and_bad_input_is_refused() {
     // Prometheus text, from the same counters.
     let metrics = metrics.expect("metrics address");
     let mut conn = std::net::TcpStream::connect(&metrics).expect("metrics");
-    std::io::Write::write_all(&mut conn, b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n").expect("get");
+    std::io::Write::write_all(
+        &mut conn,
+        b"GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n",
+    )
+    .expect("get");
     let mut text = String::new();
     conn.read_to_string(&mut text).expect("read");
     assert!(text.starts_with("HTTP/1.1 200 OK"), "{text}");

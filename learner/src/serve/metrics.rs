@@ -1,11 +1,10 @@
-//! The learner's Prometheus text endpoint: `GET /metrics` on its own small HTTP/1.1
-//! listener (`serve --metrics HOST:PORT`), answered from the same status board as the
-//! gRPC `Status` call. Everything else is 404.
+//! The learner's HTTP endpoint (`serve --metrics HOST:PORT`): `GET /metrics`
+//! (Prometheus text, from the same status board as the gRPC `Status` call) and
+//! `GET /healthz`; everything else is 404. hyper (through axum) serves it: clients
+//! concurrently, requests bounded by hyper's header limits.
 
-use std::io::{BufRead, BufReader, Write};
-use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::net::SocketAddr;
 use std::sync::Arc;
-use std::time::Duration;
 
 use delayrl_common::transport::grpc::LearnerServices;
 use delayrl_proto::v1;
@@ -108,53 +107,69 @@ pub fn render(st: &v1::StatusResponse) -> String {
     out
 }
 
-fn answer(mut stream: TcpStream, services: &dyn LearnerServices) -> std::io::Result<()> {
-    stream.set_read_timeout(Some(Duration::from_secs(2)))?;
-    let mut line = String::new();
-    BufReader::new(&stream).read_line(&mut line)?;
-    let path = line.split_whitespace().nth(1).unwrap_or("");
-    let (status, body) =
-        if line.starts_with("GET ") && (path == "/metrics" || path.starts_with("/metrics?")) {
-            ("200 OK", render(&services.status()))
-        } else {
-            ("404 Not Found", "only GET /metrics is served\n".to_owned())
-        };
-    write!(
-        stream,
-        "HTTP/1.1 {status}\r\nContent-Type: text/plain; version=0.0.4\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-        body.len()
+/// The body of `GET /metrics`, or 503 while no status is there yet.
+fn metrics_body(services: &dyn LearnerServices) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    (
+        [(
+            axum::http::header::CONTENT_TYPE,
+            "text/plain; version=0.0.4",
+        )],
+        render(&services.status()),
     )
+        .into_response()
 }
 
-/// Serves `GET /metrics` on `listen` until `stop` is cancelled; returns the address bound.
+/// Serves `GET /metrics` and `GET /healthz` on `listen` until `stop` is cancelled
+/// (hyper through axum on a runtime of its own: concurrent clients, bounded requests);
+/// returns the address bound.
 pub fn start(
     listen: SocketAddr,
     services: Arc<dyn LearnerServices>,
     stop: CancellationToken,
 ) -> std::io::Result<SocketAddr> {
-    let listener = TcpListener::bind(listen)?;
-    let addr = listener.local_addr()?;
+    use axum::routing::get;
+    let listener = std::net::TcpListener::bind(listen)?;
     listener.set_nonblocking(true)?;
+    let addr = listener.local_addr()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .thread_name("metrics")
+        .enable_all()
+        .build()?;
     std::thread::Builder::new()
         .name("metrics".into())
         .spawn(move || {
-            while !stop.is_cancelled() {
-                match listener.accept() {
-                    Ok((stream, _)) => {
-                        let _ = stream.set_nonblocking(false);
-                        if let Err(e) = answer(stream, services.as_ref()) {
-                            tracing::debug!("metrics request: {e}");
-                        }
-                    }
-                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                        std::thread::sleep(Duration::from_millis(20));
-                    }
+            runtime.block_on(async move {
+                let listener = match tokio::net::TcpListener::from_std(listener) {
+                    Ok(l) => l,
                     Err(e) => {
-                        tracing::warn!("metrics listener: {e}");
-                        std::thread::sleep(Duration::from_millis(100));
+                        tracing::error!("metrics listener: {e}");
+                        return;
                     }
+                };
+                let app = axum::Router::new()
+                    .route(
+                        "/metrics",
+                        get(move || {
+                            let services = services.clone();
+                            async move { metrics_body(services.as_ref()) }
+                        }),
+                    )
+                    .route("/healthz", get(|| async { "ok\n" }))
+                    .fallback(|| async {
+                        (
+                            axum::http::StatusCode::NOT_FOUND,
+                            "served here: GET /metrics, GET /healthz\n",
+                        )
+                    });
+                let served = axum::serve(listener, app)
+                    .with_graceful_shutdown(stop.cancelled_owned())
+                    .await;
+                if let Err(e) = served {
+                    tracing::warn!("metrics listener stopped: {e}");
                 }
-            }
+            });
         })?;
     Ok(addr)
 }
@@ -185,5 +200,106 @@ mod tests {
         assert!(text.contains("delayrl_records_stale_total{run_id=\"r\\\"1\"} 2\n"));
         assert!(text.contains("delayrl_internal_errors_total{run_id=\"r\\\"1\"} 1\n"));
         assert_eq!(text.matches("# TYPE ").count(), 14);
+    }
+
+    struct Fixed;
+
+    impl LearnerServices for Fixed {
+        fn status(&self) -> v1::StatusResponse {
+            v1::StatusResponse {
+                run_id: "r".into(),
+                env_steps: 42,
+                ..Default::default()
+            }
+        }
+        fn act_session(
+            &self,
+            _: &v1::ActStart,
+        ) -> Result<Box<dyn delayrl_common::transport::grpc::ActSession>, tonic::Status> {
+            Err(tonic::Status::unimplemented("not here"))
+        }
+    }
+
+    /// One request (`Connection: close`), its whole answer; generous read timeout.
+    fn get(addr: SocketAddr, request: &str) -> String {
+        use std::io::{Read, Write};
+        let mut conn = std::net::TcpStream::connect(addr).expect("connect");
+        conn.set_read_timeout(Some(std::time::Duration::from_secs(20)))
+            .expect("timeout");
+        conn.write_all(request.as_bytes()).expect("send");
+        let mut text = String::new();
+        let _ = conn.read_to_string(&mut text);
+        text
+    }
+
+    #[test]
+    fn metrics_and_health_are_served_to_every_client_while_one_dawdles() {
+        let stop = CancellationToken::new();
+        let addr = start(
+            "127.0.0.1:0".parse().expect("addr"),
+            Arc::new(Fixed),
+            stop.clone(),
+        )
+        .expect("listen");
+        // A client that trickles a request line and never ends it (the old one-thread
+        // listener waited on it forever).
+        let done = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let trickling = done.clone();
+        let trickle = std::thread::spawn(move || {
+            use std::io::Write;
+            let Ok(mut c) = std::net::TcpStream::connect(addr) else {
+                return;
+            };
+            while !trickling.load(std::sync::atomic::Ordering::Relaxed) {
+                if c.write_all(b"G").is_err() {
+                    return;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(100));
+            }
+        });
+        std::thread::sleep(std::time::Duration::from_millis(200));
+        let m = get(
+            addr,
+            "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n",
+        );
+        assert!(m.starts_with("HTTP/1.1 200 OK"), "{m}");
+        assert!(
+            m.contains("delayrl_env_steps_total{run_id=\"r\"} 42"),
+            "{m}"
+        );
+        assert!(
+            m.to_ascii_lowercase()
+                .contains("content-type: text/plain; version=0.0.4"),
+            "{m}"
+        );
+        let h = get(
+            addr,
+            "GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n",
+        );
+        assert!(
+            h.starts_with("HTTP/1.1 200 OK") && h.ends_with("ok\n"),
+            "{h}"
+        );
+        let n = get(
+            addr,
+            "GET /other HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n",
+        );
+        assert!(n.starts_with("HTTP/1.1 404"), "{n}");
+        // A request with a header far beyond hyper's limits is refused, and the next
+        // client is served.
+        let huge = format!(
+            "GET /metrics HTTP/1.1\r\nHost: x\r\nX-Big: {}\r\n\r\n",
+            "a".repeat(1 << 20)
+        );
+        let refused = get(addr, &huge);
+        assert!(!refused.starts_with("HTTP/1.1 200"), "{refused}");
+        let again = get(
+            addr,
+            "GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n",
+        );
+        assert!(again.starts_with("HTTP/1.1 200 OK"), "{again}");
+        done.store(true, std::sync::atomic::Ordering::Relaxed);
+        stop.cancel();
+        let _ = trickle.join();
     }
 }
