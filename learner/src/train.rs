@@ -302,6 +302,7 @@ pub(crate) fn save_checkpoint(
     })?;
     let json = serde_json::to_string_pretty(state).expect("invariant: state serialises");
     fs::write(tmp.join("state.json"), json).map_err(io_err(&tmp))?;
+    write_checksums(&tmp)?;
     if dir.exists() {
         fs::remove_dir_all(&dir).map_err(io_err(&dir))?;
     }
@@ -403,14 +404,120 @@ fn remove_events(run_dir: &Path) -> Result<(), TrainError> {
 
 /// Loads the run's latest checkpoint into `agent`; returns its counters.
 pub fn load_checkpoint(run_dir: &Path, agent: &mut Agent) -> Result<RunState, TrainError> {
-    let dir = latest_checkpoint(run_dir)?;
-    agent.load(&dir).map_err(|source| TrainError::Checkpoint {
-        path: dir.clone(),
+    let latest = latest_checkpoint(run_dir)?;
+    // The newest first; a torn or corrupted one falls back to the one before.
+    let mut candidates = vec![latest.clone()];
+    let mut others: Vec<(u64, PathBuf)> = fs::read_dir(run_dir.join("checkpoints"))
+        .map_err(io_err(&run_dir.join("checkpoints")))?
+        .flatten()
+        .filter_map(|e| {
+            let n = e
+                .file_name()
+                .to_string_lossy()
+                .strip_prefix("step-")?
+                .parse()
+                .ok()?;
+            Some((n, e.path()))
+        })
+        .filter(|(_, p)| *p != latest)
+        .collect();
+    others.sort();
+    candidates.extend(others.into_iter().rev().map(|(_, p)| p));
+    let mut failures = Vec::new();
+    for dir in candidates {
+        match load_one(&dir, agent) {
+            Ok(state) => {
+                if !failures.is_empty() {
+                    tracing::warn!(
+                        "checkpoint {} used instead of the newest: {}",
+                        dir.display(),
+                        failures.join("; ")
+                    );
+                }
+                return Ok(state);
+            }
+            Err(e) => failures.push(e.to_string()),
+        }
+    }
+    Err(TrainError::Missing(format!(
+        "no usable checkpoint in {}: {}",
+        run_dir.join("checkpoints").display(),
+        failures.join("; ")
+    )))
+}
+
+/// Loads one checkpoint folder after checking its files against its checksums.
+fn load_one(dir: &Path, agent: &mut Agent) -> Result<RunState, TrainError> {
+    verify_checksums(dir)?;
+    agent.load(dir).map_err(|source| TrainError::Checkpoint {
+        path: dir.to_owned(),
         source,
     })?;
     let path = dir.join("state.json");
     let text = fs::read_to_string(&path).map_err(io_err(&path))?;
     serde_json::from_str(&text).map_err(|e| TrainError::Missing(format!("{}: {e}", path.display())))
+}
+
+/// The file in a checkpoint folder that lists its other files' CRC-32C and sizes.
+const CHECKSUMS: &str = "CHECKSUMS";
+
+/// `crc32c size name` for every file of `dir`, sorted by name.
+fn checksum_lines(dir: &Path) -> Result<Vec<String>, TrainError> {
+    let mut names: Vec<String> = fs::read_dir(dir)
+        .map_err(io_err(dir))?
+        .flatten()
+        .filter(|e| e.path().is_file())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n != CHECKSUMS)
+        .collect();
+    names.sort();
+    names
+        .into_iter()
+        .map(|name| {
+            let path = dir.join(&name);
+            let bytes = fs::read(&path).map_err(io_err(&path))?;
+            Ok(format!(
+                "{:08x} {} {name}",
+                crate::tensorboard::crc32c(&bytes),
+                bytes.len()
+            ))
+        })
+        .collect()
+}
+
+fn write_checksums(dir: &Path) -> Result<(), TrainError> {
+    let lines = checksum_lines(dir)?;
+    let path = dir.join(CHECKSUMS);
+    fs::write(&path, lines.join("\n") + "\n").map_err(io_err(&path))
+}
+
+/// Checks a checkpoint's files against its `CHECKSUMS` (one written before checksums
+/// existed loads unchecked, with a warning).
+fn verify_checksums(dir: &Path) -> Result<(), TrainError> {
+    let path = dir.join(CHECKSUMS);
+    let Ok(want) = fs::read_to_string(&path) else {
+        tracing::warn!("{}: no {CHECKSUMS}, loaded unchecked", dir.display());
+        return Ok(());
+    };
+    let got = checksum_lines(dir)?;
+    let want: Vec<&str> = want.lines().filter(|l| !l.is_empty()).collect();
+    if want != got {
+        let bad: Vec<&str> = want
+            .iter()
+            .filter(|l| !got.iter().any(|g| g == *l))
+            .filter_map(|l| l.split(' ').nth(2))
+            .collect();
+        return Err(TrainError::Missing(format!(
+            "checkpoint {} is damaged ({} do not match their checksums)",
+            dir.display(),
+            if bad.is_empty() {
+                "its file list does not".to_owned()
+            } else {
+                bad.join(", ")
+            }
+        )));
+    }
+    Ok(())
 }
 
 fn mean_last(returns: &[f64], n: usize) -> f64 {
@@ -722,6 +829,61 @@ mod tests {
         assert!(!holds_a_run(&dir));
         assert!(dir.join("notes.txt").exists() && dir.join("actors").exists());
         prepare_run_dir(&dir, &fresh).expect("an empty directory takes a new run");
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_damaged_newest_checkpoint_falls_back_to_the_one_before() {
+        let dir = std::env::temp_dir().join(format!("delayrl-torn-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        let cfg = TrainConfig::from_toml(
+            "[agent]\nhidden = [8, 8]\n[env]\nid = \"InvertedPendulum-v4\"\n",
+        )
+        .expect("config");
+        let agent = build_agent(&cfg).expect("agent");
+        for n in [100, 200] {
+            let at = RunState {
+                env_steps: n,
+                ..RunState::default()
+            };
+            save_checkpoint(&dir, &agent, &at).expect("save");
+        }
+        let newest = dir.join("checkpoints/step-200");
+        assert!(newest.join(CHECKSUMS).exists());
+        let mut other = build_agent(&cfg).expect("agent");
+        assert_eq!(
+            load_checkpoint(&dir, &mut other).expect("load").env_steps,
+            200
+        );
+        // Flip one byte of the newest's weights: the one before is used.
+        let flip = |ckpt: &Path| {
+            let file = fs::read_dir(ckpt)
+                .expect("dir")
+                .flatten()
+                .map(|e| e.path())
+                .find(|p| p.extension().is_some_and(|x| x == "safetensors"))
+                .expect("a weights file");
+            let mut bytes = fs::read(&file).expect("read");
+            let i = bytes.len() - 3;
+            bytes[i] ^= 0x5a;
+            fs::write(&file, bytes).expect("write");
+        };
+        flip(&newest);
+        assert_eq!(
+            load_checkpoint(&dir, &mut other)
+                .expect("fallback")
+                .env_steps,
+            100
+        );
+        // Both damaged: one error naming the damage.
+        flip(&dir.join("checkpoints/step-100"));
+        let e = load_checkpoint(&dir, &mut other)
+            .expect_err("nothing usable")
+            .to_string();
+        assert!(
+            e.contains("no usable checkpoint") && e.contains("damaged"),
+            "{e}"
+        );
         let _ = fs::remove_dir_all(&dir);
     }
 }
