@@ -116,16 +116,17 @@ pub struct RunArgs {
 }
 
 impl RunArgs {
-    /// The config (the run's own when resuming with no other), the run directory and
-    /// the progress/resume options.
+    /// The config (the run's own when resuming without `--config`, `--set` applied on
+    /// top), the run directory and the progress/resume options.
     fn resolve(&self) -> Result<(TrainConfig, PathBuf, TrainOptions), CliError> {
-        let cfg = if self.resume && self.config.is_none() && self.set.is_empty() {
-            // Resuming: the run's own resolved config.
+        let cfg = if self.resume && self.config.is_none() {
+            // Resuming: the run's own resolved config, with any --set on top (e.g. a
+            // larger run.total_steps for a run that has finished).
             let dir = self.run_dir.as_deref().ok_or_else(|| ConfigError {
                 key: "--run-dir".into(),
                 reason: "--resume needs the run directory".into(),
             })?;
-            TrainConfig::load(Some(&dir.join("config.toml")), &[])?
+            TrainConfig::load(Some(&dir.join("config.toml")), &self.set)?
         } else {
             TrainConfig::load(self.config.as_deref(), &self.set)?
         };

@@ -553,7 +553,13 @@ pub fn serve(
     let mut t = Trainer::open(cfg, run_dir, &opts.train, opts.local_actors)?;
     let cfg = t.config().clone();
     let mut svc = Service::start(&t, &opts)?;
-    let mut version = 1u64;
+    // Versions go on from a resumed run's: its checkpoint holds the last version
+    // published before it, and one more (the final `run_finished` snapshot) may have
+    // followed, so a resumed service starts two on. Never reused within a run.
+    let mut version = match t.state().policy_version {
+        0 => 1,
+        last => last + 2,
+    };
     svc.publish(Arc::new(t.snapshot(&opts.run_id, version)));
     tracing::info!(
         run_id = %svc.ready.run_id, grpc = ?svc.ready.grpc, shm = svc.ready.shm,

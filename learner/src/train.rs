@@ -197,6 +197,10 @@ pub struct RunState {
     pub episodes: u64,
     /// Next evaluation at this env step.
     pub next_eval: u64,
+    /// The last policy version published (`serve`; 0 for one-process runs), so a
+    /// resumed service numbers its versions on from it.
+    #[serde(default)]
+    pub policy_version: u64,
 }
 
 /// How a run is driven.

@@ -484,8 +484,10 @@ impl Trainer {
     }
 
     /// The policy as a snapshot: publication `version` of run `run_id` (`warmup` set
-    /// while the run warms up).
-    pub fn snapshot(&self, run_id: &str, version: u64) -> v1::PolicySnapshot {
+    /// while the run warms up); the run's state (and its next checkpoint) records the
+    /// version.
+    pub fn snapshot(&mut self, run_id: &str, version: u64) -> v1::PolicySnapshot {
+        self.state.policy_version = self.state.policy_version.max(version);
         snapshot(
             &self.agent,
             &self.cfg,

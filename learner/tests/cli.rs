@@ -222,11 +222,36 @@ fn a_run_directory_holding_a_run_is_refused_unless_resumed_or_overwritten() {
     let latest = std::fs::read_to_string(dir.join("checkpoints/latest")).expect("latest");
     assert_eq!(latest.trim(), "step-200");
     ok(&run(&["eval", "--run", d, "--episodes", "1"]));
-    ok(&tiny(
-        &cwd,
-        &["--run-dir", d, "--resume", "--set", "run.total_steps=300"],
-    ));
+    // A finished run continues with a larger budget: its own config, the new budget
+    // on top (not the defaults: the env and networks stay the run's).
+    let resumed = Command::new(env!("CARGO_BIN_EXE_delayrl-learner"))
+        .args([
+            "train",
+            "--in-process",
+            "--no-progress",
+            "--run-dir",
+            d,
+            "--resume",
+        ])
+        .args(["--set", "run.total_steps=300"])
+        .env("RUST_LOG", "error")
+        .output()
+        .expect("resume");
+    ok(&resumed);
     assert_eq!(checkpoints(&dir), ["step-200", "step-300"]);
+    let config = std::fs::read_to_string(dir.join("config.toml")).expect("config");
+    assert!(
+        config.contains("max = 1") && config.contains("hidden = [16, 16]"),
+        "{config}"
+    );
+    assert!(config.contains("total_steps = 300"), "{config}");
+    let rows = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics");
+    let steps: Vec<&str> = rows
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').next())
+        .collect();
+    assert_eq!(steps, ["100", "200", "300"], "{rows}");
     // The default run directory is made unique instead.
     for _ in 0..2 {
         ok(&tiny(&cwd, &["--set", "run.total_steps=100"]));

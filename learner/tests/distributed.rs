@@ -682,3 +682,43 @@ fn a_bearer_token_guards_the_learner() {
         "{err}"
     );
 }
+
+#[test]
+fn a_resumed_service_numbers_its_policies_on_from_the_run() {
+    let dir = scratch("resume");
+    let run_id = format!("dist-resume-{}", std::process::id());
+    let (mut learner, _) = serve(&dir, &run_id, 800, &[]);
+    let mut a = actor(&format!("shm://{run_id}"), 1, &dir);
+    assert!(learner.wait_for(Duration::from_secs(300)).success());
+    let first = actor_report(&mut a);
+    let last = first["versions"]
+        .as_array()
+        .and_then(|v| v.last())
+        .and_then(serde_json::Value::as_u64)
+        .expect("versions");
+    assert!(last >= 3, "{first}");
+    // The same run, resumed with a larger budget: its versions continue.
+    let run_id2 = format!("{run_id}-2");
+    let (mut learner, addr) = serve(&dir, &run_id2, 1200, &["--resume"]);
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    let version = rt.block_on(async {
+        let mut client = LearnerClient::connect(format!("http://{addr}"))
+            .await
+            .expect("connect")
+            .max_decoding_message_size(256 << 20);
+        client
+            .get_policy(v1::GetPolicyRequest::default())
+            .await
+            .expect("get policy")
+            .into_inner()
+            .version
+    });
+    assert!(
+        version > last + 1,
+        "the resumed service's first version {version} follows the run's last ({last}, and its final snapshot)"
+    );
+    let mut b = actor(&format!("shm://{run_id2}"), 2, &dir);
+    assert!(learner.wait_for(Duration::from_secs(300)).success());
+    let second = actor_report(&mut b);
+    assert_eq!(second["run_finished"], true, "{second}");
+}
