@@ -722,3 +722,137 @@ fn a_resumed_service_numbers_its_policies_on_from_the_run() {
     let second = actor_report(&mut b);
     assert_eq!(second["run_finished"], true, "{second}");
 }
+
+/// The pids of `parent`'s children whose command line contains `needle`.
+fn children_running(parent: u32, needle: &str) -> Vec<u32> {
+    let Ok(entries) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    entries
+        .flatten()
+        .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
+        .filter(|pid| {
+            let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+            // pid (comm) state ppid …: the comm may hold spaces, so split after ')'.
+            let ppid = stat
+                .rsplit_once(')')
+                .and_then(|(_, rest)| rest.split_whitespace().nth(1))
+                .and_then(|p| p.parse::<u32>().ok());
+            let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+            ppid == Some(parent) && String::from_utf8_lossy(&cmd).contains(needle)
+        })
+        .collect()
+}
+
+#[test]
+fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
+    let dir = scratch("kill-actor");
+    let log = dir.with_extension("train.log");
+    let mut train = Proc(
+        Command::new(LEARNER)
+            .args(["train", "--actors", "2", "--run-dir"])
+            .arg(&dir)
+            .args(run_args(4000))
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(&log).expect("log"))
+            .spawn()
+            .expect("train"),
+    );
+    let pid = train.0.id();
+    // Once both actors run and records flow, SIGKILL one of them.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let victim = loop {
+        let actors = children_running(pid, "actor");
+        let flowing = std::fs::read_to_string(dir.join("actors/actor-1.log"))
+            .is_ok_and(|l| l.contains("connected"));
+        if actors.len() == 2 && flowing {
+            break actors[0];
+        }
+        assert!(Instant::now() < deadline, "the actors did not start");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    std::thread::sleep(Duration::from_millis(500));
+    // SAFETY: signalling a process this test's child started.
+    unsafe { libc::kill(victim as libc::pid_t, libc::SIGKILL) };
+    let status = train.wait_for(Duration::from_secs(300));
+    let mut stdout = String::new();
+    train
+        .0
+        .stdout
+        .take()
+        .expect("stdout")
+        .read_to_string(&mut stdout)
+        .expect("read");
+    // The log without its colours (ESC [ … m).
+    let learner_log: String = {
+        let raw = std::fs::read_to_string(&log).unwrap_or_default();
+        let mut out = String::with_capacity(raw.len());
+        let mut chars = raw.chars();
+        while let Some(c) = chars.next() {
+            if c == '\u{1b}' {
+                for d in chars.by_ref() {
+                    if d == 'm' {
+                        break;
+                    }
+                }
+            } else {
+                out.push(c);
+            }
+        }
+        out
+    };
+    assert!(status.success(), "{stdout}\n{learner_log}");
+    assert!(
+        stdout.contains("actors: 3 started, 1 restarted"),
+        "{stdout}"
+    );
+    // Nothing the restarted actor sent was refused: it starts new episodes.
+    let finished = learner_log
+        .lines()
+        .find(|l| l.contains("run finished"))
+        .unwrap_or_else(|| panic!("no end line: {learner_log}"));
+    assert!(finished.contains("rejected_batches=0"), "{finished}");
+}
+
+#[test]
+fn grpc_actors_outlive_a_killed_learner_that_resumes() {
+    let dir = scratch("kill-serve");
+    let run_id = format!("dist-kill-serve-{}", std::process::id());
+    let (mut first, addr) = serve(
+        &dir,
+        &run_id,
+        6000,
+        &["--no-shm", "--set", "run.checkpoint_every=400"],
+    );
+    let url = format!("grpc://{addr}");
+    let mut a = actor(&url, 1, &dir);
+    // Once a checkpoint is there, the learner dies without a word.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !dir.join("checkpoints/latest").exists() {
+        assert!(Instant::now() < deadline, "no checkpoint was written");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(first.0.id() as libc::pid_t, libc::SIGKILL) };
+    let _ = first.wait_for(Duration::from_secs(10));
+    // The same run resumed on the same address: the actor finds it by itself.
+    let mut cmd = Command::new(LEARNER);
+    cmd.args([
+        "serve", "--no-shm", "--resume", "--listen", &addr, "--run-id", &run_id,
+    ])
+    .arg("--run-dir")
+    .arg(&dir)
+    .args(run_args(6000))
+    .args(["--set", "run.checkpoint_every=400"])
+    .stdout(Stdio::null())
+    .stderr(std::fs::File::create(dir.with_extension("resumed.log")).expect("log"));
+    let mut second = Proc(cmd.spawn().expect("resume"));
+    let status = second.wait_for(Duration::from_secs(300));
+    let resumed_log =
+        std::fs::read_to_string(dir.with_extension("resumed.log")).unwrap_or_default();
+    assert!(status.success(), "{resumed_log}");
+    let r = actor_report(&mut a);
+    assert_eq!(r["run_finished"], true, "{r}\n{}", actor_log(&dir, 1));
+    assert!(r["connections"].as_u64().expect("connections") >= 2, "{r}");
+}
