@@ -149,6 +149,7 @@ impl RunArgs {
             progress: !self.no_progress && std::io::stderr().is_terminal(),
             resume: self.resume,
             overwrite: self.overwrite,
+            stop: None,
         };
         // Refused before anything is printed or started (the trainer checks again).
         if !self.print_config && !self.resume && !self.overwrite && train::holds_a_run(&run_dir) {
@@ -251,6 +252,10 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                 .into());
             }
             let summary = if in_process {
+                let opts = TrainOptions {
+                    stop: Some(shutdown_on_signals()),
+                    ..opts
+                };
                 train::train(&cfg, &run_dir, &opts)?
             } else {
                 let (summary, sup) = launch::launch(

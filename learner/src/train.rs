@@ -212,6 +212,9 @@ pub struct TrainOptions {
     pub resume: bool,
     /// Start anew in a run directory that holds a run (its files are removed first).
     pub overwrite: bool,
+    /// Cancelled to stop a one-process run early, with a checkpoint (the CLI's
+    /// SIGINT/SIGTERM); `serve` takes its own stop token.
+    pub stop: Option<tokio_util::sync::CancellationToken>,
 }
 
 /// What a finished run reports.
@@ -578,6 +581,12 @@ pub fn train(
             t.evaluate()?;
         }
         t.checkpoint_if_due()?;
+        if opts.stop.as_ref().is_some_and(|s| s.is_cancelled()) {
+            // Stopped early (SIGINT/SIGTERM): keep what was learned; `--resume` goes on.
+            let dir = t.checkpoint()?;
+            tracing::info!(env_steps = t.state().env_steps, checkpoint = %dir.display(), "stopped; checkpoint written");
+            break;
+        }
     }
     Ok(t.finish())
 }

@@ -313,3 +313,73 @@ fn a_second_interrupt_exits_at_once_with_130() {
         "{rest:?}"
     );
 }
+
+#[test]
+fn an_interrupted_one_process_run_keeps_a_checkpoint_to_resume_from() {
+    use std::io::{BufRead, BufReader};
+    let cwd = scratch("interrupted");
+    std::fs::create_dir_all(&cwd).expect("cwd");
+    let dir = cwd.join("run");
+    let d = dir.to_str().expect("utf-8");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_delayrl-learner"))
+        .args(["train", "--in-process", "--no-progress", "--run-dir", d])
+        .args([
+            "--set",
+            "env.id=InvertedPendulum-v4",
+            "--set",
+            "agent.hidden=[16, 16]",
+        ])
+        .args([
+            "--set",
+            "run.total_steps=10000000",
+            "--set",
+            "run.warmup_steps=100",
+        ])
+        .args(["--set", "agent.batch_size=16"])
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("train starts");
+    let mut lines = BufReader::new(child.stderr.take().expect("stderr")).lines();
+    assert!(
+        lines
+            .by_ref()
+            .map_while(Result::ok)
+            .any(|l| l.contains("training")),
+        "the run started"
+    );
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    let rest: Vec<String> = lines.map_while(Result::ok).collect();
+    let status = child.wait().expect("wait");
+    assert!(status.success(), "{rest:?}");
+    let state = std::fs::read_to_string(dir.join("checkpoints/latest"))
+        .map(|n| dir.join("checkpoints").join(n.trim()).join("state.json"))
+        .and_then(std::fs::read_to_string)
+        .unwrap_or_else(|e| panic!("no checkpoint after SIGINT: {e}; {rest:?}"));
+    let steps: u64 = state
+        .split("\"env_steps\":")
+        .nth(1)
+        .and_then(|t| t.split(',').next())
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("{state}"));
+    assert!(steps > 100, "it ran past the warm-up: {state}");
+    let total = format!("run.total_steps={}", steps + 50);
+    let resumed = run(&[
+        "train",
+        "--in-process",
+        "--no-progress",
+        "--run-dir",
+        d,
+        "--resume",
+        "--set",
+        &total,
+    ]);
+    assert!(
+        resumed.status.success(),
+        "{}",
+        String::from_utf8_lossy(&resumed.stderr)
+    );
+}
