@@ -772,24 +772,35 @@ fn progress_bar(total: u64, at: u64) -> indicatif::ProgressBar {
 mod tests {
     use super::*;
 
-    #[test]
-    fn the_checkpoint_latest_names_is_never_pruned() {
-        let dir = std::env::temp_dir().join(format!("delayrl-prune-{}", std::process::id()));
+    /// An empty scratch run directory, a tiny config and its agent.
+    fn scratch(name: &str) -> (PathBuf, TrainConfig, Agent) {
+        let dir = std::env::temp_dir().join(format!("delayrl-{name}-{}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
         let cfg = TrainConfig::from_toml(
             "[agent]\nhidden = [8, 8]\n[env]\nid = \"InvertedPendulum-v4\"\n",
         )
         .expect("config");
         let agent = build_agent(&cfg).expect("agent");
-        let at = |env_steps| RunState {
+        (dir, cfg, agent)
+    }
+
+    /// A checkpoint of `agent` at `env_steps`.
+    fn save_at(dir: &Path, agent: &Agent, env_steps: u64) -> PathBuf {
+        let state = RunState {
             env_steps,
             ..RunState::default()
         };
+        save_checkpoint(dir, agent, &state).expect("save")
+    }
+
+    #[test]
+    fn the_checkpoint_latest_names_is_never_pruned() {
+        let (dir, cfg, agent) = scratch("prune");
         // An older run's checkpoints numbered above the new one's.
         for n in [300, 400] {
-            save_checkpoint(&dir, &agent, &at(n)).expect("save");
+            save_at(&dir, &agent, n);
         }
-        let written = save_checkpoint(&dir, &agent, &at(100)).expect("save");
+        let written = save_at(&dir, &agent, 100);
         assert!(written.exists(), "the checkpoint just written stays");
         assert_eq!(
             latest_checkpoint(&dir).expect("latest"),
@@ -847,19 +858,9 @@ mod tests {
 
     #[test]
     fn a_damaged_newest_checkpoint_falls_back_to_the_one_before() {
-        let dir = std::env::temp_dir().join(format!("delayrl-torn-{}", std::process::id()));
-        let _ = fs::remove_dir_all(&dir);
-        let cfg = TrainConfig::from_toml(
-            "[agent]\nhidden = [8, 8]\n[env]\nid = \"InvertedPendulum-v4\"\n",
-        )
-        .expect("config");
-        let agent = build_agent(&cfg).expect("agent");
+        let (dir, cfg, agent) = scratch("torn");
         for n in [100, 200] {
-            let at = RunState {
-                env_steps: n,
-                ..RunState::default()
-            };
-            save_checkpoint(&dir, &agent, &at).expect("save");
+            save_at(&dir, &agent, n);
         }
         let newest = dir.join("checkpoints/step-200");
         assert!(newest.join(CHECKSUMS).exists());
