@@ -524,6 +524,7 @@ impl Service {
             rejected_batches: c.rejected_batches.load(Ordering::Relaxed),
             internal_errors: c.internal_errors.load(Ordering::Relaxed),
             evicted_episodes: rs.evicted,
+            refused_connections: c.refused_connections.load(Ordering::Relaxed),
         });
         self.rate = (Instant::now(), env_steps, updates);
     }

@@ -545,3 +545,54 @@ fn a_grpc_stream_is_bound_to_one_actor_id() {
     }
     assert!(s.hub.counters.rejected_batches.load(Ordering::Relaxed) >= 3);
 }
+
+#[test]
+fn connections_beyond_the_limit_are_closed_and_counted() {
+    use std::io::Read;
+    let s = setup(Kind::InProc, 64);
+    let run = s.hub.spec.run_id.clone();
+    let endpoint = GrpcEndpoint::start_limited(
+        s.hub.clone(),
+        "127.0.0.1:0".parse().expect("addr"),
+        Arc::new(NoServices),
+        None,
+        2,
+    )
+    .expect("grpc endpoint");
+    let addr = endpoint.local_addr().to_string();
+    let mut one = GrpcActor::connect(&addr, 1).expect("first");
+    let mut two = GrpcActor::connect(&addr, 2).expect("second");
+    one.send(&batch(&run, 1, 0, 1)).expect("send");
+    two.send(&batch(&run, 2, 0, 1)).expect("send");
+    recv_n(&s.rx, 2);
+    // A third connection is closed as it comes: the server never answers it.
+    let mut third = std::net::TcpStream::connect(&addr).expect("tcp");
+    third
+        .set_read_timeout(Some(Duration::from_secs(20)))
+        .expect("timeout");
+    let mut buf = [0u8; 64];
+    assert_eq!(third.read(&mut buf).unwrap_or(0), 0, "closed by the server");
+    assert_eq!(
+        s.hub.counters.refused_connections.load(Ordering::Relaxed),
+        1
+    );
+    // The two served go on; once one closes, its place is free.
+    one.send(&batch(&run, 1, 1, 1)).expect("send");
+    recv_n(&s.rx, 1);
+    drop(two);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let got = GrpcActor::connect(&addr, 3)
+            .and_then(|mut l| l.send(&batch(&run, 3, 0, 1)).map(|()| l));
+        if let Ok(_link) = got
+            && s.rx.recv_timeout(Duration::from_secs(2)).is_ok()
+        {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the closed connection's place stays taken"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}

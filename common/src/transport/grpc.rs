@@ -416,6 +416,75 @@ pub struct GrpcEndpoint {
 /// policies).
 pub const MAX_STREAMS_PER_CONNECTION: u32 = 16;
 
+/// Connections a learner serves at once; more are closed as they come (and counted).
+pub const MAX_CONNECTIONS: usize = 256;
+
+/// An accepted connection holding one of the endpoint's places; freed when it closes.
+struct Counted {
+    inner: tokio::net::TcpStream,
+    open: Arc<std::sync::atomic::AtomicUsize>,
+}
+
+impl Drop for Counted {
+    fn drop(&mut self) {
+        self.open.fetch_sub(1, std::sync::atomic::Ordering::AcqRel);
+    }
+}
+
+impl tokio::io::AsyncRead for Counted {
+    fn poll_read(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &mut tokio::io::ReadBuf<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.get_mut().inner).poll_read(cx, buf)
+    }
+}
+
+impl tokio::io::AsyncWrite for Counted {
+    fn poll_write(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &[u8],
+    ) -> std::task::Poll<std::io::Result<usize>> {
+        std::pin::Pin::new(&mut self.get_mut().inner).poll_write(cx, buf)
+    }
+
+    fn poll_flush(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.get_mut().inner).poll_flush(cx)
+    }
+
+    fn poll_shutdown(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.get_mut().inner).poll_shutdown(cx)
+    }
+
+    fn poll_write_vectored(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        bufs: &[std::io::IoSlice<'_>],
+    ) -> std::task::Poll<std::io::Result<usize>> {
+        std::pin::Pin::new(&mut self.get_mut().inner).poll_write_vectored(cx, bufs)
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        self.inner.is_write_vectored()
+    }
+}
+
+impl tonic::transport::server::Connected for Counted {
+    type ConnectInfo = tonic::transport::server::TcpConnectInfo;
+
+    fn connect_info(&self) -> Self::ConnectInfo {
+        self.inner.connect_info()
+    }
+}
+
 impl GrpcEndpoint {
     /// Binds `listen` (port 0: any free port) and serves until dropped, to anyone.
     pub fn start(
@@ -433,6 +502,19 @@ impl GrpcEndpoint {
         listen: SocketAddr,
         services: Arc<dyn LearnerServices>,
         token: Option<&str>,
+    ) -> Result<Self, TransportError> {
+        Self::start_limited(hub, listen, services, token, MAX_CONNECTIONS)
+    }
+
+    /// As [`GrpcEndpoint::start_with_token`], serving at most `max_connections`
+    /// connections at once: one more is closed as it comes, counted in
+    /// `Counters::refused_connections`.
+    pub fn start_limited(
+        hub: Hub,
+        listen: SocketAddr,
+        services: Arc<dyn LearnerServices>,
+        token: Option<&str>,
+        max_connections: usize,
     ) -> Result<Self, TransportError> {
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
@@ -455,6 +537,28 @@ impl GrpcEndpoint {
                 addr: listen.to_string(),
                 reason: e.to_string(),
             })?;
+        let counters = hub.counters.clone();
+        let open = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let incoming = TcpListenerStream::new(listener).filter_map(move |conn| {
+            use std::sync::atomic::Ordering;
+            match conn {
+                Ok(inner) => {
+                    let taken = open.fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| {
+                        (n < max_connections).then_some(n + 1)
+                    });
+                    if taken.is_err() {
+                        // Closed at once: the learner serves enough connections.
+                        counters.refused_connections.fetch_add(1, Ordering::Relaxed);
+                        return None;
+                    }
+                    Some(Ok(Counted {
+                        inner,
+                        open: open.clone(),
+                    }))
+                }
+                Err(e) => Some(Err(e)),
+            }
+        });
         let policy_rx = hub.policies.subscribe();
         // The documented batch limit, on the wire; the codec bounds the decoded size.
         let max_decode = hub.spec.max_batch_bytes;
@@ -486,7 +590,7 @@ impl GrpcEndpoint {
                 .http2_keepalive_timeout(Some(Duration::from_secs(20)))
                 .tcp_keepalive(Some(Duration::from_secs(60)))
                 .add_service(service)
-                .serve_with_incoming_shutdown(TcpListenerStream::new(listener), token.cancelled())
+                .serve_with_incoming_shutdown(incoming, token.cancelled())
                 .await;
             if let Err(e) = result {
                 tracing::error!("gRPC server stopped: {e}");

@@ -29,6 +29,8 @@ pub struct Counters {
     /// Calls that failed inside the learner (a panic in an ingest task or an `Act`
     /// session), answered `INTERNAL`; other streams go on.
     pub internal_errors: AtomicU64,
+    /// gRPC connections closed as they came: the learner served its most.
+    pub refused_connections: AtomicU64,
 }
 
 impl Counters {

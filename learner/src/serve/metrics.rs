@@ -104,6 +104,12 @@ pub fn render(st: &v1::StatusResponse) -> String {
         "Open episodes forgotten (idle too long, or too many open).",
         c.evicted_episodes as f64,
     );
+    put(
+        "connections_refused_total",
+        "counter",
+        "gRPC connections closed as they came (the most were open).",
+        c.refused_connections as f64,
+    );
     out
 }
 
@@ -199,7 +205,7 @@ mod tests {
         assert!(text.contains("delayrl_policy_version{run_id=\"r\\\"1\"} 3\n"));
         assert!(text.contains("delayrl_records_stale_total{run_id=\"r\\\"1\"} 2\n"));
         assert!(text.contains("delayrl_internal_errors_total{run_id=\"r\\\"1\"} 1\n"));
-        assert_eq!(text.matches("# TYPE ").count(), 14);
+        assert_eq!(text.matches("# TYPE ").count(), 15);
     }
 
     struct Fixed;
