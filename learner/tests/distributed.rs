@@ -856,3 +856,33 @@ fn grpc_actors_outlive_a_killed_learner_that_resumes() {
     assert_eq!(r["run_finished"], true, "{r}\n{}", actor_log(&dir, 1));
     assert!(r["connections"].as_u64().expect("connections") >= 2, "{r}");
 }
+
+#[test]
+fn shm_actors_outlive_a_killed_learner_that_resumes() {
+    let dir = scratch("kill-serve-shm");
+    let run_id = format!("dist-kill-shm-{}", std::process::id());
+    let (mut first, _) = serve(&dir, &run_id, 6000, &["--set", "run.checkpoint_every=400"]);
+    let mut a = actor(&format!("shm://{run_id}"), 1, &dir);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !dir.join("checkpoints/latest").exists() {
+        assert!(Instant::now() < deadline, "no checkpoint was written");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(first.0.id() as libc::pid_t, libc::SIGKILL) };
+    let _ = first.wait_for(Duration::from_secs(10));
+    // The same run (and shared-memory names) resumed: the actor finds it by itself.
+    let (mut second, _) = serve(
+        &dir,
+        &run_id,
+        6000,
+        &["--resume", "--set", "run.checkpoint_every=400"],
+    );
+    let status = second.wait_for(Duration::from_secs(300));
+    let resumed_log =
+        std::fs::read_to_string(dir.with_extension("learner.log")).unwrap_or_default();
+    assert!(status.success(), "{resumed_log}");
+    let r = actor_report(&mut a);
+    assert_eq!(r["run_finished"], true, "{r}\n{}", actor_log(&dir, 1));
+    assert!(r["connections"].as_u64().expect("connections") >= 2, "{r}");
+}

@@ -67,6 +67,20 @@ fn node() -> Result<Node<Svc>, TransportError> {
         .map_err(|e| shm_err("creating an iceoryx2 node")(&e))
 }
 
+/// Removes what processes that died without cleaning up (a learner or actor killed
+/// with SIGKILL) left of their iceoryx2 nodes, ports included, so a restarted learner
+/// can take its run's services over while its actors still hold them.
+fn remove_dead_nodes() {
+    let _ = Node::<Svc>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state
+            && let Err(e) = view.try_remove_stale_resources()
+        {
+            tracing::debug!("shm: a dead node's resources stay: {e:?}");
+        }
+        CallbackProgression::Continue
+    });
+}
+
 fn service_name(run_id: &str, direction: &str) -> Result<ServiceName, TransportError> {
     super::valid_run_id(run_id).map_err(|cause| TransportError::Shm {
         op: "naming the run's services",
@@ -97,7 +111,10 @@ impl ShmEndpoint {
     pub fn start(hub: Hub, limits: ShmLimits) -> Result<Self, TransportError> {
         let run_id = hub.spec.run_id.clone();
         let policies_store = hub.policies.clone();
+        remove_dead_nodes();
         let node = node()?;
+        // Opened when it exists: the actors of a learner that crashed still hold the
+        // services; a second live learner is refused at its publisher (one allowed).
         let policy_service = node
             .service_builder(&service_name(&run_id, "learner_to_actor")?)
             .publish_subscribe::<[u8]>()
@@ -108,15 +125,19 @@ impl ShmEndpoint {
             .subscriber_max_buffer_size(1)
             .subscriber_max_borrowed_samples(1)
             .enable_safe_overflow(true)
-            .create()
-            .map_err(|e| shm_err("creating the learner_to_actor service (is another learner running this run id?)")(&e))?;
+            .open_or_create()
+            .map_err(|e| shm_err("opening the learner_to_actor service")(&e))?;
         let publisher = policy_service
             .publisher_builder()
             .initial_max_slice_len(1 << 20)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .max_loaned_samples(1)
             .create()
-            .map_err(|e| shm_err("creating the policy publisher")(&e))?;
+            .map_err(|e| {
+                shm_err("creating the policy publisher (is another learner running this run id?)")(
+                    &e,
+                )
+            })?;
 
         let stop = CancellationToken::new();
         let closed = hub.closed.clone();
@@ -171,8 +192,8 @@ fn ingest_loop(
             // One borrowed sample per actor: see the fairness note in the loop.
             .subscriber_max_borrowed_samples(1)
             .enable_safe_overflow(false)
-            .create()
-            .map_err(|e| shm_err("creating the actor_to_learner service")(&e))?;
+            .open_or_create()
+            .map_err(|e| shm_err("opening the actor_to_learner service")(&e))?;
         let subscriber: Subscriber<Svc, [u8], ()> = service
             .subscriber_builder()
             .buffer_size(limits.buffer)
@@ -469,5 +490,32 @@ mod tests {
         assert!(err.to_string().contains("took nothing"), "{err}");
         assert!(sent >= 16, "the buffer holds {sent}");
         assert!(started.elapsed() >= Duration::from_millis(300));
+    }
+
+    #[test]
+    fn a_second_live_learner_on_a_run_id_is_refused() {
+        let run_id = format!("twice-{}", std::process::id());
+        let hub = || Hub {
+            spec: Arc::new(IngestSpec {
+                run_id: run_id.clone(),
+                obs_dim: 1,
+                action_dim: 1,
+                max_delay: 0,
+                max_batch_bytes: 1 << 20,
+            }),
+            tx: crossbeam_channel::bounded(1).0,
+            counters: Arc::default(),
+            policies: Arc::default(),
+            closed: Default::default(),
+            turns: Default::default(),
+        };
+        let first = ShmEndpoint::start(hub(), ShmLimits::default()).expect("first");
+        let Err(e) = ShmEndpoint::start(hub(), ShmLimits::default()) else {
+            panic!("a second learner is refused");
+        };
+        assert!(e.to_string().contains("another learner"), "{e}");
+        drop(first);
+        // Once the first is gone, the run id is free again.
+        ShmEndpoint::start(hub(), ShmLimits::default()).expect("after the first");
     }
 }
