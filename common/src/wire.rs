@@ -215,6 +215,13 @@ pub fn batch_from_wire(b: v1::RecordBatch) -> Result<Batch, WireError> {
 
 /// Decodes protobuf bytes of a batch, refusing more than `limit` bytes.
 pub fn decode_batch(bytes: &[u8], limit: usize) -> Result<Batch, WireError> {
+    batch_from_wire(decode_wire_batch(bytes, limit)?)
+}
+
+/// The wire message of a batch's protobuf bytes, refusing more than `limit` bytes and
+/// bytes that would decode to too much memory (`delayrl_proto::limits`), before
+/// decoding them.
+pub fn decode_wire_batch(bytes: &[u8], limit: usize) -> Result<v1::RecordBatch, WireError> {
     if bytes.len() > limit {
         return Err(WireError::TooLarge {
             what: "RecordBatch",
@@ -227,11 +234,10 @@ pub fn decode_batch(bytes: &[u8], limit: usize) -> Result<Batch, WireError> {
         size: e.decoded,
         limit: e.limit,
     })?;
-    let wire = v1::RecordBatch::decode(bytes).map_err(|e| WireError::Decode {
+    v1::RecordBatch::decode(bytes).map_err(|e| WireError::Decode {
         what: "RecordBatch",
         reason: e.to_string(),
-    })?;
-    batch_from_wire(wire)
+    })
 }
 
 impl From<&EnvSpec> for v1::EnvSpec {

@@ -304,8 +304,6 @@ struct Step<'a> {
 pub struct Agent {
     cfg: AgentConfig,
     dims: Dims,
-    mid: Vec<f32>,
-    half: Vec<f32>,
     actor_net: PolicyNet,
     actor: ParamSet,
     actor_target: Option<ParamSet>,
@@ -390,7 +388,6 @@ impl Agent {
         );
         let alpha = alpha_b.build(device, Precision::F32, true);
 
-        let (mid, half) = (actor_net.mid().to_vec(), actor_net.half().to_vec());
         let mut agent = Self {
             actor_opt: Adam::new(&actor, cfg.actor_lr),
             critic_opt: Adam::new(&critic, cfg.critic_lr),
@@ -398,8 +395,6 @@ impl Agent {
             target_entropy: -(dims.action as f64),
             cfg,
             dims,
-            mid,
-            half,
             actor_net,
             actor,
             actor_target,
@@ -556,7 +551,7 @@ impl Agent {
             window,
         } = self.dims;
         let w = if b.window_seen.is_empty() { 0 } else { window };
-        let (mid, half, a) = (&self.mid, &self.half, action as usize);
+        let (mid, half, a) = (self.actor_net.mid(), self.actor_net.half(), action as usize);
         let norm = |i: usize, v: f32| (v - mid[i % a]) / half[i % a];
         let scale = self.delay_scale();
         let mut s = std::mem::take(&mut self.staging);

@@ -198,6 +198,8 @@ fn last_words(log: &Path) -> String {
 struct Slot {
     id: u32,
     child: Option<Child>,
+    /// Times it was started (all but the first are restarts).
+    starts: u64,
     started_at: Instant,
     deaths: u32,
     restart_at: Option<Instant>,
@@ -233,6 +235,7 @@ fn supervise(
         .map(|id| Slot {
             id,
             child: None,
+            starts: 0,
             started_at: now,
             deaths: 0,
             restart_at: Some(now),
@@ -277,8 +280,9 @@ fn supervise(
                     Ok(c) => {
                         slot.child = Some(c);
                         slot.started_at = Instant::now();
-                        sup.restarts += u64::from(sup.started >= n as u64);
+                        sup.restarts += u64::from(slot.starts > 0);
                         sup.started += 1;
+                        slot.starts += 1;
                     }
                     Err(e) => {
                         tracing::error!("cannot start actor {}: {e}", slot.id);

@@ -319,22 +319,8 @@ pub(crate) fn save_checkpoint(
     let pointer_tmp = root.join(".latest.tmp");
     fs::write(&pointer_tmp, &name).map_err(io_err(&pointer_tmp))?;
     fs::rename(&pointer_tmp, &pointer).map_err(io_err(&pointer))?;
-    let mut old: Vec<(u64, PathBuf)> = fs::read_dir(&root)
-        .map_err(io_err(&root))?
-        .filter_map(|e| e.ok())
-        .filter_map(|e| {
-            let n = e
-                .file_name()
-                .to_string_lossy()
-                .strip_prefix("step-")?
-                .parse()
-                .ok()?;
-            Some((n, e.path()))
-        })
-        .collect();
     // Keep the one just written (what `latest` names) and the newest other one.
-    old.sort();
-    for (_, path) in old
+    for (_, path) in checkpoints_by_step(&root)?
         .iter()
         .rev()
         .filter(|(n, _)| *n != state.env_steps)
@@ -414,22 +400,13 @@ pub fn load_checkpoint(run_dir: &Path, agent: &mut Agent) -> Result<RunState, Tr
     let latest = latest_checkpoint(run_dir)?;
     // The newest first; a torn or corrupted one falls back to the one before.
     let mut candidates = vec![latest.clone()];
-    let mut others: Vec<(u64, PathBuf)> = fs::read_dir(run_dir.join("checkpoints"))
-        .map_err(io_err(&run_dir.join("checkpoints")))?
-        .flatten()
-        .filter_map(|e| {
-            let n = e
-                .file_name()
-                .to_string_lossy()
-                .strip_prefix("step-")?
-                .parse()
-                .ok()?;
-            Some((n, e.path()))
-        })
-        .filter(|(_, p)| *p != latest)
-        .collect();
-    others.sort();
-    candidates.extend(others.into_iter().rev().map(|(_, p)| p));
+    candidates.extend(
+        checkpoints_by_step(&run_dir.join("checkpoints"))?
+            .into_iter()
+            .rev()
+            .map(|(_, p)| p)
+            .filter(|p| *p != latest),
+    );
     let mut failures = Vec::new();
     for dir in candidates {
         match load_one(&dir, agent) {
@@ -451,6 +428,25 @@ pub fn load_checkpoint(run_dir: &Path, agent: &mut Agent) -> Result<RunState, Tr
         run_dir.join("checkpoints").display(),
         failures.join("; ")
     )))
+}
+
+/// The `step-N` checkpoint folders under `root`, by step (oldest first).
+fn checkpoints_by_step(root: &Path) -> Result<Vec<(u64, PathBuf)>, TrainError> {
+    let mut found: Vec<(u64, PathBuf)> = fs::read_dir(root)
+        .map_err(io_err(root))?
+        .flatten()
+        .filter_map(|e| {
+            let n = e
+                .file_name()
+                .to_string_lossy()
+                .strip_prefix("step-")?
+                .parse()
+                .ok()?;
+            Some((n, e.path()))
+        })
+        .collect();
+    found.sort();
+    Ok(found)
 }
 
 /// Loads one checkpoint folder after checking its files against its checksums.

@@ -754,6 +754,8 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
             .arg(&dir)
             .args(run_args(4000))
             .env("RUST_LOG", "info")
+            // Plain text to search (tracing colours its fields otherwise).
+            .env("NO_COLOR", "1")
             .stdout(Stdio::piped())
             .stderr(std::fs::File::create(&log).expect("log"))
             .spawn()
@@ -784,24 +786,7 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
         .expect("stdout")
         .read_to_string(&mut stdout)
         .expect("read");
-    // The log without its colours (ESC [ … m).
-    let learner_log: String = {
-        let raw = std::fs::read_to_string(&log).unwrap_or_default();
-        let mut out = String::with_capacity(raw.len());
-        let mut chars = raw.chars();
-        while let Some(c) = chars.next() {
-            if c == '\u{1b}' {
-                for d in chars.by_ref() {
-                    if d == 'm' {
-                        break;
-                    }
-                }
-            } else {
-                out.push(c);
-            }
-        }
-        out
-    };
+    let learner_log = std::fs::read_to_string(&log).unwrap_or_default();
     assert!(status.success(), "{stdout}\n{learner_log}");
     assert!(
         stdout.contains("actors: 3 started, 1 restarted"),
@@ -813,6 +798,25 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
         .find(|l| l.contains("run finished"))
         .unwrap_or_else(|| panic!("no end line: {learner_log}"));
     assert!(finished.contains("rejected_batches=0"), "{finished}");
+}
+
+/// Waits for the run's first checkpoint, then SIGKILLs the learner.
+fn kill_after_a_checkpoint(learner: &mut Proc, dir: &Path) {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !dir.join("checkpoints/latest").exists() {
+        assert!(Instant::now() < deadline, "no checkpoint was written");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(learner.0.id() as libc::pid_t, libc::SIGKILL) };
+    let _ = learner.wait_for(Duration::from_secs(10));
+}
+
+/// Actor 1 reconnected to the resumed learner by itself and saw its run finish.
+fn assert_reconnected_and_finished(actor: &mut Proc, dir: &Path) {
+    let r = actor_report(actor);
+    assert_eq!(r["run_finished"], true, "{r}\n{}", actor_log(dir, 1));
+    assert!(r["connections"].as_u64().expect("connections") >= 2, "{r}");
 }
 
 #[test]
@@ -827,15 +831,7 @@ fn grpc_actors_outlive_a_killed_learner_that_resumes() {
     );
     let url = format!("grpc://{addr}");
     let mut a = actor(&url, 1, &dir);
-    // Once a checkpoint is there, the learner dies without a word.
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while !dir.join("checkpoints/latest").exists() {
-        assert!(Instant::now() < deadline, "no checkpoint was written");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    // SAFETY: signalling our own child.
-    unsafe { libc::kill(first.0.id() as libc::pid_t, libc::SIGKILL) };
-    let _ = first.wait_for(Duration::from_secs(10));
+    kill_after_a_checkpoint(&mut first, &dir);
     // The same run resumed on the same address: the actor finds it by itself.
     let mut cmd = Command::new(LEARNER);
     cmd.args([
@@ -852,9 +848,7 @@ fn grpc_actors_outlive_a_killed_learner_that_resumes() {
     let resumed_log =
         std::fs::read_to_string(dir.with_extension("resumed.log")).unwrap_or_default();
     assert!(status.success(), "{resumed_log}");
-    let r = actor_report(&mut a);
-    assert_eq!(r["run_finished"], true, "{r}\n{}", actor_log(&dir, 1));
-    assert!(r["connections"].as_u64().expect("connections") >= 2, "{r}");
+    assert_reconnected_and_finished(&mut a, &dir);
 }
 
 #[test]
@@ -863,14 +857,7 @@ fn shm_actors_outlive_a_killed_learner_that_resumes() {
     let run_id = format!("dist-kill-shm-{}", std::process::id());
     let (mut first, _) = serve(&dir, &run_id, 6000, &["--set", "run.checkpoint_every=400"]);
     let mut a = actor(&format!("shm://{run_id}"), 1, &dir);
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while !dir.join("checkpoints/latest").exists() {
-        assert!(Instant::now() < deadline, "no checkpoint was written");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    // SAFETY: signalling our own child.
-    unsafe { libc::kill(first.0.id() as libc::pid_t, libc::SIGKILL) };
-    let _ = first.wait_for(Duration::from_secs(10));
+    kill_after_a_checkpoint(&mut first, &dir);
     // The same run (and shared-memory names) resumed: the actor finds it by itself.
     let (mut second, _) = serve(
         &dir,
@@ -882,7 +869,5 @@ fn shm_actors_outlive_a_killed_learner_that_resumes() {
     let resumed_log =
         std::fs::read_to_string(dir.with_extension("learner.log")).unwrap_or_default();
     assert!(status.success(), "{resumed_log}");
-    let r = actor_report(&mut a);
-    assert_eq!(r["run_finished"], true, "{r}\n{}", actor_log(&dir, 1));
-    assert!(r["connections"].as_u64().expect("connections") >= 2, "{r}");
+    assert_reconnected_and_finished(&mut a, &dir);
 }

@@ -46,17 +46,17 @@ pub trait ActSession: Send {
     fn act(&mut self, obs: &v1::ActObservation) -> Result<v1::ActResponse, Status>;
 }
 
+/// Actor ids with a live `PushTransitions` stream.
+type Claims = Arc<std::sync::Mutex<std::collections::HashSet<u32>>>;
+
 /// An actor id claimed by one `PushTransitions` stream; released when it ends.
 struct Claim {
     id: u32,
-    claims: Arc<std::sync::Mutex<std::collections::HashSet<u32>>>,
+    claims: Claims,
 }
 
 impl Claim {
-    fn take(
-        claims: &Arc<std::sync::Mutex<std::collections::HashSet<u32>>>,
-        id: u32,
-    ) -> Option<Self> {
+    fn take(claims: &Claims, id: u32) -> Option<Self> {
         let mut held = claims.lock().unwrap_or_else(|p| p.into_inner());
         held.insert(id).then(|| Self {
             id,
@@ -87,7 +87,7 @@ pub fn status_of(r: &Rejection) -> Status {
 struct Service {
     hub: Hub,
     /// Actor ids with a live `PushTransitions` stream: one connection per actor.
-    claims: Arc<std::sync::Mutex<std::collections::HashSet<u32>>>,
+    claims: Claims,
     policy_rx: watch::Receiver<Option<Arc<v1::PolicySnapshot>>>,
     services: Arc<dyn LearnerServices>,
 }

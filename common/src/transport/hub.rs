@@ -9,7 +9,7 @@ use std::time::Duration;
 use delayrl_proto::v1;
 
 use super::{Inbound, IngestSpec, PolicyStore, Rejection, StreamCheck};
-use crate::wire::WireError;
+use crate::wire;
 
 /// Counters every endpoint of a learner adds to.
 #[derive(Debug, Default)]
@@ -113,29 +113,9 @@ impl Hub {
         bytes: &[u8],
         via: &'static str,
     ) -> Result<bool, Rejection> {
-        let limit = self.spec.max_batch_bytes;
-        let batch = if bytes.len() > limit {
-            Err(Rejection::Malformed(WireError::TooLarge {
-                what: "RecordBatch",
-                size: bytes.len(),
-                limit,
-            }))
-        } else if let Err(e) = delayrl_proto::limits::check_record_batch(bytes) {
-            // Bounded in memory, not only on the wire (empty sub-messages).
-            Err(Rejection::Malformed(WireError::TooLarge {
-                what: "decoded RecordBatch",
-                size: e.decoded,
-                limit: e.limit,
-            }))
-        } else {
-            use prost::Message;
-            v1::RecordBatch::decode(bytes).map_err(|e| {
-                Rejection::Malformed(WireError::Decode {
-                    what: "RecordBatch",
-                    reason: e.to_string(),
-                })
-            })
-        };
+        // Bounded on the wire and in memory before anything is decoded.
+        let batch =
+            wire::decode_wire_batch(bytes, self.spec.max_batch_bytes).map_err(Rejection::Malformed);
         match batch {
             Ok(b) => self.take(check, b, bytes.len(), via),
             Err(r) => {

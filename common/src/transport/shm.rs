@@ -446,17 +446,13 @@ impl ActorLink for ShmActor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::transport::IngestSpec;
+    use crate::transport::{Inbound, IngestSpec};
 
-    #[test]
-    fn an_actor_gives_up_on_a_learner_that_takes_nothing() {
-        let run_id = format!("stall-{}", std::process::id());
-        // A queue of one that nobody reads: the ingest thread blocks, the shared
-        // memory buffer fills, the actor's send waits — then gives up.
-        let (tx, _rx) = crossbeam_channel::bounded(1);
-        let hub = Hub {
+    /// A hub for run `run_id` of 1-wide observations and actions, feeding `tx`.
+    fn hub(run_id: &str, tx: crossbeam_channel::Sender<Inbound>) -> Hub {
+        Hub {
             spec: Arc::new(IngestSpec {
-                run_id: run_id.clone(),
+                run_id: run_id.to_owned(),
                 obs_dim: 1,
                 action_dim: 1,
                 max_delay: 0,
@@ -467,8 +463,17 @@ mod tests {
             policies: Arc::default(),
             closed: Default::default(),
             turns: Default::default(),
-        };
-        let _learner = ShmEndpoint::start(hub, ShmLimits::default()).expect("endpoint");
+        }
+    }
+
+    #[test]
+    fn an_actor_gives_up_on_a_learner_that_takes_nothing() {
+        let run_id = format!("stall-{}", std::process::id());
+        // A queue of one that nobody reads: the ingest thread blocks, the shared
+        // memory buffer fills, the actor's send waits — then gives up.
+        let (tx, _rx) = crossbeam_channel::bounded(1);
+        let _learner =
+            ShmEndpoint::start(hub(&run_id, tx), ShmLimits::default()).expect("endpoint");
         let mut actor =
             ShmActor::connect_with(&run_id, 1, Duration::from_millis(300)).expect("actor");
         let batch = v1::RecordBatch {
@@ -495,20 +500,7 @@ mod tests {
     #[test]
     fn a_second_live_learner_on_a_run_id_is_refused() {
         let run_id = format!("twice-{}", std::process::id());
-        let hub = || Hub {
-            spec: Arc::new(IngestSpec {
-                run_id: run_id.clone(),
-                obs_dim: 1,
-                action_dim: 1,
-                max_delay: 0,
-                max_batch_bytes: 1 << 20,
-            }),
-            tx: crossbeam_channel::bounded(1).0,
-            counters: Arc::default(),
-            policies: Arc::default(),
-            closed: Default::default(),
-            turns: Default::default(),
-        };
+        let hub = || hub(&run_id, crossbeam_channel::bounded(1).0);
         let first = ShmEndpoint::start(hub(), ShmLimits::default()).expect("first");
         let Err(e) = ShmEndpoint::start(hub(), ShmLimits::default()) else {
             panic!("a second learner is refused");

@@ -137,6 +137,7 @@ impl Agent {
         let (obs, act) = (self.dims.obs as usize, self.dims.action as usize);
         let h = self.dims.history as usize * act;
         let scale = self.delay_scale();
+        let (mid, half) = (self.actor_net.mid(), self.actor_net.half());
         out.clear();
         for r in 0..b.size {
             match input {
@@ -148,7 +149,7 @@ impl Agent {
                         hist[r * h..(r + 1) * h]
                             .iter()
                             .enumerate()
-                            .map(|(i, v)| (v - self.mid[i % act]) / self.half[i % act]),
+                            .map(|(i, v)| (v - mid[i % act]) / half[i % act]),
                     );
                     if input == Input::AugmentedDelay {
                         out.push(delay[r] / scale);
@@ -280,12 +281,13 @@ impl Agent {
         // Critics: Σ_k mean_b (Q_k(s, a) − y)².
         self.input_rows(critic_in, b, false, &mut feats);
         let mut action = std::mem::take(&mut w.a);
+        let (mid, half) = (self.actor_net.mid(), self.actor_net.half());
         action.clear();
         action.extend(
             b.action
                 .iter()
                 .enumerate()
-                .map(|(i, v)| (v - self.mid[i % a_dim]) / self.half[i % a_dim]),
+                .map(|(i, v)| (v - mid[i % a_dim]) / half[i % a_dim]),
         );
         let mut cx = std::mem::take(&mut w.cx);
         self.critic_rows(&feats, &action, rows, &mut cx);
