@@ -5,14 +5,15 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use delayrl_common::process::{TokenError, read_token, shutdown_on_signals};
-use delayrl_common::transport::{LearnerAddr, TransportError};
+use delayrl_common::transport::tls::TlsFileError;
+use delayrl_common::transport::{ClientAuth, ClientTls, LearnerAddr, TransportError};
 
 use crate::run::{ActorError, ActorOptions};
 
 /// The actor process's arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ActorArgs {
-    /// The learner: grpc://HOST:PORT or shm://RUN_ID.
+    /// The learner: grpc://HOST:PORT, grpcs://HOST:PORT (TLS) or shm://RUN_ID.
     #[arg(long)]
     pub learner: String,
     /// This actor's id, unique within the run (default: the process id).
@@ -33,9 +34,21 @@ pub struct ActorArgs {
     /// Give up when no learner answers for this many seconds (default: never).
     #[arg(long)]
     pub give_up_after: Option<u64>,
-    /// A file holding the learner's bearer token (gRPC; default: $DELAYRL_TOKEN).
+    /// A file holding the learner's bearer token (gRPC; default: $DELAYRL_TOKEN). Sent
+    /// only over TLS (grpcs://) or to a loopback address.
     #[arg(long)]
     pub token_file: Option<PathBuf>,
+    /// grpcs://: the CA (PEM) that signed the learner's certificate (default: the
+    /// system's roots).
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
+    /// grpcs:// to a learner that asks for client certificates (mutual TLS): this
+    /// actor's certificate (PEM), with --tls-key.
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key (PEM) of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
 }
 
 /// Why an actor process failed.
@@ -47,6 +60,12 @@ pub enum ActorCliError {
     /// The token cannot be read.
     #[error(transparent)]
     Token(#[from] TokenError),
+    /// A TLS file cannot be used.
+    #[error("TLS: {0}")]
+    Tls(#[from] TlsFileError),
+    /// TLS files given for a learner that is not `grpcs://`.
+    #[error("--tls-ca/--tls-cert/--tls-key apply to grpcs:// learners only, not {0}")]
+    TlsWithoutGrpcs(String),
     /// The actor stopped short.
     #[error("actor: {0}")]
     Actor(#[from] ActorError),
@@ -56,6 +75,18 @@ pub enum ActorCliError {
 /// its report as one JSON line.
 pub fn run_actor(args: ActorArgs) -> Result<(), ActorCliError> {
     let learner: LearnerAddr = args.learner.parse().map_err(ActorCliError::Address)?;
+    let tls_given = args.tls_ca.is_some() || args.tls_cert.is_some();
+    if tls_given && !matches!(learner, LearnerAddr::Grpcs(_)) {
+        return Err(ActorCliError::TlsWithoutGrpcs(learner.to_string()));
+    }
+    let auth = ClientAuth {
+        token: read_token(args.token_file.as_deref())?,
+        tls: ClientTls::from_files(
+            args.tls_ca.as_deref(),
+            args.tls_cert.as_deref(),
+            args.tls_key.as_deref(),
+        )?,
+    };
     tch::set_num_threads(1);
     let opts = ActorOptions {
         learner,
@@ -65,7 +96,7 @@ pub fn run_actor(args: ActorArgs) -> Result<(), ActorCliError> {
         seed: args.seed,
         max_steps: args.max_steps,
         give_up_after: args.give_up_after.map(Duration::from_secs),
-        token: read_token(args.token_file.as_deref())?,
+        auth,
         stop: shutdown_on_signals(),
     };
     let started = Instant::now();

@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use delayrl_common::env::{BoxSpace, EnvError};
 use delayrl_common::seed;
 use delayrl_common::spec::EnvSpec;
-use delayrl_common::transport::{self, ActorLink, LearnerAddr, TransportError};
+use delayrl_common::transport::{self, ActorLink, ClientAuth, LearnerAddr, TransportError};
 use delayrl_common::wire;
 use delayrl_proto::v1;
 use rand::{Rng, SeedableRng};
@@ -114,8 +114,8 @@ pub struct ActorOptions {
     pub max_steps: Option<u64>,
     /// Give up when no learner answers for this long (default: never).
     pub give_up_after: Option<Duration>,
-    /// The bearer token a gRPC learner requires.
-    pub token: Option<String>,
+    /// The bearer token a gRPC learner requires, and what `grpcs://` trusts.
+    pub auth: ClientAuth,
     /// Cancel to stop.
     pub stop: CancellationToken,
 }
@@ -208,11 +208,16 @@ pub fn run(opts: &ActorOptions) -> Result<ActorReport, ActorError> {
     let mut batch_seq = 0u64;
     let mut stepping_since: Option<Instant> = None;
     'connect: while !opts.stop.is_cancelled() {
-        let connected = transport::connect(&opts.learner, opts.actor_id, opts.token.as_deref());
+        let connected = transport::connect(&opts.learner, opts.actor_id, &opts.auth);
         let mut link: Box<dyn ActorLink> = match connected {
             Ok(l) => l,
-            // Refused (e.g. a wrong token): retrying will not help.
-            Err(e @ TransportError::Rejected(_)) => return Err(ActorError::Rejected(e)),
+            // Refused (e.g. a wrong token, an untrusted certificate, a token that would
+            // go out in clear text): retrying will not help.
+            Err(
+                e @ (TransportError::Rejected(_)
+                | TransportError::Tls { .. }
+                | TransportError::Address { .. }),
+            ) => return Err(ActorError::Rejected(e)),
             Err(e) => {
                 if let Some(limit) = opts.give_up_after
                     && away_since.elapsed() >= limit

@@ -23,6 +23,7 @@ pub mod check;
 pub mod hub;
 pub mod link;
 pub mod store;
+pub mod tls;
 
 #[cfg(feature = "grpc")]
 pub mod grpc;
@@ -39,6 +40,7 @@ pub use check::{Inbound, IngestSpec, Rejection, StreamCheck};
 pub use hub::{Counters, Hub, Turns};
 pub use link::{ActorLink, LearnerEndpoint};
 pub use store::{POLICY_VERSIONS_KEPT, PolicyStore};
+pub use tls::{ClientAuth, ClientTls, ServerTls};
 
 use crate::wire::WireError;
 
@@ -78,17 +80,30 @@ pub enum TransportError {
     /// A message that cannot be taken arrived (e.g. an undecodable snapshot).
     #[error(transparent)]
     Wire(#[from] WireError),
+    /// TLS cannot be set up or the peer's certificate is not trusted (retrying will
+    /// not help).
+    #[error("TLS with {addr}: {reason}")]
+    Tls {
+        /// The learner's address (or the listen address).
+        addr: String,
+        /// What failed.
+        reason: String,
+    },
 }
 
-/// Connects an actor to the learner at `addr`; `token`: the bearer token a gRPC
-/// learner requires (shared memory needs none: only the same user can open it).
+/// Connects an actor to the learner at `addr`; `auth`: the bearer token a gRPC
+/// learner requires and what `grpcs://` trusts (shared memory needs neither: only the
+/// same user can open it).
 pub fn connect(
     addr: &LearnerAddr,
     actor_id: u32,
-    token: Option<&str>,
+    auth: &ClientAuth,
 ) -> Result<Box<dyn ActorLink>, TransportError> {
     match addr {
-        LearnerAddr::Grpc(host_port) => connect_grpc(addr, host_port, actor_id, token),
+        LearnerAddr::Grpc(host_port) => connect_grpc(addr, host_port, None, actor_id, auth),
+        LearnerAddr::Grpcs(host_port) => {
+            connect_grpc(addr, host_port, Some(&auth.tls), actor_id, auth)
+        }
         LearnerAddr::Shm(run) => connect_shm(addr, run, actor_id),
     }
 }
@@ -106,11 +121,15 @@ fn not_built(addr: &LearnerAddr, feature: &str) -> TransportError {
 fn connect_grpc(
     _: &LearnerAddr,
     host_port: &str,
+    tls: Option<&ClientTls>,
     actor_id: u32,
-    token: Option<&str>,
+    auth: &ClientAuth,
 ) -> Result<Box<dyn ActorLink>, TransportError> {
-    Ok(Box::new(grpc::GrpcActor::connect_with_token(
-        host_port, actor_id, token,
+    Ok(Box::new(grpc::GrpcActor::connect_with(
+        host_port,
+        actor_id,
+        tls,
+        auth.token.as_deref(),
     )?))
 }
 
@@ -118,8 +137,9 @@ fn connect_grpc(
 fn connect_grpc(
     addr: &LearnerAddr,
     _: &str,
+    _: Option<&ClientTls>,
     _: u32,
-    _: Option<&str>,
+    _: &ClientAuth,
 ) -> Result<Box<dyn ActorLink>, TransportError> {
     Err(not_built(addr, "grpc"))
 }

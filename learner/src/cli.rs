@@ -7,6 +7,7 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
 use delayrl_common::process::{read_token, shutdown_on_signals};
+use delayrl_common::transport::ServerTls;
 
 use crate::config::{ConfigError, TrainConfig};
 use crate::launch::{self, LaunchOptions};
@@ -35,9 +36,12 @@ pub enum Cmd {
         #[arg(long)]
         actors: Option<u32>,
         /// Also serve gRPC on HOST:PORT (remote actors and clients may join); beyond
-        /// loopback only with a bearer token in $DELAYRL_TOKEN.
+        /// loopback only with TLS and a bearer token, or --insecure.
         #[arg(long)]
         listen: Option<SocketAddr>,
+        /// Token and TLS of --listen.
+        #[command(flatten)]
+        security: SecurityArgs,
         /// One process, no transports: the actor as a component of the learner
         /// (deterministic under a seed; what the tests and Table 1 use).
         #[arg(long)]
@@ -61,13 +65,9 @@ pub enum Cmd {
         /// Write every record taken (ingest.pb) and reconciled step (transitions.jsonl).
         #[arg(long)]
         dump: bool,
-        /// A file holding the bearer token every gRPC call must carry (default:
-        /// $DELAYRL_TOKEN). Required unless --listen is a loopback address or --insecure.
-        #[arg(long)]
-        token_file: Option<PathBuf>,
-        /// Serve gRPC beyond loopback without a token.
-        #[arg(long)]
-        insecure: bool,
+        /// Token and TLS of --listen.
+        #[command(flatten)]
+        security: SecurityArgs,
         /// Serve Prometheus text metrics (`GET /metrics`) on HOST:PORT.
         #[arg(long)]
         metrics: Option<SocketAddr>,
@@ -159,6 +159,76 @@ impl RunArgs {
     }
 }
 
+/// Who may call a learner's gRPC server, and over what.
+#[derive(Debug, Clone, Args)]
+pub struct SecurityArgs {
+    /// A file holding the bearer token every gRPC call must carry (default:
+    /// $DELAYRL_TOKEN). Required beyond loopback, unless --insecure.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// Serve gRPC over TLS with this certificate chain (PEM); with --tls-key.
+    /// Required beyond loopback, unless --insecure.
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key (PEM) of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Mutual TLS: admit only clients whose certificate this CA (PEM) signed.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
+    /// Serve gRPC beyond loopback without TLS or without a token.
+    #[arg(long)]
+    pub insecure: bool,
+}
+
+impl SecurityArgs {
+    /// The token and TLS to serve `listen` with. Beyond loopback both are required
+    /// (a token in clear text could be read on the way and reused) unless `--insecure`.
+    pub fn resolve(
+        &self,
+        listen: Option<SocketAddr>,
+    ) -> Result<(Option<String>, Option<ServerTls>), CliError> {
+        let token = token(self.token_file.as_deref())?;
+        let tls = match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => Some(
+                ServerTls::from_files(cert, key, self.tls_client_ca.as_deref()).map_err(|e| {
+                    ConfigError {
+                        key: "--tls-cert/--tls-key/--tls-client-ca".into(),
+                        reason: e.to_string(),
+                    }
+                })?,
+            ),
+            _ => None,
+        };
+        if let Some(l) = listen
+            && !l.ip().is_loopback()
+            && !self.insecure
+        {
+            let missing: Vec<&str> = [
+                (tls.is_none(), "TLS (--tls-cert, --tls-key)"),
+                (
+                    token.is_none(),
+                    "a bearer token (--token-file or $DELAYRL_TOKEN)",
+                ),
+            ]
+            .into_iter()
+            .filter_map(|(miss, what)| miss.then_some(what))
+            .collect();
+            if !missing.is_empty() {
+                return Err(ConfigError {
+                    key: "--listen".into(),
+                    reason: format!(
+                        "{l} is reachable beyond this host: give {}, or --insecure",
+                        missing.join(" and ")
+                    ),
+                }
+                .into());
+            }
+        }
+        Ok((token, tls))
+    }
+}
+
 /// The bearer token from `--token-file`, else `$DELAYRL_TOKEN`, else none.
 fn token(file: Option<&std::path::Path>) -> Result<Option<String>, CliError> {
     read_token(file).map_err(|e| {
@@ -218,6 +288,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             run,
             actors,
             listen,
+            security,
             in_process,
         } => {
             let (mut cfg, run_dir, opts) = run.resolve()?;
@@ -240,17 +311,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             }
             tracing::info!("config:\n{}", cfg.to_toml());
             eprintln!("run directory: {}", run_dir.display());
-            let token = token(None)?;
-            if let Some(l) = listen
-                && token.is_none()
-                && !l.ip().is_loopback()
-            {
-                return Err(ConfigError {
-                    key: "--listen".into(),
-                    reason: format!("{l} is reachable beyond this host: set $DELAYRL_TOKEN"),
-                }
-                .into());
-            }
+            let (token, tls) = security.resolve(listen)?;
             let summary = if in_process {
                 let opts = TrainOptions {
                     stop: Some(shutdown_on_signals()),
@@ -265,6 +326,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                         actors: cfg.distributed.actors as usize,
                         listen,
                         token,
+                        tls,
                         train: opts,
                         stop: shutdown_on_signals(),
                         actor_exe: None,
@@ -286,21 +348,11 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             run_id,
             run,
             dump,
-            token_file,
-            insecure,
+            security,
             metrics,
         } => {
             let (cfg, run_dir, train_opts) = run.resolve()?;
-            let token = token(token_file.as_deref())?;
-            if token.is_none() && !listen.ip().is_loopback() && !insecure {
-                return Err(ConfigError {
-                    key: "--listen".into(),
-                    reason: format!(
-                        "{listen} is reachable beyond this host: give a bearer token (--token-file or $DELAYRL_TOKEN), or --insecure"
-                    ),
-                }
-                .into());
-            }
+            let (token, tls) = security.resolve(Some(listen))?;
             let run_id = run_id.unwrap_or_else(|| launch::run_id_for(&run_dir));
             delayrl_common::transport::valid_run_id(&run_id).map_err(|reason| ConfigError {
                 key: "--run-id".into(),
@@ -320,7 +372,8 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                         use std::io::Write;
                         let mut out = std::io::stdout().lock();
                         if let Some(addr) = r.grpc {
-                            let _ = writeln!(out, "listening on grpc://{addr}");
+                            let scheme = if r.tls { "grpcs" } else { "grpc" };
+                            let _ = writeln!(out, "listening on {scheme}://{addr}");
                         }
                         if r.shm {
                             let _ = writeln!(out, "listening on shm://{}", r.run_id);
@@ -332,6 +385,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                     })),
                     dump,
                     token,
+                    tls,
                     metrics,
                     local_actors: 0,
                 },

@@ -31,6 +31,8 @@ pub struct LaunchOptions {
     pub listen: Option<SocketAddr>,
     /// The bearer token gRPC calls must carry.
     pub token: Option<String>,
+    /// Serve that gRPC over TLS.
+    pub tls: Option<delayrl_common::transport::ServerTls>,
     /// Progress bar, resume.
     pub train: TrainOptions,
     /// Cancel to stop the run.
@@ -363,6 +365,7 @@ pub fn launch(
             })),
             dump: false,
             token: opts.token,
+            tls: opts.tls,
             metrics: None,
             local_actors: n,
         },
@@ -422,6 +425,7 @@ mod tests {
                     actors: 1,
                     listen: None,
                     token: None,
+                    tls: None,
                     train: TrainOptions::default(),
                     stop: CancellationToken::new(),
                     actor_exe: Some(exe),

@@ -28,10 +28,10 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use delayrl_common::record::EpisodeKey;
-use delayrl_common::transport::grpc::{ActSession, GrpcEndpoint, LearnerServices};
+use delayrl_common::transport::grpc::{ActSession, GrpcEndpoint, GrpcOptions, LearnerServices};
 use delayrl_common::transport::shm::{ShmEndpoint, ShmLimits};
 use delayrl_common::transport::{
-    Counters, Hub, Inbound, IngestSpec, LearnerEndpoint, PolicyStore, TransportError,
+    Counters, Hub, Inbound, IngestSpec, LearnerEndpoint, PolicyStore, ServerTls, TransportError,
 };
 use delayrl_proto::v1;
 use prost::Message;
@@ -114,6 +114,8 @@ pub struct ServeOptions {
     pub dump: bool,
     /// The bearer token every gRPC call must carry (none: no check).
     pub token: Option<String>,
+    /// Serve gRPC over TLS (mutual TLS with a client CA); none: plain HTTP/2.
+    pub tls: Option<ServerTls>,
     /// Serve Prometheus text (`GET /metrics`) here.
     pub metrics: Option<SocketAddr>,
     /// Actor processes on this host (they share its cores with the learner; what
@@ -128,6 +130,7 @@ impl std::fmt::Debug for ServeOptions {
             .field("shm", &self.shm)
             .field("run_id", &self.run_id)
             .field("dump", &self.dump)
+            .field("tls", &self.tls.is_some())
             .finish_non_exhaustive()
     }
 }
@@ -139,6 +142,8 @@ pub struct Ready {
     pub run_id: String,
     /// The gRPC address bound, if any.
     pub grpc: Option<SocketAddr>,
+    /// That gRPC is served over TLS (`grpcs://`).
+    pub tls: bool,
     /// The metrics address bound, if any.
     pub metrics: Option<SocketAddr>,
     /// Shared memory is served.
@@ -432,11 +437,15 @@ impl Service {
         }
         let mut grpc = None;
         if let Some(listen) = opts.listen {
-            let e = GrpcEndpoint::start_with_token(
+            let e = GrpcEndpoint::start_with(
                 hub.clone(),
                 listen,
                 board.clone(),
-                opts.token.as_deref(),
+                GrpcOptions {
+                    token: opts.token.clone(),
+                    tls: opts.tls.clone(),
+                    ..GrpcOptions::default()
+                },
             )
             .map_err(transport_err)?;
             grpc = Some(e.local_addr());
@@ -466,6 +475,7 @@ impl Service {
             ready: Ready {
                 run_id: opts.run_id.clone(),
                 grpc,
+                tls: opts.tls.is_some(),
                 metrics,
                 shm: opts.shm,
             },

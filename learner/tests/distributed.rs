@@ -155,7 +155,10 @@ fn serve_metrics(
                     dir.with_extension("learner.log").display()
                 )
             });
-        if let Some(addr) = line.strip_prefix("listening on grpc://") {
+        if let Some(addr) = line
+            .strip_prefix("listening on grpc://")
+            .or_else(|| line.strip_prefix("listening on grpcs://"))
+        {
             grpc = Some(addr.to_owned());
         }
         if let Some(rest) = line.strip_prefix("metrics on http://") {
@@ -663,24 +666,116 @@ fn a_bearer_token_guards_the_learner() {
     assert_eq!(report["run_finished"], true, "{report}");
     assert!(learner.wait_for(Duration::from_secs(120)).success());
 
-    // Beyond loopback, serve refuses to start without a token.
-    let out = Command::new(LEARNER)
-        .args(["serve", "--listen", "0.0.0.0:0", "--run-dir"])
-        .arg(dir.join("open"))
-        .env_remove("DELAYRL_TOKEN")
+    // Beyond loopback, serve refuses to start without a token, and with a token but
+    // without TLS (the token would cross the network in clear text).
+    for (extra, missing) in [(&[][..], "token"), (&["--token-file", tf][..], "TLS")] {
+        let out = Command::new(LEARNER)
+            .args(["serve", "--listen", "0.0.0.0:0", "--run-dir"])
+            .arg(dir.join("open"))
+            .args(extra)
+            .env_remove("DELAYRL_TOKEN")
+            .output()
+            .expect("serve");
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("--listen") && err.contains(missing), "{err}");
+        assert_eq!(
+            err.trim()
+                .lines()
+                .filter(|l| l.starts_with("error:"))
+                .count(),
+            1,
+            "{err}"
+        );
+    }
+    // An actor does not send its token in clear text beyond loopback: refused at once.
+    let out = Command::new(actor_bin())
+        .args(["--learner", "grpc://192.0.2.1:50051", "--token-file", tf])
         .output()
-        .expect("serve");
+        .expect("actor");
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("--listen") && err.contains("token"), "{err}");
-    assert_eq!(
-        err.trim()
-            .lines()
-            .filter(|l| l.starts_with("error:"))
-            .count(),
-        1,
-        "{err}"
+    assert!(err.contains("only over TLS"), "{err}");
+}
+
+#[test]
+fn a_mutual_tls_run_trains_to_the_end_and_strangers_are_refused() {
+    use delayrl_common::transport::tls::test_pki::pki;
+    let dir = scratch("tls");
+    let files = pki().write(&dir.with_extension("pki")).expect("pki");
+    let stranger = pki().write(&dir.with_extension("pki2")).expect("pki");
+    let token_file = dir.with_extension("token");
+    std::fs::write(&token_file, "tls-token\n").expect("token file");
+    let (tf, ca) = (
+        token_file.to_str().expect("utf-8"),
+        files.ca.to_str().expect("utf-8"),
     );
+    let s = |p: &Path| p.to_str().expect("utf-8").to_owned();
+    let run_id = format!("dist-tls-{}", std::process::id());
+    let (mut learner, addr) = serve(
+        &dir,
+        &run_id,
+        1200,
+        &[
+            "--no-shm",
+            "--token-file",
+            tf,
+            "--tls-cert",
+            &s(&files.server.0),
+            "--tls-key",
+            &s(&files.server.1),
+            "--tls-client-ca",
+            ca,
+        ],
+    );
+    // The server's certificate names 127.0.0.1 (an IP SAN) as well as localhost.
+    let url = format!("grpcs://{addr}");
+    let tls_actor = |id: &str, ca: &str, cert: &Path, key: &Path| {
+        let mut cmd = Command::new(actor_bin());
+        cmd.args(["--learner", &url, "--actor-id", id, "--token-file", tf])
+            .args(["--tls-ca", ca, "--tls-cert", &s(cert), "--tls-key", &s(key)])
+            .args(["--give-up-after", "5"]);
+        cmd
+    };
+    // Another CA's view of the learner: its certificate is not trusted (no retrying).
+    let out = tls_actor(
+        "7",
+        stranger.ca.to_str().expect("utf-8"),
+        &files.client.0,
+        &files.client.1,
+    )
+    .output()
+    .expect("actor");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("TLS") && err.contains("certificate"), "{err}");
+    // A client certificate of another CA: the learner refuses the handshake.
+    let out = tls_actor("8", ca, &stranger.client.0, &stranger.client.1)
+        .output()
+        .expect("actor");
+    assert!(
+        !out.status.success(),
+        "a stranger's certificate was admitted"
+    );
+    // Plain gRPC to the TLS port gets nowhere.
+    let out = Command::new(actor_bin())
+        .args(["--learner", &format!("grpc://{addr}"), "--actor-id", "9"])
+        .args(["--token-file", tf, "--give-up-after", "3"])
+        .output()
+        .expect("actor");
+    assert!(!out.status.success());
+    // The actor with the run's certificates trains to the end.
+    let mut a = Proc(
+        tls_actor("1", ca, &files.client.0, &files.client.1)
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(dir.join("actor-1.log")).expect("log"))
+            .spawn()
+            .expect("actor"),
+    );
+    let report = actor_report(&mut a);
+    assert_eq!(report["run_finished"], true, "{report}");
+    assert!(report["records"].as_u64().expect("records") > 0, "{report}");
+    assert!(learner.wait_for(Duration::from_secs(120)).success());
 }
 
 #[test]

@@ -1,4 +1,5 @@
-//! Where a learner is: `grpc://HOST:PORT` or `shm://RUN_ID`, and what a run id may be.
+//! Where a learner is: `grpc://HOST:PORT`, `grpcs://HOST:PORT` (TLS) or `shm://RUN_ID`,
+//! and what a run id may be.
 
 use std::fmt;
 
@@ -7,8 +8,10 @@ use super::TransportError;
 /// Where a learner is.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum LearnerAddr {
-    /// gRPC at `host:port`.
+    /// gRPC at `host:port`, plain HTTP/2.
     Grpc(String),
+    /// gRPC over TLS at `host:port`.
+    Grpcs(String),
     /// iceoryx2 shared memory of the run with this id (same host, same uid).
     Shm(String),
 }
@@ -17,6 +20,7 @@ impl fmt::Display for LearnerAddr {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             LearnerAddr::Grpc(hp) => write!(f, "grpc://{hp}"),
+            LearnerAddr::Grpcs(hp) => write!(f, "grpcs://{hp}"),
             LearnerAddr::Shm(run) => write!(f, "shm://{run}"),
         }
     }
@@ -30,19 +34,28 @@ impl std::str::FromStr for LearnerAddr {
             addr: s.to_owned(),
             reason: reason.to_owned(),
         };
-        if let Some(rest) = s.strip_prefix("grpc://") {
+        let host_port = |rest: &str, scheme: &str| {
             let (host, port) = rest
                 .rsplit_once(':')
-                .ok_or_else(|| bad("expected grpc://HOST:PORT"))?;
+                .ok_or_else(|| bad(&format!("expected {scheme}://HOST:PORT")))?;
             if host.is_empty() || port.parse::<u16>().is_err() {
-                return Err(bad("expected grpc://HOST:PORT with a port number"));
+                return Err(bad(&format!(
+                    "expected {scheme}://HOST:PORT with a port number"
+                )));
             }
-            Ok(LearnerAddr::Grpc(rest.to_owned()))
+            Ok(rest.to_owned())
+        };
+        if let Some(rest) = s.strip_prefix("grpc://") {
+            Ok(LearnerAddr::Grpc(host_port(rest, "grpc")?))
+        } else if let Some(rest) = s.strip_prefix("grpcs://") {
+            Ok(LearnerAddr::Grpcs(host_port(rest, "grpcs")?))
         } else if let Some(run) = s.strip_prefix("shm://") {
             valid_run_id(run).map_err(|r| bad(&r))?;
             Ok(LearnerAddr::Shm(run.to_owned()))
         } else {
-            Err(bad("expected grpc://HOST:PORT or shm://RUN_ID"))
+            Err(bad(
+                "expected grpc://HOST:PORT, grpcs://HOST:PORT or shm://RUN_ID",
+            ))
         }
     }
 }
@@ -74,6 +87,10 @@ mod tests {
             Ok(LearnerAddr::Grpc("127.0.0.1:50051".into()))
         );
         assert_eq!(
+            "grpcs://learner.lan:443".parse::<LearnerAddr>(),
+            Ok(LearnerAddr::Grpcs("learner.lan:443".into()))
+        );
+        assert_eq!(
             "shm://run-1".parse::<LearnerAddr>(),
             Ok(LearnerAddr::Shm("run-1".into()))
         );
@@ -81,6 +98,8 @@ mod tests {
             "http://x:1",
             "grpc://host",
             "grpc://:5",
+            "grpcs://host",
+            "grpcs://h:port",
             "shm://a b",
             "shm://",
         ] {

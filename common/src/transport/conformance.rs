@@ -1,5 +1,5 @@
 //! The transport conformance suite: every case runs against the in-process, the
-//! shared-memory and the gRPC implementation.
+//! shared-memory and the gRPC implementation, gRPC both plain and over mutual TLS.
 
 use crossbeam_channel::Receiver;
 use std::sync::Arc;
@@ -8,9 +8,10 @@ use std::time::{Duration, Instant};
 
 use delayrl_proto::v1;
 
-use super::grpc::{ActSession, GrpcActor, GrpcEndpoint, LearnerServices};
+use super::grpc::{ActSession, GrpcActor, GrpcEndpoint, GrpcOptions, LearnerServices};
 use super::inproc::InProcEndpoint;
 use super::shm::{ShmActor, ShmEndpoint, ShmLimits};
+use super::tls::test_pki::{TestPki, pki};
 use super::*;
 use crate::delay::Packet;
 use crate::record::{EpisodeKey, StepRecord};
@@ -24,6 +25,14 @@ enum Kind {
     InProc,
     Shm,
     Grpc,
+    /// gRPC over mutual TLS, with certificates made for the test.
+    GrpcTls,
+}
+
+impl Kind {
+    fn grpc(self) -> bool {
+        matches!(self, Kind::Grpc | Kind::GrpcTls)
+    }
 }
 
 struct NoServices;
@@ -98,6 +107,36 @@ fn setup(kind: Kind, queue: usize) -> Setup {
                 Box::new(move |id| Box::new(GrpcActor::connect(&addr, id).expect("grpc actor"))),
             )
         }
+        Kind::GrpcTls => {
+            let pki = pki();
+            let e = GrpcEndpoint::start_with(
+                hub.clone(),
+                "127.0.0.1:0".parse().expect("addr"),
+                Arc::new(NoServices),
+                GrpcOptions {
+                    tls: Some(ServerTls {
+                        identity: pki.server.clone(),
+                        client_ca_pem: Some(pki.ca_pem.clone().into_bytes()),
+                    }),
+                    ..GrpcOptions::default()
+                },
+            )
+            .expect("grpc endpoint");
+            let addr = format!("localhost:{}", e.local_addr().port());
+            let tls = ClientTls {
+                ca_pem: Some(pki.ca_pem.into_bytes()),
+                identity: Some(pki.client),
+            };
+            (
+                Box::new(e),
+                Box::new(move |id| {
+                    Box::new(
+                        GrpcActor::connect_with(&addr, id, Some(&tls), None)
+                            .expect("grpc tls actor"),
+                    )
+                }),
+            )
+        }
     };
     Setup {
         endpoint,
@@ -169,6 +208,7 @@ macro_rules! conformance {
         mod inproc_backend { $( #[test] fn $name() { super::$name(super::Kind::InProc) } )* }
         mod shm_backend { $( #[test] fn $name() { super::$name(super::Kind::Shm) } )* }
         mod grpc_backend { $( #[test] fn $name() { super::$name(super::Kind::Grpc) } )* }
+        mod grpc_tls_backend { $( #[test] fn $name() { super::$name(super::Kind::GrpcTls) } )* }
     };
 }
 
@@ -307,7 +347,7 @@ fn a_refused_batch_is_counted_and_the_learner_goes_on(kind: Kind) {
         if let Err(e) = first {
             assert!(matches!(e, TransportError::Rejected(_)), "{e}");
         }
-        if matches!(kind, Kind::Grpc) {
+        if kind.grpc() {
             // The refusal reaches the sender on its next call.
             let e = (0..200)
                 .find_map(|_| {
@@ -551,12 +591,14 @@ fn connections_beyond_the_limit_are_closed_and_counted() {
     use std::io::Read;
     let s = setup(Kind::InProc, 64);
     let run = s.hub.spec.run_id.clone();
-    let endpoint = GrpcEndpoint::start_limited(
+    let endpoint = GrpcEndpoint::start_with(
         s.hub.clone(),
         "127.0.0.1:0".parse().expect("addr"),
         Arc::new(NoServices),
-        None,
-        2,
+        GrpcOptions {
+            max_connections: 2,
+            ..GrpcOptions::default()
+        },
     )
     .expect("grpc endpoint");
     let addr = endpoint.local_addr().to_string();
@@ -595,4 +637,92 @@ fn connections_beyond_the_limit_are_closed_and_counted() {
         );
         std::thread::sleep(Duration::from_millis(100));
     }
+}
+
+/// A TLS learner with a client CA (`mtls`) or without, for the refusal tests.
+fn tls_learner(pki: &TestPki, mtls: bool) -> (Setup, GrpcEndpoint, String) {
+    let s = setup(Kind::InProc, 64);
+    let e = GrpcEndpoint::start_with(
+        s.hub.clone(),
+        "127.0.0.1:0".parse().expect("addr"),
+        Arc::new(NoServices),
+        GrpcOptions {
+            tls: Some(ServerTls {
+                identity: pki.server.clone(),
+                client_ca_pem: mtls.then(|| pki.ca_pem.clone().into_bytes()),
+            }),
+            token: Some("s3cret".into()),
+            ..GrpcOptions::default()
+        },
+    )
+    .expect("tls endpoint");
+    let addr = format!("localhost:{}", e.local_addr().port());
+    (s, e, addr)
+}
+
+#[test]
+fn a_client_that_does_not_trust_the_learners_certificate_is_refused() {
+    let pki = pki();
+    let other = self::pki();
+    let (s, _e, addr) = tls_learner(&pki, false);
+    let run = s.hub.spec.run_id.clone();
+    // The right CA and token: records arrive.
+    let good = ClientTls {
+        ca_pem: Some(pki.ca_pem.clone().into_bytes()),
+        identity: None,
+    };
+    let mut link = GrpcActor::connect_with(&addr, 1, Some(&good), Some("s3cret")).expect("good");
+    link.send(&batch(&run, 1, 0, 3)).expect("send");
+    recv_n(&s.rx, 1);
+    // Another CA: the handshake fails on the client, as a TLS error (not retried).
+    let wrong = ClientTls {
+        ca_pem: Some(other.ca_pem.into_bytes()),
+        identity: None,
+    };
+    let e = GrpcActor::connect_with(&addr, 2, Some(&wrong), Some("s3cret")).expect_err("wrong CA");
+    assert!(matches!(e, TransportError::Tls { .. }), "{e}");
+    assert!(e.to_string().contains("certificate"), "{e}");
+    // Plain HTTP/2 to a TLS learner gets nowhere either.
+    assert!(GrpcActor::connect(&addr, 3).is_err());
+    // The right CA without the token: refused by the token check, over TLS.
+    let e = GrpcActor::connect_with(&addr, 4, Some(&good), None).expect_err("no token");
+    assert!(matches!(e, TransportError::Rejected(_)), "{e}");
+    assert!(s.rx.try_recv().is_err(), "nothing else arrived");
+}
+
+#[test]
+fn mutual_tls_refuses_a_client_without_a_certificate_of_its_ca() {
+    let pki = pki();
+    let other = self::pki();
+    let (s, _e, addr) = tls_learner(&pki, true);
+    let run = s.hub.spec.run_id.clone();
+    let ca = Some(pki.ca_pem.clone().into_bytes());
+    for (what, identity) in [
+        ("no client certificate", None),
+        ("a certificate of another CA", Some(other.client)),
+    ] {
+        let tls = ClientTls {
+            ca_pem: ca.clone(),
+            identity,
+        };
+        let refused = GrpcActor::connect_with(&addr, 1, Some(&tls), Some("s3cret"))
+            .and_then(|mut l| l.send(&batch(&run, 1, 0, 1)));
+        assert!(refused.is_err(), "{what}: connected");
+    }
+    assert!(s.rx.try_recv().is_err(), "no record arrived");
+    let tls = ClientTls {
+        ca_pem: ca,
+        identity: Some(pki.client),
+    };
+    let mut link = GrpcActor::connect_with(&addr, 1, Some(&tls), Some("s3cret")).expect("mtls");
+    link.send(&batch(&run, 1, 0, 2)).expect("send");
+    recv_n(&s.rx, 1);
+}
+
+#[test]
+fn a_token_is_not_sent_in_clear_text_beyond_loopback() {
+    // Refused before any connection is tried (nothing listens there).
+    let e = GrpcActor::connect_with("192.0.2.1:50051", 1, None, Some("s3cret"))
+        .expect_err("clear-text token");
+    assert!(e.to_string().contains("only over TLS"), "{e}");
 }

@@ -485,6 +485,46 @@ impl tonic::transport::server::Connected for Counted {
     }
 }
 
+/// How a learner's gRPC server admits clients.
+#[derive(Debug, Clone)]
+pub struct GrpcOptions {
+    /// The bearer token every call must carry (none: no check).
+    pub token: Option<String>,
+    /// TLS (and, with a client CA, mutual TLS); none: plain HTTP/2.
+    pub tls: Option<super::ServerTls>,
+    /// Connections served at once; one more is closed as it comes, counted in
+    /// `Counters::refused_connections`.
+    pub max_connections: usize,
+}
+
+impl Default for GrpcOptions {
+    fn default() -> Self {
+        Self {
+            token: None,
+            tls: None,
+            max_connections: MAX_CONNECTIONS,
+        }
+    }
+}
+
+/// The rustls server configuration of `tls`.
+fn server_tls(tls: &super::ServerTls) -> tonic::transport::ServerTlsConfig {
+    let id = &tls.identity;
+    let mut cfg = tonic::transport::ServerTlsConfig::new()
+        .identity(tonic::transport::Identity::from_pem(
+            &id.cert_pem,
+            &id.key_pem,
+        ))
+        // A peer that opens a connection and never finishes its handshake is dropped.
+        .timeout(Duration::from_secs(10));
+    if let Some(ca) = &tls.client_ca_pem {
+        cfg = cfg
+            .client_ca_root(tonic::transport::Certificate::from_pem(ca))
+            .client_auth_optional(false);
+    }
+    cfg
+}
+
 impl GrpcEndpoint {
     /// Binds `listen` (port 0: any free port) and serves until dropped, to anyone.
     pub fn start(
@@ -492,7 +532,7 @@ impl GrpcEndpoint {
         listen: SocketAddr,
         services: Arc<dyn LearnerServices>,
     ) -> Result<Self, TransportError> {
-        Self::start_with_token(hub, listen, services, None)
+        Self::start_with(hub, listen, services, GrpcOptions::default())
     }
 
     /// As [`GrpcEndpoint::start`]; with a token, every call must carry
@@ -503,19 +543,23 @@ impl GrpcEndpoint {
         services: Arc<dyn LearnerServices>,
         token: Option<&str>,
     ) -> Result<Self, TransportError> {
-        Self::start_limited(hub, listen, services, token, MAX_CONNECTIONS)
+        let opts = GrpcOptions {
+            token: token.map(str::to_owned),
+            ..GrpcOptions::default()
+        };
+        Self::start_with(hub, listen, services, opts)
     }
 
-    /// As [`GrpcEndpoint::start_with_token`], serving at most `max_connections`
-    /// connections at once: one more is closed as it comes, counted in
-    /// `Counters::refused_connections`.
-    pub fn start_limited(
+    /// As [`GrpcEndpoint::start`], admitting clients as `opts` says: token, TLS,
+    /// connection limit.
+    pub fn start_with(
         hub: Hub,
         listen: SocketAddr,
         services: Arc<dyn LearnerServices>,
-        token: Option<&str>,
-        max_connections: usize,
+        opts: GrpcOptions,
     ) -> Result<Self, TransportError> {
+        let max_connections = opts.max_connections;
+        let tls = opts.tls.as_ref().map(server_tls);
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
             .thread_name("grpc")
@@ -572,14 +616,21 @@ impl GrpcEndpoint {
         .max_encoding_message_size(MAX_SNAPSHOT_BYTES);
         let service = tonic::service::interceptor::InterceptedService::new(
             service,
-            RequireToken(token.map(Arc::from)),
+            RequireToken(opts.token.as_deref().map(Arc::from)),
         );
+        let mut builder = tonic::transport::Server::builder();
+        if let Some(tls) = tls {
+            builder = builder.tls_config(tls).map_err(|e| TransportError::Tls {
+                addr: listen.to_string(),
+                reason: error_chain(&e),
+            })?;
+        }
         let stop = CancellationToken::new();
         let token = stop.clone();
         let server = runtime.spawn(async move {
             // Windows larger than HTTP/2's 64 KiB default: a batch of a few hundred
             // records is tens of KiB, and a snapshot hundreds.
-            let result = tonic::transport::Server::builder()
+            let result = builder
                 .initial_stream_window_size(Some(4 << 20))
                 .initial_connection_window_size(Some(16 << 20))
                 .tcp_nodelay(true)
@@ -644,24 +695,77 @@ pub struct GrpcActor {
 
 /// A client channel to `host:port` (plain HTTP/2).
 pub async fn channel(host_port: &str) -> Result<tonic::transport::Channel, TransportError> {
+    channel_with(host_port, None).await
+}
+
+/// An error and its sources, one line.
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut source = e.source();
+    while let Some(s) = source {
+        let more = s.to_string();
+        if !text.contains(&more) {
+            text.push_str(": ");
+            text.push_str(&more);
+        }
+        source = s.source();
+    }
+    text
+}
+
+/// A client channel to `host:port`: over TLS (`grpcs://`) when `tls` is given, trusting
+/// its CA (or the system's roots) and showing its client certificate, if any. A
+/// certificate the client does not trust is a [`TransportError::Tls`] (retrying will
+/// not help); anything else that keeps it from connecting is `Unreachable`.
+pub async fn channel_with(
+    host_port: &str,
+    tls: Option<&super::ClientTls>,
+) -> Result<tonic::transport::Channel, TransportError> {
+    let shown = format!(
+        "{}://{host_port}",
+        if tls.is_some() { "grpcs" } else { "grpc" }
+    );
     let unreachable = |reason: String| TransportError::Unreachable {
-        addr: format!("grpc://{host_port}"),
+        addr: shown.clone(),
         reason,
     };
-    tonic::transport::Endpoint::from_shared(format!("http://{host_port}"))
+    let scheme = if tls.is_some() { "https" } else { "http" };
+    let mut endpoint = tonic::transport::Endpoint::from_shared(format!("{scheme}://{host_port}"))
         .map_err(|e| unreachable(e.to_string()))?
         .connect_timeout(Duration::from_secs(3))
         .initial_stream_window_size(Some(4 << 20))
         .initial_connection_window_size(Some(16 << 20))
-        .tcp_nodelay(true)
-        .connect()
-        .await
-        .map_err(|e| {
-            unreachable(format!(
-                "{e}: {}",
-                std::error::Error::source(&e).map_or(String::new(), |s| s.to_string())
-            ))
-        })
+        .tcp_nodelay(true);
+    if let Some(tls) = tls {
+        let mut cfg = tonic::transport::ClientTlsConfig::new()
+            .domain_name(super::tls::host_of(host_port).to_owned())
+            .assume_http2(true);
+        cfg = match &tls.ca_pem {
+            Some(ca) => cfg.ca_certificate(tonic::transport::Certificate::from_pem(ca)),
+            None => cfg.with_native_roots(),
+        };
+        if let Some(id) = &tls.identity {
+            cfg = cfg.identity(tonic::transport::Identity::from_pem(
+                &id.cert_pem,
+                &id.key_pem,
+            ));
+        }
+        endpoint = endpoint.tls_config(cfg).map_err(|e| TransportError::Tls {
+            addr: shown.clone(),
+            reason: error_chain(&e),
+        })?;
+    }
+    endpoint.connect().await.map_err(|e| {
+        let reason = error_chain(&e);
+        if reason.contains("certificate") {
+            TransportError::Tls {
+                addr: shown.clone(),
+                reason,
+            }
+        } else {
+            unreachable(reason)
+        }
+    })
 }
 
 fn status_error(s: &Status) -> TransportError {
@@ -676,15 +780,34 @@ fn status_error(s: &Status) -> TransportError {
 impl GrpcActor {
     /// Opens the record and policy streams to the learner at `host_port`.
     pub fn connect(host_port: &str, actor_id: u32) -> Result<Self, TransportError> {
-        Self::connect_with_token(host_port, actor_id, None)
+        Self::connect_with(host_port, actor_id, None, None)
     }
 
     /// As [`GrpcActor::connect`], sending `authorization: Bearer <token>`.
     pub fn connect_with_token(
         host_port: &str,
-        _actor_id: u32,
+        actor_id: u32,
         token: Option<&str>,
     ) -> Result<Self, TransportError> {
+        Self::connect_with(host_port, actor_id, None, token)
+    }
+
+    /// As [`GrpcActor::connect`], over TLS when `tls` is given, sending the bearer
+    /// `token` if any. A token goes only over TLS or to loopback: to any other host in
+    /// clear text it is refused here, before anything is sent.
+    pub fn connect_with(
+        host_port: &str,
+        _actor_id: u32,
+        tls: Option<&super::ClientTls>,
+        token: Option<&str>,
+    ) -> Result<Self, TransportError> {
+        if token.is_some() && !super::tls::token_allowed(host_port, tls.is_some()) {
+            return Err(TransportError::Address {
+                addr: format!("grpc://{host_port}"),
+                reason: "a bearer token is sent only over TLS (grpcs://) or to a loopback address"
+                    .into(),
+            });
+        }
         let auth = SendToken(token.map(bearer).transpose()?);
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
@@ -699,7 +822,7 @@ impl GrpcActor {
         let failure = Arc::new(Mutex::new(None));
         let (ptx, policies) = watch::channel(None);
         let runtime_acks = runtime.block_on(async {
-            let ch = channel(host_port).await?;
+            let ch = channel_with(host_port, tls).await?;
             let mut client = LearnerClient::with_interceptor(ch, auth)
                 .max_decoding_message_size(MAX_SNAPSHOT_BYTES)
                 .max_encoding_message_size(MAX_SNAPSHOT_BYTES);
