@@ -462,6 +462,217 @@ impl Replay {
     }
 }
 
+/// What is wrong with a replay file.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayFileError {
+    /// Reading or writing it failed.
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    /// It is not a replay file, or is cut short.
+    #[error("not a delayrl replay file (or cut short): {0}")]
+    Format(String),
+    /// Its buffer holds steps of another width than this run's.
+    #[error(
+        "it holds a buffer of {file:?} (capacity, obs, action) where this run has {run:?}: not this run's replay"
+    )]
+    Shape {
+        /// (capacity, obs_dim, action_dim) in the file.
+        file: (u64, u64, u64),
+        /// The same of this run.
+        run: (u64, u64, u64),
+    },
+}
+
+/// The first bytes of a replay file (`replay.bin` in a checkpoint).
+const REPLAY_MAGIC: &[u8; 8] = b"DRLRPL01";
+
+fn put_u64s(w: &mut impl std::io::Write, xs: &[u64]) -> std::io::Result<()> {
+    for chunk in xs.chunks(8192) {
+        let bytes: Vec<u8> = chunk.iter().flat_map(|x| x.to_le_bytes()).collect();
+        w.write_all(&bytes)?;
+    }
+    Ok(())
+}
+
+fn put_f32s(w: &mut impl std::io::Write, xs: &[f32]) -> std::io::Result<()> {
+    for chunk in xs.chunks(16384) {
+        let bytes: Vec<u8> = chunk.iter().flat_map(|x| x.to_le_bytes()).collect();
+        w.write_all(&bytes)?;
+    }
+    Ok(())
+}
+
+/// Reads `N`-byte little-endian items into `out` (its length says how many).
+fn take<const N: usize, T>(
+    r: &mut impl std::io::Read,
+    out: &mut [T],
+    from: fn([u8; N]) -> T,
+) -> Result<(), ReplayFileError> {
+    let mut buf = vec![0u8; 8192 * N];
+    for chunk in out.chunks_mut(8192) {
+        let bytes = &mut buf[..chunk.len() * N];
+        r.read_exact(bytes)
+            .map_err(|e| ReplayFileError::Format(e.to_string()))?;
+        for (x, b) in chunk.iter_mut().zip(bytes.chunks_exact(N)) {
+            let mut a = [0u8; N];
+            a.copy_from_slice(b);
+            *x = from(a);
+        }
+    }
+    Ok(())
+}
+
+impl Replay {
+    /// Writes the buffer (its shape, the stored slots, the open episodes' tails) so
+    /// that [`Replay::read_from`] restores it exactly: what it samples next is what
+    /// this one would have sampled.
+    pub fn write_to(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
+        let (n, d, a) = (self.len(), self.cfg.obs_dim, self.cfg.action_dim);
+        w.write_all(REPLAY_MAGIC)?;
+        let mut tails: Vec<(EpisodeKey, u64)> = self.tails.iter().map(|(k, s)| (*k, *s)).collect();
+        tails.sort();
+        put_u64s(
+            w,
+            &[
+                self.cfg.capacity as u64,
+                d as u64,
+                a as u64,
+                self.inserted,
+                tails.len() as u64,
+            ],
+        )?;
+        put_f32s(w, &self.obs[..n * d])?;
+        put_f32s(w, &self.action[..n * a])?;
+        put_f32s(w, &self.reward[..n])?;
+        let delays: Vec<u8> = self.delay[..n]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        w.write_all(&delays)?;
+        w.write_all(&self.flags[..n])?;
+        for links in [&self.seq, &self.prev, &self.next, &self.first] {
+            put_u64s(w, &links[..n])?;
+        }
+        for (k, seq) in tails {
+            put_u64s(
+                w,
+                &[
+                    u64::from(k.actor_id),
+                    u64::from(k.env_id),
+                    k.episode_id,
+                    seq,
+                ],
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Replaces the contents with a buffer [`Replay::write_to`] wrote; the shapes must
+    /// agree. On an error the buffer is left empty.
+    pub fn read_from(&mut self, r: &mut impl std::io::Read) -> Result<(), ReplayFileError> {
+        self.forget_all();
+        let read = self.read_inner(r);
+        if read.is_err() {
+            self.forget_all();
+        }
+        read
+    }
+
+    /// Empties the buffer (every slot dead, no open episode).
+    fn forget_all(&mut self) {
+        self.inserted = 0;
+        self.tails.clear();
+        self.seq.fill(NONE);
+    }
+
+    fn read_inner(&mut self, r: &mut impl std::io::Read) -> Result<(), ReplayFileError> {
+        let mut magic = [0u8; 8];
+        r.read_exact(&mut magic)
+            .map_err(|e| ReplayFileError::Format(e.to_string()))?;
+        if &magic != REPLAY_MAGIC {
+            return Err(ReplayFileError::Format("wrong magic bytes".into()));
+        }
+        let mut head = [0u64; 5];
+        take(r, &mut head, u64::from_le_bytes)?;
+        let [capacity, d, a, inserted, tails] = head;
+        let run = (
+            self.cfg.capacity as u64,
+            self.cfg.obs_dim as u64,
+            self.cfg.action_dim as u64,
+        );
+        // A buffer of another capacity (a run resumed with another budget, which its
+        // buffer follows) is laid out again: every slot goes where its sequence number
+        // puts it in this one, and a smaller one keeps the newest steps.
+        if (d, a) != (run.1, run.2) || capacity == 0 {
+            return Err(ReplayFileError::Shape {
+                file: (capacity, d, a),
+                run,
+            });
+        }
+        let n = inserted.min(capacity) as usize;
+        if tails > n as u64 {
+            return Err(ReplayFileError::Format(format!(
+                "{tails} open episodes in a buffer of {n} steps"
+            )));
+        }
+        let (d, a) = (d as usize, a as usize);
+        let mut obs = vec![0f32; n * d];
+        let mut action = vec![0f32; n * a];
+        let mut reward = vec![0f32; n];
+        let mut delay = vec![0u16; n];
+        let mut flags = vec![0u8; n];
+        let mut links = [vec![0u64; n], vec![0u64; n], vec![0u64; n], vec![0u64; n]];
+        take(r, &mut obs, f32::from_le_bytes)?;
+        take(r, &mut action, f32::from_le_bytes)?;
+        take(r, &mut reward, f32::from_le_bytes)?;
+        take(r, &mut delay, u16::from_le_bytes)?;
+        take(r, &mut flags, u8::from_le_bytes)?;
+        for l in &mut links {
+            take(r, l, u64::from_le_bytes)?;
+        }
+        let [seq, prev, next, first] = links;
+        let oldest_kept = inserted.saturating_sub(run.0);
+        for i in 0..n {
+            if seq[i] == NONE || seq[i] < oldest_kept {
+                continue;
+            }
+            if seq[i] >= inserted || (seq[i] % capacity) as usize != i {
+                return Err(ReplayFileError::Format(format!(
+                    "slot {i} holds step {} of {inserted}",
+                    seq[i]
+                )));
+            }
+            let j = self.slot(seq[i]);
+            self.obs[j * d..(j + 1) * d].copy_from_slice(&obs[i * d..(i + 1) * d]);
+            self.action[j * a..(j + 1) * a].copy_from_slice(&action[i * a..(i + 1) * a]);
+            self.reward[j] = reward[i];
+            self.delay[j] = delay[i];
+            self.flags[j] = flags[i];
+            self.seq[j] = seq[i];
+            self.prev[j] = prev[i];
+            self.next[j] = next[i];
+            self.first[j] = first[i];
+        }
+        for _ in 0..tails {
+            let mut t = [0u64; 4];
+            take(r, &mut t, u64::from_le_bytes)?;
+            let key = EpisodeKey {
+                actor_id: u32::try_from(t[0])
+                    .map_err(|e| ReplayFileError::Format(e.to_string()))?,
+                env_id: u32::try_from(t[1]).map_err(|e| ReplayFileError::Format(e.to_string()))?,
+                episode_id: t[2],
+            };
+            self.tails.insert(key, t[3]);
+        }
+        let mut rest = [0u8; 1];
+        if r.read(&mut rest)? != 0 {
+            return Err(ReplayFileError::Format("bytes after the end".into()));
+        }
+        self.inserted = inserted;
+        Ok(())
+    }
+}
+
 /// Lengths of a batch's vectors, to roll back a half-built row.
 #[derive(Debug, Clone, Copy)]
 struct Lengths([usize; 8]);
@@ -660,6 +871,63 @@ mod tests {
         }
         assert_eq!(r.len(), 25);
         assert!(checked >= 64 * 15, "sampled {checked} rows");
+    }
+
+    #[test]
+    fn a_written_buffer_reads_back_and_samples_the_same() {
+        let mut a = Replay::new(cfg(10, 1, 0, StartPolicy::RepeatFirst));
+        for s in episode(1, 7, 1).into_iter().chain(episode(2, 9, 2)) {
+            a.insert(&s);
+        }
+        // An open episode: its tail must survive so its next step links on.
+        for s in episode(3, 5, 0).into_iter().take(3) {
+            a.insert(&s);
+        }
+        let mut file = Vec::new();
+        a.write_to(&mut file).expect("write");
+        let mut b = Replay::new(cfg(10, 1, 0, StartPolicy::RepeatFirst));
+        b.read_from(&mut file.as_slice()).expect("read");
+        assert_eq!(b.inserted(), a.inserted());
+        let next = episode(3, 5, 0)[3].clone();
+        a.insert(&next);
+        b.insert(&next);
+        for seq in 0..a.inserted() {
+            assert_eq!(a.row(seq), b.row(seq), "row {seq}");
+        }
+        let (mut ra, mut rb) = (
+            rand_pcg::Pcg64::seed_from_u64(3),
+            rand_pcg::Pcg64::seed_from_u64(3),
+        );
+        assert_eq!(a.sample(4, &mut ra), b.sample(4, &mut rb));
+        // Into a larger buffer (a continued run's): the live slots move, the same
+        // rows come out.
+        let mut big = Replay::new(cfg(25, 1, 0, StartPolicy::RepeatFirst));
+        let mut small = Replay::new(cfg(10, 1, 0, StartPolicy::RepeatFirst));
+        small.read_from(&mut file.as_slice()).expect("read");
+        big.read_from(&mut file.as_slice()).expect("read larger");
+        for seq in 0..small.inserted() {
+            assert_eq!(big.row(seq), small.row(seq), "row {seq}");
+        }
+        // A smaller one keeps the newest steps.
+        let mut tiny = Replay::new(cfg(4, 1, 0, StartPolicy::RepeatFirst));
+        tiny.read_from(&mut file.as_slice()).expect("read smaller");
+        assert_eq!(tiny.len(), 4);
+        let newest = small.inserted() - 2;
+        assert!(small.row(newest).is_some());
+        assert_eq!(tiny.row(newest), small.row(newest));
+        assert!(tiny.row(newest - 4).is_none(), "older steps are gone");
+        // Another width, a cut file, junk: refused, and the buffer is left empty.
+        let mut c = Replay::new(ReplayConfig {
+            obs_dim: 2,
+            ..cfg(10, 1, 0, StartPolicy::RepeatFirst)
+        });
+        let e = c.read_from(&mut file.as_slice()).expect_err("shape");
+        assert!(e.to_string().contains("not this run's replay"), "{e}");
+        assert!(c.is_empty());
+        let e = b.read_from(&mut &file[..file.len() - 3]).expect_err("cut");
+        assert!(e.to_string().contains("cut short"), "{e}");
+        assert!(b.is_empty());
+        assert!(b.read_from(&mut &b"not a replay"[..]).is_err());
     }
 
     #[test]

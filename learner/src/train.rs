@@ -201,6 +201,24 @@ pub struct RunState {
     /// resumed service numbers its versions on from it.
     #[serde(default)]
     pub policy_version: u64,
+    /// The trainer's own state (with `replay.bin` beside it); none in checkpoints
+    /// written before the replay was kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trainer: Option<TrainerState>,
+}
+
+/// What a trainer needs beyond the agent and the replay buffer to go on as if it had
+/// not stopped.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainerState {
+    /// The replay sampler's (and warm-up actions') generator.
+    pub rng: rand_pcg::Pcg64,
+    /// The last training returns (what `train_return` averages).
+    pub train_returns: Vec<f64>,
+    /// The env step the warm-up ends at.
+    pub warmup_end: u64,
+    /// The rate limiter: updates at its start, and the step learning started from.
+    pub limiter: (u64, u64),
 }
 
 /// How a run is driven.
@@ -289,10 +307,22 @@ pub fn latest_checkpoint(run_dir: &Path) -> Result<PathBuf, TrainError> {
     Ok(run_dir.join("checkpoints").join(name.trim()))
 }
 
+#[cfg(test)]
 pub(crate) fn save_checkpoint(
     run_dir: &Path,
     agent: &Agent,
     state: &RunState,
+) -> Result<PathBuf, TrainError> {
+    save_checkpoint_with(run_dir, agent, state, &mut |_| Ok(()))
+}
+
+/// As [`save_checkpoint`], `extra` writing more files into the checkpoint folder (they
+/// are checksummed with the rest).
+pub(crate) fn save_checkpoint_with(
+    run_dir: &Path,
+    agent: &Agent,
+    state: &RunState,
+    extra: &mut dyn FnMut(&Path) -> Result<(), TrainError>,
 ) -> Result<PathBuf, TrainError> {
     let root = run_dir.join("checkpoints");
     fs::create_dir_all(&root).map_err(io_err(&root))?;
@@ -309,6 +339,7 @@ pub(crate) fn save_checkpoint(
     })?;
     let json = serde_json::to_string_pretty(state).expect("invariant: state serialises");
     fs::write(tmp.join("state.json"), json).map_err(io_err(&tmp))?;
+    extra(&tmp)?;
     write_checksums(&tmp)?;
     if dir.exists() {
         fs::remove_dir_all(&dir).map_err(io_err(&dir))?;
@@ -397,6 +428,15 @@ fn remove_events(run_dir: &Path) -> Result<(), TrainError> {
 
 /// Loads the run's latest checkpoint into `agent`; returns its counters.
 pub fn load_checkpoint(run_dir: &Path, agent: &mut Agent) -> Result<RunState, TrainError> {
+    load_checkpoint_from(run_dir, agent).map(|(state, _)| state)
+}
+
+/// As [`load_checkpoint`], also saying which checkpoint folder was used (the newest
+/// good one), so the rest of its files are read from the same one.
+pub fn load_checkpoint_from(
+    run_dir: &Path,
+    agent: &mut Agent,
+) -> Result<(RunState, PathBuf), TrainError> {
     let latest = latest_checkpoint(run_dir)?;
     // The newest first; a torn or corrupted one falls back to the one before.
     let mut candidates = vec![latest.clone()];
@@ -418,7 +458,7 @@ pub fn load_checkpoint(run_dir: &Path, agent: &mut Agent) -> Result<RunState, Tr
                         failures.join("; ")
                     );
                 }
-                return Ok(state);
+                return Ok((state, dir));
             }
             Err(e) => failures.push(e.to_string()),
         }
@@ -542,16 +582,47 @@ pub fn train(
     let mut t = Trainer::open(cfg, run_dir, opts, 0)?;
     let cfg = t.config().clone();
     let num_envs = cfg.run.num_envs as usize;
-    // Env seeds of a resumed run move on, so it does not replay the same episodes.
-    let env_seed = seed::derive(cfg.run.seed, Stream::ResumedEnvs(t.state().env_steps));
-    let mut actor = Actor::new(
-        0,
-        &cfg.env,
-        num_envs,
-        env_seed,
-        cfg.history_len(),
-        cfg.window_len(),
-    )?;
+    let build = |seed: u64| {
+        Actor::new(
+            0,
+            &cfg.env,
+            num_envs,
+            seed,
+            cfg.history_len(),
+            cfg.window_len(),
+        )
+    };
+    let (actor, log) = match t.take_resumed_actor() {
+        // The checkpoint's actor log rebuilds the actor as it was, and the reconciler
+        // with it: the run goes on as if it had not stopped.
+        Some(log) if log.num_envs == num_envs => {
+            let started = Instant::now();
+            let mut actor = build(log.seed)?;
+            for (actions, version) in log.steps() {
+                let out = actor.step(actions, version)?;
+                t.refeed(out.records);
+            }
+            tracing::info!(
+                steps = log.versions.len(),
+                seconds = started.elapsed().as_secs_f64(),
+                "actor rebuilt from the checkpoint's log"
+            );
+            (actor, log)
+        }
+        other => {
+            if other.is_some() {
+                tracing::warn!("run.num_envs changed: the envs start new episodes");
+            }
+            // Env seeds of a run resumed without a log move on, so it does not replay
+            // the same episodes.
+            let seed = seed::derive(cfg.run.seed, Stream::ResumedEnvs(t.state().env_steps));
+            let actor = build(seed)?;
+            let log = crate::trainer::ActorLog::new(seed, num_envs, actor.action_dim());
+            (actor, log)
+        }
+    };
+    let mut actor = actor;
+    t.keep_actor_log(log);
     let (obs_dim, action_dim) = (actor.obs_dim(), actor.action_dim());
     tracing::info!(
         env = %cfg.env.id, delay = %cfg.env.delay, method = %cfg.agent.method, algo = %cfg.agent.algo,
@@ -566,7 +637,9 @@ pub fn train(
         } else {
             t.agent_mut().act(&actor.inputs(), false)
         };
-        let out = actor.step(&actions, t.agent().version())?;
+        let version = t.agent().version();
+        t.log_actions(&actions, version);
+        let out = actor.step(&actions, version)?;
         t.ingest(out.records, &mut |_| Ok(()))?;
         for e in &out.finished {
             t.episode_finished(e.ret);
@@ -620,6 +693,11 @@ impl RunLog {
     ) -> Result<Self, TrainError> {
         let metrics_path = run_dir.join("metrics.csv");
         let append = opts.resume && metrics_path.exists();
+        if append {
+            // Rows written after the checkpoint resumed from (a run killed between its
+            // evaluation and its next checkpoint) are done again: drop them.
+            keep_rows_up_to(&metrics_path, state.env_steps)?;
+        }
         let mut metrics = fs::OpenOptions::new()
             .create(true)
             .write(true)
@@ -750,6 +828,30 @@ impl RunLog {
         }
         (self.rows, self.start.elapsed().as_secs_f64())
     }
+}
+
+/// Rewrites `metrics.csv` keeping its header and the rows of steps up to `env_steps`.
+fn keep_rows_up_to(path: &Path, env_steps: u64) -> Result<(), TrainError> {
+    let text = fs::read_to_string(path).map_err(io_err(path))?;
+    let kept: Vec<&str> = text
+        .lines()
+        .enumerate()
+        .filter(|(i, line)| {
+            *i == 0
+                || line
+                    .split(',')
+                    .next()
+                    .and_then(|step| step.parse::<u64>().ok())
+                    .is_some_and(|step| step <= env_steps)
+        })
+        .map(|(_, line)| line)
+        .collect();
+    if kept.len() == text.lines().count() {
+        return Ok(());
+    }
+    let tmp = path.with_extension("csv.tmp");
+    fs::write(&tmp, kept.join("\n") + "\n").map_err(io_err(&tmp))?;
+    fs::rename(&tmp, path).map_err(io_err(path))
 }
 
 fn progress_bar(total: u64, at: u64) -> indicatif::ProgressBar {

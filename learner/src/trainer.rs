@@ -29,9 +29,123 @@ use crate::reconcile::{ReconcileStats, ReconciledStep, Reconciler};
 use crate::replay::{Batch, Replay};
 use crate::snapshot::{SnapshotMeta, snapshot};
 use crate::train::{
-    RunLog, RunState, TrainError, TrainOptions, TrainSummary, build_agent, load_checkpoint,
-    save_checkpoint,
+    RunLog, RunState, TrainError, TrainOptions, TrainSummary, TrainerState, build_agent,
+    load_checkpoint_from, save_checkpoint_with,
 };
+
+/// The replay buffer's file in a checkpoint folder.
+pub const REPLAY_FILE: &str = "replay.bin";
+/// The one-process run's actor log in a checkpoint folder.
+pub const ACTOR_LOG_FILE: &str = "actor_log.bin";
+
+/// A one-process run's actor as a log that rebuilds it: the seed it was built with and
+/// every action it was given, with the policy version stamped on its records. An actor
+/// built with that seed and given the same actions is the same actor — envs, wrappers,
+/// delay processes, agent memories and episode ids are deterministic under the seed and
+/// the actions — and sends the same records, which rebuild what the reconciler held.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActorLog {
+    /// The seed the actor was built with.
+    pub seed: u64,
+    /// Envs (M).
+    pub num_envs: usize,
+    /// Action width.
+    pub action_dim: usize,
+    /// The policy version of every step.
+    pub versions: Vec<u64>,
+    /// The actions of every step (`num_envs × action_dim` each), in order.
+    pub actions: Vec<f64>,
+}
+
+const ACTOR_LOG_MAGIC: &[u8; 8] = b"DRLACT01";
+
+impl ActorLog {
+    /// An empty log of an actor built with `seed`.
+    pub fn new(seed: u64, num_envs: usize, action_dim: usize) -> Self {
+        Self {
+            seed,
+            num_envs,
+            action_dim,
+            versions: Vec::new(),
+            actions: Vec::new(),
+        }
+    }
+
+    /// Notes one step's actions.
+    pub fn push(&mut self, actions: &[f64], version: u64) {
+        debug_assert_eq!(actions.len(), self.num_envs * self.action_dim);
+        self.versions.push(version);
+        self.actions.extend_from_slice(actions);
+    }
+
+    /// The logged steps: (actions, version).
+    pub fn steps(&self) -> impl Iterator<Item = (&[f64], u64)> {
+        let width = (self.num_envs * self.action_dim).max(1);
+        self.actions
+            .chunks(width)
+            .zip(self.versions.iter().copied())
+    }
+
+    /// Writes the log.
+    pub fn write_to(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
+        w.write_all(ACTOR_LOG_MAGIC)?;
+        for v in [
+            self.seed,
+            self.num_envs as u64,
+            self.action_dim as u64,
+            self.versions.len() as u64,
+        ] {
+            w.write_all(&v.to_le_bytes())?;
+        }
+        for chunk in self.versions.chunks(8192) {
+            let bytes: Vec<u8> = chunk.iter().flat_map(|x| x.to_le_bytes()).collect();
+            w.write_all(&bytes)?;
+        }
+        for chunk in self.actions.chunks(8192) {
+            let bytes: Vec<u8> = chunk.iter().flat_map(|x| x.to_le_bytes()).collect();
+            w.write_all(&bytes)?;
+        }
+        Ok(())
+    }
+
+    /// Reads a log [`ActorLog::write_to`] wrote.
+    pub fn read_from(bytes: &[u8]) -> Result<Self, String> {
+        let word = |i: usize| -> Result<u64, String> {
+            bytes
+                .get(8 + 8 * i..16 + 8 * i)
+                .map(|b| u64::from_le_bytes(b.try_into().expect("invariant: 8 bytes")))
+                .ok_or_else(|| "cut short".to_owned())
+        };
+        if bytes.get(..8) != Some(&ACTOR_LOG_MAGIC[..]) {
+            return Err("not an actor log (wrong magic bytes)".into());
+        }
+        let (seed, m, a, steps) = (word(0)?, word(1)?, word(2)?, word(3)?);
+        let width = m.checked_mul(a).ok_or("impossible shape")?;
+        let want = steps
+            .checked_mul(8)
+            .and_then(|v| steps.checked_mul(width)?.checked_mul(8)?.checked_add(v))
+            .and_then(|body| body.checked_add(40))
+            .ok_or("impossible length")?;
+        if bytes.len() as u64 != want {
+            return Err(format!("{} bytes where {want} were expected", bytes.len()));
+        }
+        let body = &bytes[40..];
+        let (versions, actions) = body.split_at(8 * steps as usize);
+        Ok(Self {
+            seed,
+            num_envs: m as usize,
+            action_dim: a as usize,
+            versions: versions
+                .chunks_exact(8)
+                .map(|b| u64::from_le_bytes(b.try_into().expect("invariant: 8 bytes")))
+                .collect(),
+            actions: actions
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().expect("invariant: 8 bytes")))
+                .collect(),
+        })
+    }
+}
 
 /// The update rate rule: `ratio` updates per env step inserted after `learning_from`
 /// (the end of the warm-up, or the step a resumed run started at), on top of the
@@ -65,6 +179,12 @@ impl RateLimiter {
             updates_at_start,
             learning_from,
         }
+    }
+
+    /// The updates it started from and the step learning started at (what a
+    /// checkpoint keeps to rebuild it).
+    pub fn start(&self) -> (u64, u64) {
+        (self.updates_at_start, self.learning_from)
     }
 
     /// The updates due after `env_steps` inserted steps; `None` during the warm-up.
@@ -217,6 +337,10 @@ pub struct Trainer {
     checkpoints: Option<(u64, u64)>,
     obs_dim: usize,
     action_space: BoxSpace,
+    /// A one-process run's actor log (written with every checkpoint).
+    actor_log: Option<ActorLog>,
+    /// The actor log of the checkpoint resumed from, for the driver to replay.
+    resumed_actor: Option<ActorLog>,
 }
 
 impl Trainer {
@@ -247,28 +371,77 @@ impl Trainer {
             next_eval: cfg.run.eval_every.min(cfg.run.total_steps),
             ..RunState::default()
         };
+        let mut from = None;
         if opts.resume {
-            state = load_checkpoint(run_dir, &mut agent)?;
+            let (s, dir) = load_checkpoint_from(run_dir, &mut agent)?;
+            state = s;
             tracing::info!(
                 env_steps = state.env_steps,
+                checkpoint = %dir.display(),
                 "resumed from the latest checkpoint"
             );
+            from = Some(dir);
         }
         let probe = cfg.env.build(0)?;
         let obs_dim = probe.observation_space().dim();
         let action_space = probe.action_space().clone();
         let action_dim = action_space.dim();
-        let warmup_end = if opts.resume {
-            state.env_steps
-        } else {
-            cfg.run.warmup_steps
+        let mut replay = Replay::new(cfg.replay_config(obs_dim, action_dim));
+        let mut rng = Pcg64::seed_from_u64(delayrl_common::seed::derive(
+            cfg.run.seed,
+            delayrl_common::seed::Stream::Replay,
+        ));
+        let mut train_returns = Vec::new();
+        let mut resumed_actor = None;
+        // A checkpoint with the trainer's state and replay goes on exactly; an older
+        // one (no replay kept) goes on with an empty replay and no second warm-up.
+        let (warmup_end, limiter) = match (&from, state.trainer.take()) {
+            (Some(dir), Some(ts)) => {
+                let path = dir.join(REPLAY_FILE);
+                let file = std::fs::File::open(&path).map_err(|e| TrainError::Io {
+                    path: path.clone(),
+                    source: e,
+                })?;
+                replay
+                    .read_from(&mut std::io::BufReader::with_capacity(1 << 20, file))
+                    .map_err(|e| TrainError::Missing(format!("{}: {e}", path.display())))?;
+                let log = dir.join(ACTOR_LOG_FILE);
+                if log.exists() {
+                    let bytes = std::fs::read(&log).map_err(|e| TrainError::Io {
+                        path: log.clone(),
+                        source: e,
+                    })?;
+                    resumed_actor = Some(
+                        ActorLog::read_from(&bytes)
+                            .map_err(|e| TrainError::Missing(format!("{}: {e}", log.display())))?,
+                    );
+                }
+                rng = ts.rng;
+                train_returns = ts.train_returns;
+                let (at_start, learning_from) = ts.limiter;
+                let limiter = RateLimiter::new(
+                    cfg.run.update_ratio,
+                    cfg.distributed.rate_slack,
+                    at_start,
+                    learning_from,
+                );
+                (ts.warmup_end, limiter)
+            }
+            _ => {
+                let warmup_end = if opts.resume {
+                    state.env_steps
+                } else {
+                    cfg.run.warmup_steps
+                };
+                let limiter = RateLimiter::new(
+                    cfg.run.update_ratio,
+                    cfg.distributed.rate_slack,
+                    agent.updates(),
+                    warmup_end.max(state.env_steps),
+                );
+                (warmup_end, limiter)
+            }
         };
-        let limiter = RateLimiter::new(
-            cfg.run.update_ratio,
-            cfg.distributed.rate_slack,
-            agent.updates(),
-            warmup_end.max(state.env_steps),
-        );
         let at = state.env_steps;
         let checkpoints = cfg
             .run
@@ -276,18 +449,17 @@ impl Trainer {
             .map(|every| ((at / every + 1) * every, at));
         Ok(Self {
             reconciler: Reconciler::new(obs_dim, action_dim, cfg.env.delay.max),
-            replay: Replay::new(cfg.replay_config(obs_dim, action_dim)),
+            replay,
             log: RunLog::open(&cfg, run_dir, opts, &state)?,
-            rng: Pcg64::seed_from_u64(delayrl_common::seed::derive(
-                cfg.run.seed,
-                delayrl_common::seed::Stream::Replay,
-            )),
+            rng,
             batch: Batch::default(),
             start_steps: state.env_steps,
             state,
             limiter,
             reconciled: Vec::new(),
-            train_returns: Vec::new(),
+            train_returns,
+            actor_log: None,
+            resumed_actor,
             warmup_end,
             learning_since: None,
             checkpoints,
@@ -388,6 +560,33 @@ impl Trainer {
         Ok(())
     }
 
+    /// Passes records the reconciler saw before the run stopped (a one-process run's
+    /// actor replaying its log): the reconciler takes them again, so it holds what it
+    /// held; what it reconciles is in the replay already, and nothing is counted.
+    pub fn refeed(&mut self, records: Vec<StepRecord>) {
+        for r in records {
+            self.reconciler.push(r, &mut self.reconciled);
+        }
+        self.reconciled.clear();
+    }
+
+    /// The actor log of the checkpoint this run resumed from (a one-process run), once.
+    pub fn take_resumed_actor(&mut self) -> Option<ActorLog> {
+        self.resumed_actor.take()
+    }
+
+    /// Keeps `log` (a one-process run's actor) and writes it with every checkpoint.
+    pub fn keep_actor_log(&mut self, log: ActorLog) {
+        self.actor_log = Some(log);
+    }
+
+    /// Notes a step's actions in the kept actor log.
+    pub fn log_actions(&mut self, actions: &[f64], version: u64) {
+        if let Some(log) = &mut self.actor_log {
+            log.push(actions, version);
+        }
+    }
+
     /// Forgets what the reconciler holds of an episode (its records will not come).
     pub fn abandon(&mut self, key: &EpisodeKey) {
         self.reconciler.abandon(key);
@@ -478,9 +677,37 @@ impl Trainer {
         self.log.scalar(tag, self.state.env_steps, value)
     }
 
-    /// Writes a checkpoint now.
+    /// Writes a checkpoint now: the agent, the counters, the trainer's state, the
+    /// replay buffer and (a one-process run) the actor log.
     pub fn checkpoint(&self) -> Result<PathBuf, TrainError> {
-        save_checkpoint(&self.run_dir, &self.agent, &self.state)
+        let tail = self.train_returns.len().saturating_sub(10);
+        let state = RunState {
+            trainer: Some(TrainerState {
+                rng: self.rng.clone(),
+                train_returns: self.train_returns[tail..].to_vec(),
+                warmup_end: self.warmup_end,
+                limiter: self.limiter.start(),
+            }),
+            ..self.state.clone()
+        };
+        save_checkpoint_with(&self.run_dir, &self.agent, &state, &mut |dir| {
+            let write = |name: &str, f: &dyn Fn(&mut dyn std::io::Write) -> std::io::Result<()>| {
+                let path = dir.join(name);
+                let file = std::fs::File::create(&path).map_err(|e| TrainError::Io {
+                    path: path.clone(),
+                    source: e,
+                })?;
+                let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
+                f(&mut w)
+                    .and_then(|()| std::io::Write::flush(&mut w))
+                    .map_err(|e| TrainError::Io { path, source: e })
+            };
+            write(REPLAY_FILE, &|w| self.replay.write_to(&mut &mut *w))?;
+            if let Some(log) = &self.actor_log {
+                write(ACTOR_LOG_FILE, &|w| log.write_to(&mut &mut *w))?;
+            }
+            Ok(())
+        })
     }
 
     /// The policy as a snapshot: publication `version` of run `run_id` (`warmup` set

@@ -383,3 +383,117 @@ fn an_interrupted_one_process_run_keeps_a_checkpoint_to_resume_from() {
         String::from_utf8_lossy(&resumed.stderr)
     );
 }
+
+/// `metrics.csv` without the columns that measure time.
+fn metrics_without_timing(dir: &std::path::Path) -> Vec<String> {
+    let text = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics.csv");
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let keep: Vec<usize> = (0..header.len())
+        .filter(|&i| !matches!(header[i], "wall_time" | "env_steps_per_s"))
+        .collect();
+    lines
+        .map(|l| {
+            let cells: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&i| cells[i]).collect::<Vec<_>>().join(",")
+        })
+        .collect()
+}
+
+/// The resume test's run (3k or 6k env steps, a checkpoint with every evaluation).
+fn resumable(cwd: &std::path::Path, dir: &str, total: u64, extra: &[&str]) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_delayrl-learner"));
+    cmd.args(["train", "--in-process", "--no-progress", "--run-dir", dir])
+        .args([
+            "--set",
+            "env.id=InvertedPendulum-v4",
+            "--set",
+            "env.delay.max=2",
+        ])
+        .args(["--set", "env.delay.kind=unfixed"])
+        .args([
+            "--set",
+            "run.warmup_steps=200",
+            "--set",
+            "run.eval_every=500",
+        ])
+        .args([
+            "--set",
+            "run.eval_episodes=1",
+            "--set",
+            "agent.batch_size=16",
+        ])
+        .args(["--set", "agent.hidden=[16, 16]", "--set", "run.seed=3"])
+        .args(["--set", &format!("run.total_steps={total}")])
+        .args(extra)
+        .current_dir(cwd)
+        .env("RUST_LOG", "error");
+    cmd
+}
+
+#[test]
+fn a_killed_or_finished_run_resumes_bit_for_bit() {
+    let cwd = scratch("bit-for-bit");
+    std::fs::create_dir_all(&cwd).expect("cwd");
+    let ok = |out: Output| {
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    // The reference: 6k env steps without a stop.
+    ok(resumable(&cwd, "straight", 6000, &[])
+        .output()
+        .expect("run"));
+    let want = metrics_without_timing(&cwd.join("straight"));
+    assert_eq!(want.len(), 12, "{want:?}");
+
+    // SIGKILLed once it has passed 3k steps, then resumed.
+    let mut child = resumable(&cwd, "killed", 6000, &[])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("run");
+    let metrics = cwd.join("killed/metrics.csv");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(600);
+    loop {
+        let rows = std::fs::read_to_string(&metrics).unwrap_or_default();
+        if rows.lines().any(|l| l.starts_with("3000,")) {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "no row at 3000");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().expect("SIGKILL");
+    let status = child.wait().expect("wait");
+    assert!(!status.success(), "it was killed, not finished");
+    let done_before = metrics_without_timing(&cwd.join("killed")).len();
+    assert!(
+        done_before < 12,
+        "killed before the end: {done_before} rows"
+    );
+    ok(resumable(&cwd, "killed", 6000, &["--resume"])
+        .output()
+        .expect("resume"));
+    assert_eq!(
+        metrics_without_timing(&cwd.join("killed")),
+        want,
+        "killed + resumed"
+    );
+
+    // Finished at 3k, then continued to 6k with a larger budget.
+    ok(resumable(&cwd, "finished", 3000, &[])
+        .output()
+        .expect("run"));
+    let more = ["--resume", "--set", "run.total_steps=6000"];
+    ok(resumable(&cwd, "finished", 3000, &more)
+        .output()
+        .expect("continue"));
+    assert_eq!(
+        metrics_without_timing(&cwd.join("finished")),
+        want,
+        "finished + continued"
+    );
+    let _ = std::fs::remove_dir_all(&cwd);
+}
