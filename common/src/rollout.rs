@@ -163,7 +163,12 @@ pub fn read_init_state(path: &Path) -> Result<PhysicsState, RolloutError> {
         path: path.to_owned(),
         source,
     })?;
-    serde_json::from_str(&text).map_err(|e| RolloutError::InitState {
+    parse_init_state(&text, path)
+}
+
+/// Parses an initial-state file's text (`path` names it in errors).
+pub fn parse_init_state(text: &str, path: &Path) -> Result<PhysicsState, RolloutError> {
+    serde_json::from_str(text).map_err(|e| RolloutError::InitState {
         path: path.to_owned(),
         reason: e.to_string(),
     })

@@ -2,6 +2,7 @@
 
 mod delay;
 mod env_check;
+mod fuzz_corpus;
 mod parity;
 mod reconcile;
 mod training;

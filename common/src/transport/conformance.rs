@@ -726,3 +726,64 @@ fn a_token_is_not_sent_in_clear_text_beyond_loopback() {
         .expect_err("clear-text token");
     assert!(e.to_string().contains("only over TLS"), "{e}");
 }
+
+/// Threads of this process whose name is `name`.
+fn threads_named(name: &str) -> usize {
+    std::fs::read_dir("/proc/self/task")
+        .expect("/proc/self/task")
+        .flatten()
+        .filter(|t| {
+            std::fs::read_to_string(t.path().join("comm")).is_ok_and(|c| c.trim_end() == name)
+        })
+        .count()
+}
+
+#[test]
+fn waiting_grpc_pushes_hold_no_threads_and_other_calls_are_answered() {
+    // A queue of one batch that nobody drains: the first push fills it, the rest wait.
+    let s = setup(Kind::InProc, 1);
+    let run = s.hub.spec.run_id.clone();
+    let e = GrpcEndpoint::start(
+        s.hub.clone(),
+        "127.0.0.1:0".parse().expect("addr"),
+        Arc::new(NoServices),
+    )
+    .expect("grpc endpoint");
+    let addr = e.local_addr().to_string();
+    let name = format!("grpc-{}", e.local_addr().port());
+    let pushes = 12u32;
+    let mut links: Vec<GrpcActor> = (1..=pushes)
+        .map(|id| GrpcActor::connect(&addr, id).expect("connect"))
+        .collect();
+    for (id, link) in (1..=pushes).zip(&mut links) {
+        link.send(&batch(&run, id, 0, 1)).expect("send");
+    }
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while s.hub.counters.batches.load(Ordering::Relaxed) < u64::from(pushes) {
+        assert!(Instant::now() < deadline, "the pushes did not all arrive");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    // Eleven pushes wait for room: parked tasks, not threads (each used to hold a
+    // blocking thread): the runtime's two workers, and at most one more.
+    let during = threads_named(&name);
+    assert!(
+        during <= 3,
+        "{during} threads while {} pushes wait",
+        pushes - 1
+    );
+    // Other calls are answered meanwhile.
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    let status = rt.block_on(async {
+        let ch = super::grpc::channel(&addr).await.expect("channel");
+        let mut client = v1::learner_client::LearnerClient::new(ch);
+        tokio::time::timeout(
+            Duration::from_secs(5),
+            client.status(v1::StatusRequest::default()),
+        )
+        .await
+    });
+    assert!(matches!(status, Ok(Ok(_))), "{status:?}");
+    // Room again: every waiting batch arrives.
+    recv_n(&s.rx, pushes as usize);
+}

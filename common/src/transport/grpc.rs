@@ -162,35 +162,26 @@ impl Learner for Service {
                 }
                 let (seq, n) = (batch.batch_seq, batch.records.len() as u64);
                 let size = batch.encoded_len();
-                // The hub's queue is a blocking one: wait for room off the async threads.
-                let taken = {
-                    let taker = hub.clone();
-                    let mut c = std::mem::take(&mut check);
-                    let out = tokio::task::spawn_blocking(move || {
-                        let r = taker.take(&mut c, batch, size, "grpc");
-                        (r, c)
-                    })
-                    .await;
-                    match out {
-                        Ok((r, c)) => {
-                            check = c;
-                            r
-                        }
-                        Err(e) => {
-                            // A panic while taking the batch: answer, count, end only
-                            // this stream.
-                            hub.counters
-                                .internal_errors
-                                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                            tracing::error!("grpc: ingest failed: {e}");
-                            drop(bound.take());
-                            let _ = tx
-                                .send(Err(Status::internal(
-                                    "the learner failed to take this batch",
-                                )))
-                                .await;
-                            return;
-                        }
+                // Checked here (a panic in the checks answers INTERNAL and ends only
+                // this stream), then parked, not blocked, while the learner has no room.
+                let admitted = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    hub.admit(&mut check, batch, size, "grpc")
+                }));
+                let taken = match admitted {
+                    Ok(Ok(inbound)) => Ok(hub.deliver_async(inbound).await),
+                    Ok(Err(r)) => Err(r),
+                    Err(_) => {
+                        hub.counters
+                            .internal_errors
+                            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        tracing::error!("grpc: ingest failed (a panic in the checks)");
+                        drop(bound.take());
+                        let _ = tx
+                            .send(Err(Status::internal(
+                                "the learner failed to take this batch",
+                            )))
+                            .await;
+                        return;
                     }
                 };
                 let reply = match taken {
@@ -419,6 +410,10 @@ pub const MAX_STREAMS_PER_CONNECTION: u32 = 16;
 /// Connections a learner serves at once; more are closed as they come (and counted).
 pub const MAX_CONNECTIONS: usize = 256;
 
+/// Blocking threads of a learner's gRPC runtime at most (they run `Act` sessions'
+/// forward passes; `Act` sessions are capped apart, by `max_act_sessions`).
+pub const MAX_BLOCKING_THREADS: usize = 64;
+
 /// An accepted connection holding one of the endpoint's places; freed when it closes.
 struct Counted {
     inner: tokio::net::TcpStream,
@@ -560,27 +555,30 @@ impl GrpcEndpoint {
     ) -> Result<Self, TransportError> {
         let max_connections = opts.max_connections;
         let tls = opts.tls.as_ref().map(server_tls);
+        let unreachable = |reason: String| TransportError::Unreachable {
+            addr: listen.to_string(),
+            reason,
+        };
+        let std_listener = std::net::TcpListener::bind(listen)
+            .and_then(|l| l.set_nonblocking(true).map(|()| l))
+            .map_err(|e| unreachable(format!("cannot listen: {e}")))?;
+        let addr = std_listener
+            .local_addr()
+            .map_err(|e| unreachable(e.to_string()))?;
+        // Two workers for every call; blocking threads only for `Act` sessions' forward
+        // passes (pushes wait parked, not blocked). Threads are named by the port.
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
-            .thread_name("grpc")
+            .max_blocking_threads(MAX_BLOCKING_THREADS)
+            .thread_name(format!("grpc-{}", addr.port()))
             .enable_all()
             .build()
-            .map_err(|e| TransportError::Unreachable {
-                addr: listen.to_string(),
-                reason: format!("starting the gRPC runtime: {e}"),
-            })?;
-        let listener = runtime
-            .block_on(tokio::net::TcpListener::bind(listen))
-            .map_err(|e| TransportError::Unreachable {
-                addr: listen.to_string(),
-                reason: format!("cannot listen: {e}"),
-            })?;
-        let addr = listener
-            .local_addr()
-            .map_err(|e| TransportError::Unreachable {
-                addr: listen.to_string(),
-                reason: e.to_string(),
-            })?;
+            .map_err(|e| unreachable(format!("starting the gRPC runtime: {e}")))?;
+        let listener = {
+            let _in = runtime.enter();
+            tokio::net::TcpListener::from_std(std_listener)
+                .map_err(|e| unreachable(format!("cannot listen: {e}")))?
+        };
         let counters = hub.counters.clone();
         let open = Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let incoming = TcpListenerStream::new(listener).filter_map(move |conn| {

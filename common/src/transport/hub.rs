@@ -68,8 +68,9 @@ pub struct Hub {
 /// frees cannot take it ahead of those already waiting).
 #[derive(Debug, Default)]
 pub struct Turns {
-    /// (next ticket to hand out, ticket being served)
-    state: Mutex<(u64, u64)>,
+    /// (next ticket to hand out, ticket being served, tickets given up before their
+    /// turn: skipped when it comes)
+    state: Mutex<(u64, u64, std::collections::BTreeSet<u64>)>,
     cv: std::sync::Condvar,
 }
 
@@ -96,11 +97,69 @@ impl Turns {
         true
     }
 
-    /// The current ticket is done: serve the next.
+    /// The current ticket is done: serve the next (past any given up).
     fn done(&self) {
         let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
         s.1 += 1;
+        let next = s.1;
+        let mut skip = next;
+        while s.2.remove(&skip) {
+            skip += 1;
+        }
+        s.1 = skip;
         self.cv.notify_all();
+    }
+
+    /// True while `ticket` is served.
+    fn serving(&self, ticket: u64) -> bool {
+        self.state.lock().unwrap_or_else(|p| p.into_inner()).1 == ticket
+    }
+
+    /// `ticket` will not be served after all (its waiter went away): pass the turn on
+    /// now if it is its turn, else when it comes.
+    fn give_up(&self, ticket: u64) {
+        let serving = {
+            let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
+            if s.1 != ticket {
+                s.2.insert(ticket);
+                false
+            } else {
+                true
+            }
+        };
+        if serving {
+            self.done();
+        }
+    }
+}
+
+/// A ticket of an async waiter: given up when dropped before it was done.
+struct Turn<'a> {
+    turns: &'a Turns,
+    ticket: u64,
+    finished: bool,
+}
+
+impl<'a> Turn<'a> {
+    fn take(turns: &'a Turns) -> Self {
+        Self {
+            ticket: turns.ticket(),
+            turns,
+            finished: false,
+        }
+    }
+
+    fn finish(mut self) {
+        self.finished = true;
+        self.turns.done();
+    }
+}
+
+impl Drop for Turn<'_> {
+    fn drop(&mut self) {
+        if !self.finished {
+            self.turns.give_up(self.ticket);
+        }
     }
 }
 
@@ -133,6 +192,19 @@ impl Hub {
         size: usize,
         via: &'static str,
     ) -> Result<bool, Rejection> {
+        let inbound = self.admit(check, batch, size, via)?;
+        Ok(self.deliver(inbound))
+    }
+
+    /// The checks and counters of [`Hub::take`]: the batch as it goes to the learner,
+    /// or why it is refused (counted).
+    pub fn admit(
+        &self,
+        check: &mut StreamCheck,
+        batch: v1::RecordBatch,
+        size: usize,
+        via: &'static str,
+    ) -> Result<Inbound, Rejection> {
         let inbound = match check.check(&self.spec, batch, size, via) {
             Ok(i) => i,
             Err(r) => {
@@ -145,7 +217,45 @@ impl Hub {
         c.records
             .fetch_add(inbound.records.len() as u64, Ordering::Relaxed);
         c.bytes.fetch_add(size as u64, Ordering::Relaxed);
-        Ok(self.deliver(inbound))
+        Ok(inbound)
+    }
+
+    /// Hands an admitted batch to the learner as [`Hub::take`] does, waiting for room
+    /// without holding a thread (for async endpoints: a push that waits is a parked
+    /// task, so waiting pushes cost no threads and the endpoint's other calls stay
+    /// answered). Senders are still served in the order they came, with the blocking
+    /// ones; false when the learner is gone or closing.
+    pub async fn deliver_async(&self, mut inbound: Inbound) -> bool {
+        use crossbeam_channel::TrySendError;
+        let turn = Turn::take(&self.turns);
+        // Polled: from 1 ms (the timer's grain) up to 5 ms while it waits.
+        let mut pause = Duration::from_millis(1);
+        let wait = |pause: &mut Duration| {
+            let p = *pause;
+            *pause = (*pause * 2).min(Duration::from_millis(5));
+            tokio::time::sleep(p)
+        };
+        while !self.turns.serving(turn.ticket) {
+            if self.closed.is_cancelled() {
+                return false;
+            }
+            wait(&mut pause).await;
+        }
+        let delivered = loop {
+            match self.tx.try_send(inbound) {
+                Ok(()) => break true,
+                Err(TrySendError::Disconnected(_)) => break false,
+                Err(TrySendError::Full(back)) => {
+                    if self.closed.is_cancelled() {
+                        break false;
+                    }
+                    inbound = back;
+                    wait(&mut pause).await;
+                }
+            }
+        };
+        turn.finish();
+        delivered
     }
 
     /// Waits for room in the queue, senders served in the order they came ([`Turns`]);

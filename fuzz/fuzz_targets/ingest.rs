@@ -1,0 +1,4 @@
+//! Fuzz target: see `delayrl_tests::fuzz::ingest`.
+#![no_main]
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| delayrl_tests::fuzz::ingest(data));
