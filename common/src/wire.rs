@@ -52,11 +52,17 @@ fn invalid(field: impl Into<String>, reason: impl Into<String>) -> WireError {
 /// Field names are built only for an error: decoding is on the learner's hot path.
 type Name<'a> = &'a dyn Fn() -> String;
 
+/// The first value that is not a finite `f32` (what the learner stores and trains
+/// on: 1e300 is a finite `f64` but becomes infinite there, and poisons the networks).
+pub fn first_not_f32(values: &[f64]) -> Option<usize> {
+    values.iter().position(|v| !(*v as f32).is_finite())
+}
+
 fn finite(field: Name<'_>, part: &str, values: &[f64]) -> Result<(), WireError> {
-    match values.iter().position(|v| !v.is_finite()) {
+    match first_not_f32(values) {
         Some(i) => Err(invalid(
             format!("{}{part}[{i}]", field()),
-            format!("{} is not finite", values[i]),
+            format!("{:e} is not a finite f32", values[i]),
         )),
         None => Ok(()),
     }
@@ -429,8 +435,14 @@ mod tests {
         let e = batch_from_wire(nan).expect_err("NaN");
         assert_eq!(
             e.to_string(),
-            "records[0].packets[0].obs[1]: NaN is not finite"
+            "records[0].packets[0].obs[1]: NaN is not a finite f32"
         );
+        // Finite as f64 but not in the learner's f32: refused too (a fuzz find: it
+        // would have reached the networks as infinity).
+        let mut huge = one(base());
+        huge.records[0].packets[0].reward = 1e300;
+        let e = batch_from_wire(huge).expect_err("1e300");
+        assert!(e.to_string().contains("reward"), "{e}");
 
         let mut inf = one(base());
         inf.records[0].action[0] = f64::INFINITY;

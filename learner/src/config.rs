@@ -61,6 +61,7 @@
 //! max_policy_lag = 50          # versions; older records are dropped (counted)
 //! rate_slack = 256             # updates the trainer may owe before actors must wait
 //! max_act_sessions = 64        # Act streams served at once (more: RESOURCE_EXHAUSTED)
+//! actor_timeout_s = 60         # an actor silent this long: its open episodes are freed
 //! ```
 
 use std::path::Path;
@@ -357,6 +358,9 @@ impl TrainConfig {
         }
         if d.max_act_sessions == 0 {
             return Err(err("distributed.max_act_sessions", "must be > 0"));
+        }
+        if d.actor_timeout_s == 0 {
+            return Err(err("distributed.actor_timeout_s", "must be > 0"));
         }
         if d.publish_every == 0 {
             return Err(err("distributed.publish_every", "must be > 0"));

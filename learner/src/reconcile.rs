@@ -69,9 +69,10 @@ pub struct ReconcileStats {
     pub incomplete: u64,
     /// Steps not emitted because their episode broke.
     pub dropped_steps: u64,
-    /// Open episodes forgotten: idle for [`IDLE_RECORDS`] records (an actor that
-    /// stopped mid-episode), or the least recently fed when more than
-    /// [`MAX_OPEN_EPISODES`] were open (actor and env ids are the sender's choice).
+    /// Open episodes forgotten: their actor fell silent (`Reconciler::forget_actor`,
+    /// the service's `distributed.actor_timeout_s`), idle for [`IDLE_RECORDS`]
+    /// records, or the least recently fed when more than [`MAX_OPEN_EPISODES`] were
+    /// open (actor and env ids are the sender's choice).
     pub evicted: u64,
 }
 
@@ -221,6 +222,23 @@ impl Reconciler {
         {
             self.stats.dropped_steps += e.records.len() as u64;
         }
+    }
+
+    /// Forgets every open episode of `actor_id` (an actor that stopped: its records
+    /// will not come), counted as evicted; returns (episodes, records waiting) freed.
+    pub fn forget_actor(&mut self, actor_id: u32) -> (u64, u64) {
+        let (mut episodes, mut records) = (0, 0);
+        self.open.retain(|&(actor, _), e| {
+            if actor != actor_id {
+                return true;
+            }
+            episodes += 1;
+            records += e.records.len() as u64;
+            false
+        });
+        self.stats.evicted += episodes;
+        self.stats.dropped_steps += records;
+        (episodes, records)
     }
 
     /// Takes in one record; appends every step it completes to `out`, in step order
@@ -529,6 +547,33 @@ mod tests {
             key: EpisodeKey { env_id, ..key(0) },
             ..record(step, step..step + 1, false)
         }
+    }
+
+    #[test]
+    fn a_stopped_actors_open_episodes_are_forgotten_and_the_others_go_on() {
+        let mut r = Reconciler::new(1, 1, 1);
+        let mut out = Vec::new();
+        let of = |actor_id: u32, env_id: u32, step: u64| StepRecord {
+            key: EpisodeKey {
+                actor_id,
+                env_id,
+                episode_id: 0,
+            },
+            ..record(step, step..step + 1, false)
+        };
+        for env in 0..3 {
+            r.push(of(7, env, 0), &mut out);
+        }
+        r.push(of(8, 0, 0), &mut out);
+        assert_eq!(r.open_episodes(), 4);
+        let (episodes, _) = r.forget_actor(7);
+        assert_eq!(episodes, 3);
+        assert_eq!(r.open_episodes(), 1);
+        assert_eq!(r.stats().evicted, 3);
+        assert_eq!(r.forget_actor(7), (0, 0), "nothing more of it");
+        // The other actor's episode goes on without a fault.
+        r.push(of(8, 0, 1), &mut out);
+        assert_eq!(r.stats().gaps + r.stats().duplicates, 0);
     }
 
     #[test]

@@ -65,6 +65,9 @@ pub struct DistributedSettings {
     /// `Act` streams served at once (each holds a policy network); more are refused
     /// with `RESOURCE_EXHAUSTED` until one ends.
     pub max_act_sessions: u32,
+    /// Seconds an actor may send nothing before what the learner holds of its open
+    /// episodes is freed (counted in `evicted`): an actor that stopped mid-episode.
+    pub actor_timeout_s: u64,
 }
 
 impl Default for DistributedSettings {
@@ -76,6 +79,7 @@ impl Default for DistributedSettings {
             max_policy_lag: 50,
             rate_slack: 256,
             max_act_sessions: 64,
+            actor_timeout_s: 60,
         }
     }
 }
@@ -373,6 +377,33 @@ impl Intake {
     }
 }
 
+impl Intake {
+    /// Frees what the learner holds of the open episodes of every actor silent for
+    /// `timeout` (an actor that stopped mid-episode): the reconciler's waiting records,
+    /// the episodes' partial returns, the actor's entry. Returns the actors forgotten.
+    fn forget_silent(&mut self, trainer: &mut Trainer, timeout: Duration) -> Vec<u32> {
+        let now = Instant::now();
+        let silent: Vec<u32> = self
+            .last_seen
+            .iter()
+            .filter(|(_, t)| now.duration_since(**t) >= timeout)
+            .map(|(id, _)| *id)
+            .collect();
+        for id in &silent {
+            let (episodes, records) = trainer.forget_actor(*id);
+            self.last_seen.remove(id);
+            self.episode_returns.retain(|k, _| k.actor_id != *id);
+            tracing::info!(
+                actor_id = id,
+                episodes,
+                records,
+                "actor silent for {timeout:?}: its open episodes were freed"
+            );
+        }
+        silent
+    }
+}
+
 /// Actors whose last contact `Intake` remembers before it forgets the silent ones.
 const MAX_TRACKED_ACTORS: usize = 4096;
 
@@ -590,8 +621,14 @@ pub fn serve(
     };
     let mut last_publish = t.agent().updates();
     let mut warm = t.warming_up();
+    let actor_timeout = Duration::from_secs(cfg.distributed.actor_timeout_s);
+    let mut last_silence_check = Instant::now();
     while !opts.stop.is_cancelled() {
         svc.maintain(&t, &intake, version);
+        if last_silence_check.elapsed() >= Duration::from_millis(500) {
+            last_silence_check = Instant::now();
+            intake.forget_silent(&mut t, actor_timeout);
+        }
         if warm && !t.warming_up() {
             warm = false;
             t.learning_started();

@@ -587,6 +587,12 @@ impl Trainer {
         }
     }
 
+    /// Forgets what the reconciler holds of every open episode of `actor_id` (it
+    /// stopped); returns (episodes, records waiting) freed.
+    pub fn forget_actor(&mut self, actor_id: u32) -> (u64, u64) {
+        self.reconciler.forget_actor(actor_id)
+    }
+
     /// Forgets what the reconciler holds of an episode (its records will not come).
     pub fn abandon(&mut self, key: &EpisodeKey) {
         self.reconciler.abandon(key);

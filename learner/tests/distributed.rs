@@ -966,3 +966,64 @@ fn shm_actors_outlive_a_killed_learner_that_resumes() {
     assert!(status.success(), "{resumed_log}");
     assert_reconnected_and_finished(&mut a, &dir);
 }
+
+#[test]
+fn a_stopped_actors_open_episodes_are_freed_within_its_timeout() {
+    let dir = scratch("silent");
+    let run_id = format!("dist-silent-{}", std::process::id());
+    let (_learner, addr) = serve(
+        &dir,
+        &run_id,
+        100_000_000,
+        &["--no-shm", "--set", "distributed.actor_timeout_s=2"],
+    );
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    let mut client = rt
+        .block_on(LearnerClient::connect(format!("http://{addr}")))
+        .expect("connect")
+        .max_decoding_message_size(256 << 20);
+    let mut counters = || {
+        rt.block_on(client.status(v1::StatusRequest {}))
+            .expect("status")
+            .into_inner()
+            .counters
+            .unwrap_or_default()
+    };
+    // Four envs: when it is killed, some of their episodes are open.
+    let mut a = Proc(
+        Command::new(actor_bin())
+            .args(["--learner", &format!("grpc://{addr}"), "--actor-id", "1"])
+            .args(["--envs", "4"])
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(dir.join("actor-1.log")).expect("log"))
+            .spawn()
+            .expect("actor"),
+    );
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while counters().records < 2000 {
+        assert!(Instant::now() < deadline, "no records came");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(
+        counters().evicted_episodes,
+        0,
+        "nothing freed while it runs"
+    );
+    a.0.kill().expect("SIGKILL");
+    let killed = Instant::now();
+    let _ = a.0.wait();
+    while counters().evicted_episodes == 0 {
+        assert!(
+            killed.elapsed() < Duration::from_secs(20),
+            "a killed actor's open episodes are still held after 20 s"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let freed_after = killed.elapsed();
+    assert!(
+        freed_after >= Duration::from_secs(1),
+        "freed before its timeout: {freed_after:?}"
+    );
+    let freed = counters().evicted_episodes;
+    assert!((1..=4).contains(&freed), "{freed} episodes freed");
+}

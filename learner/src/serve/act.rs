@@ -66,8 +66,11 @@ impl ActSession for Session {
                     p.obs.len(),
                 ));
             }
-            if let Some(i) = p.obs.iter().position(|v| !v.is_finite()) {
-                return bad(format!("packets[{j}].obs[{i}] is not finite"));
+            if let Some(i) = delayrl_common::wire::first_not_f32(&p.obs) {
+                return bad(format!(
+                    "packets[{j}].obs[{i}] = {:e} is not a finite f32",
+                    p.obs[i]
+                ));
             }
             if p.origin_step > o.step {
                 return bad(format!(
@@ -86,8 +89,11 @@ impl ActSession for Session {
                     o.first_obs.len()
                 ));
             }
-            if let Some(i) = o.first_obs.iter().position(|v| !v.is_finite()) {
-                return bad(format!("first_obs[{i}] is not finite"));
+            if let Some(i) = delayrl_common::wire::first_not_f32(&o.first_obs) {
+                return bad(format!(
+                    "first_obs[{i}] = {:e} is not a finite f32",
+                    o.first_obs[i]
+                ));
             }
         }
         if o.episode_start {
@@ -247,7 +253,12 @@ mod tests {
             (obs(0, true, vec![0.0; 3], vec![]), "first_obs: width 3"),
             (
                 obs(0, true, vec![f64::NAN; 4], vec![]),
-                "first_obs[0] is not finite",
+                "first_obs[0] = NaN is not a finite f32",
+            ),
+            // A fuzz find: finite as f64, infinite as the network's f32.
+            (
+                obs(0, true, vec![], vec![packet(0, vec![1e300; 4])]),
+                "packets[0].obs[0] = 1e300 is not a finite f32",
             ),
             (obs(1, true, vec![], vec![]), "starts at step 0"),
             (
