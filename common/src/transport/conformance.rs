@@ -787,3 +787,51 @@ fn waiting_grpc_pushes_hold_no_threads_and_other_calls_are_answered() {
     // Room again: every waiting batch arrives.
     recv_n(&s.rx, pushes as usize);
 }
+
+#[test]
+fn a_call_that_does_not_start_within_the_deadline_is_cut() {
+    let s = setup(Kind::InProc, 4);
+    let e = GrpcEndpoint::start_with(
+        s.hub.clone(),
+        "127.0.0.1:0".parse().expect("addr"),
+        Arc::new(NoServices),
+        GrpcOptions {
+            call_timeout: Duration::from_secs(1),
+            ..GrpcOptions::default()
+        },
+    )
+    .expect("grpc endpoint");
+    let addr = e.local_addr().to_string();
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    rt.block_on(async {
+        let ch = super::grpc::channel(&addr).await.expect("channel");
+        let mut client = v1::learner_client::LearnerClient::new(ch);
+        // Unary calls are answered well within it.
+        client
+            .status(v1::StatusRequest::default())
+            .await
+            .expect("status");
+        // An `Act` stream that never sends its `start` holds nothing past the deadline.
+        let (_keep, rx) = tokio::sync::mpsc::channel::<v1::ActRequest>(1);
+        let started = Instant::now();
+        let got = tokio::time::timeout(
+            Duration::from_secs(10),
+            client.act(tokio_stream::wrappers::ReceiverStream::new(rx)),
+        )
+        .await
+        .expect("answered before the test's own limit");
+        let e = got.expect_err("cut at the deadline");
+        assert!(
+            started.elapsed() >= Duration::from_millis(900),
+            "{:?}",
+            started.elapsed()
+        );
+        assert!(
+            matches!(
+                e.code(),
+                tonic::Code::Cancelled | tonic::Code::DeadlineExceeded
+            ),
+            "{e:?}"
+        );
+    });
+}

@@ -490,7 +490,14 @@ pub struct GrpcOptions {
     /// Connections served at once; one more is closed as it comes, counted in
     /// `Counters::refused_connections`.
     pub max_connections: usize,
+    /// The deadline of a call until its answer starts: a unary call's whole answer,
+    /// a stream's opening (an `Act` stream must send its `start` within it). The
+    /// streams themselves run as long as they are fed.
+    pub call_timeout: Duration,
 }
+
+/// [`GrpcOptions::call_timeout`] by default.
+pub const CALL_TIMEOUT: Duration = Duration::from_secs(30);
 
 impl Default for GrpcOptions {
     fn default() -> Self {
@@ -498,6 +505,7 @@ impl Default for GrpcOptions {
             token: None,
             tls: None,
             max_connections: MAX_CONNECTIONS,
+            call_timeout: CALL_TIMEOUT,
         }
     }
 }
@@ -554,6 +562,7 @@ impl GrpcEndpoint {
         opts: GrpcOptions,
     ) -> Result<Self, TransportError> {
         let max_connections = opts.max_connections;
+        let call_timeout = opts.call_timeout;
         let tls = opts.tls.as_ref().map(server_tls);
         let unreachable = |reason: String| TransportError::Unreachable {
             addr: listen.to_string(),
@@ -629,6 +638,7 @@ impl GrpcEndpoint {
             // Windows larger than HTTP/2's 64 KiB default: a batch of a few hundred
             // records is tens of KiB, and a snapshot hundreds.
             let result = builder
+                .timeout(call_timeout)
                 .initial_stream_window_size(Some(4 << 20))
                 .initial_connection_window_size(Some(16 << 20))
                 .tcp_nodelay(true)
