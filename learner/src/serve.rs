@@ -691,12 +691,18 @@ pub fn serve(
     intake.flush()?;
     let rejected = svc.counters.rejected_batches.load(Ordering::Relaxed);
     svc.close();
+    let rs = t.reconciler_stats();
     tracing::info!(
         env_steps = t.state().env_steps,
         updates = t.agent().updates(),
         policy_version = version,
         stale = intake.lag.stale(),
         rejected_batches = rejected,
+        // What actors that died mid-episode cost: their episodes cut short, and the
+        // steps that were waiting for the rest of them.
+        incomplete_episodes = rs.incomplete + rs.evicted,
+        dropped_steps = rs.dropped_steps,
+        gaps = rs.gaps,
         "run finished"
     );
     Ok(t.finish())

@@ -893,6 +893,19 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
         .find(|l| l.contains("run finished"))
         .unwrap_or_else(|| panic!("no end line: {learner_log}"));
     assert!(finished.contains("rejected_batches=0"), "{finished}");
+    // What the kill cost the learner is counted: the victim's open episode (cut short
+    // when its restarted self began a new one), and the steps of it that waited for
+    // the rest — at most one batch (quickstart: 8 records).
+    let field = |name: &str| -> u64 {
+        finished
+            .split(&format!("{name}="))
+            .nth(1)
+            .and_then(|t| t.split_whitespace().next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("no {name} in {finished}"))
+    };
+    assert!(field("incomplete_episodes") >= 1, "{finished}");
+    assert!(field("dropped_steps") <= 8, "{finished}");
 }
 
 /// Waits for the run's first checkpoint, then SIGKILLs the learner.
