@@ -23,6 +23,10 @@ pub struct IngestSpec {
     pub max_batch_bytes: usize,
 }
 
+/// A batch number that makes the checks panic, in this crate's tests only.
+#[cfg(test)]
+pub(crate) const PANIC_IN_CHECK: u64 = u64::MAX - 7;
+
 /// The (actor, env) pairs one ordered stream may use.
 pub const MAX_STREAM_ENVS: usize = 65_536;
 
@@ -135,6 +139,11 @@ impl StreamCheck {
                 limit: spec.max_batch_bytes,
             }
             .into());
+        }
+        // The conformance suite's way to make the checks fail from inside.
+        #[cfg(test)]
+        if batch.batch_seq == PANIC_IN_CHECK {
+            panic!("a panic injected by a test");
         }
         if batch.run_id != spec.run_id {
             return Err(Rejection::UnknownRun {

@@ -835,3 +835,30 @@ fn a_call_that_does_not_start_within_the_deadline_is_cut() {
         );
     });
 }
+
+#[test]
+fn a_panic_while_taking_a_pushed_batch_answers_internal_and_the_others_go_on() {
+    let s = setup(Kind::Grpc, 64);
+    let run = s.hub.spec.run_id.clone();
+    let mut victim = (s.connect)(1);
+    let mut other = (s.connect)(2);
+    let mut poison = batch(&run, 1, 0, 1);
+    poison.batch_seq = super::check::PANIC_IN_CHECK;
+    let _ = victim.send(&poison);
+    // The stream ends with INTERNAL (seen on a later send), counted once.
+    let e = (0..300)
+        .find_map(|_| {
+            std::thread::sleep(Duration::from_millis(10));
+            victim.send(&batch(&run, 1, 1, 1)).err()
+        })
+        .expect("the stream was ended");
+    assert!(e.to_string().contains("Internal"), "{e}");
+    assert_eq!(s.hub.counters.internal_errors.load(Ordering::Relaxed), 1);
+    // Another actor's stream goes on, and the victim may reconnect.
+    other.send(&batch(&run, 2, 0, 2)).expect("send");
+    let got = recv_n(&s.rx, 1);
+    assert_eq!(got[0].actor_id, 2);
+    let mut again = (s.connect)(1);
+    again.send(&batch(&run, 1, 0, 1)).expect("send");
+    assert_eq!(recv_n(&s.rx, 1)[0].actor_id, 1);
+}
