@@ -226,6 +226,11 @@ fn supervise(
     if ready.recv().is_err() {
         return Ok(sup);
     }
+    // The launcher's tests make the supervisor fail from inside this way.
+    #[cfg(test)]
+    if actors.exe.file_name() == Some(std::ffi::OsStr::new("panic-in-supervisor")) {
+        panic!("a panic injected by a test");
+    }
     // Jitter only: no run depends on it, so the clock seeds it.
     let mut rng = Pcg64::seed_from_u64(
         std::time::SystemTime::now()
@@ -348,7 +353,17 @@ pub fn launch(
             policy: opts.restart,
         };
         let (done, fail) = (done.clone(), stop.clone());
-        std::thread::spawn(move || supervise(actors, n, ready_rx, done, fail))
+        std::thread::spawn(move || {
+            let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                supervise(actors, n, ready_rx, done, fail.clone())
+            }));
+            if out.is_err() {
+                // Nobody restarts the actors any more: stop the run (with a checkpoint).
+                tracing::error!("the actor supervisor failed; stopping the run");
+                fail.cancel();
+            }
+            out
+        })
     };
     tracing::info!(actors = n, %run_id, "launching");
     let result = serve::serve(
@@ -372,7 +387,10 @@ pub fn launch(
     );
     done.cancel();
     // A panicked supervisor is an error, not an empty report.
-    let sup = supervisor.join().map_err(|_| TrainError::Supervisor)??;
+    let sup = supervisor
+        .join()
+        .map_err(|_| TrainError::Supervisor)?
+        .map_err(|_| TrainError::Supervisor)??;
     result.map(|s| (s, sup))
 }
 
@@ -457,6 +475,47 @@ mod tests {
             "one start and three restarts: {log}"
         );
         assert!(started.elapsed() < Duration::from_secs(30));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_failing_supervisor_stops_the_run_with_an_error() {
+        let dir = std::env::temp_dir().join(format!("delayrl-launch-sup-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let cfg = TrainConfig::from_toml(
+            "[agent]\nhidden = [8, 8]\n[env]\nid = \"InvertedPendulum-v4\"\n[run]\ntotal_steps = 2000\n",
+        )
+        .expect("config");
+        // Its own name: the run id (and its shared memory) comes from it.
+        let run_dir = dir.join("supervised");
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            let out = launch(
+                &cfg,
+                &run_dir,
+                LaunchOptions {
+                    actors: 1,
+                    listen: None,
+                    token: None,
+                    tls: None,
+                    train: TrainOptions::default(),
+                    stop: CancellationToken::new(),
+                    // The name the supervisor panics at (test builds only).
+                    actor_exe: Some(PathBuf::from("/nonexistent/panic-in-supervisor")),
+                    restart: RestartPolicy::default(),
+                },
+            );
+            let _ = tx.send(out);
+        });
+        // Before: the run waited for actors nobody would start, forever.
+        let out = rx
+            .recv_timeout(Duration::from_secs(60))
+            .expect("the run stops once its supervisor is gone");
+        assert!(
+            matches!(out, Err(TrainError::Supervisor)),
+            "expected the supervisor's error, got {out:?}"
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
