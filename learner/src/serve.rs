@@ -363,17 +363,30 @@ impl Intake {
         for ret in self.finished.drain(..) {
             trainer.episode_finished(ret);
         }
-        // Keyed by the senders' ids: bounded. Returns of episodes the reconciler can
-        // no longer finish go with them; actors unheard of for a minute are forgotten.
-        if self.episode_returns.len() > crate::reconcile::MAX_OPEN_EPISODES {
-            self.episode_returns.clear();
-        }
-        if self.last_seen.len() > MAX_TRACKED_ACTORS {
-            let now = Instant::now();
-            self.last_seen
-                .retain(|_, t| now.duration_since(*t) < Duration::from_secs(60));
-        }
+        cap_maps(&mut self.episode_returns, &mut self.last_seen);
         Ok(())
+    }
+}
+
+/// Keeps the maps keyed by the senders' ids bounded: the partial returns of episodes
+/// (at most as many as the reconciler holds open: beyond, they go, as the reconciler's
+/// own would) and the actors' last contact (beyond [`MAX_TRACKED_ACTORS`], those
+/// unheard of for a minute, then the longest silent).
+fn cap_maps(returns: &mut HashMap<EpisodeKey, f64>, last_seen: &mut HashMap<u32, Instant>) {
+    if returns.len() > crate::reconcile::MAX_OPEN_EPISODES {
+        returns.clear();
+    }
+    if last_seen.len() > MAX_TRACKED_ACTORS {
+        let now = Instant::now();
+        last_seen.retain(|_, t| now.duration_since(*t) < Duration::from_secs(60));
+        if last_seen.len() > MAX_TRACKED_ACTORS {
+            let mut by_age: Vec<(Instant, u32)> =
+                last_seen.iter().map(|(id, t)| (*t, *id)).collect();
+            by_age.sort_unstable();
+            for (_, id) in &by_age[..by_age.len() - MAX_TRACKED_ACTORS] {
+                last_seen.remove(id);
+            }
+        }
     }
 }
 
@@ -715,6 +728,37 @@ pub fn num_cores() -> usize {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_maps_keyed_by_sender_ids_stay_bounded() {
+        use super::*;
+        let mut returns = HashMap::new();
+        let mut seen = HashMap::new();
+        let t0 = Instant::now();
+        // Recent contacts beyond the cap: the longest silent go, the newest stay.
+        for id in 0..(MAX_TRACKED_ACTORS as u32 + 100) {
+            seen.insert(id, t0 + Duration::from_micros(u64::from(id)));
+            for env in 0..20 {
+                returns.insert(
+                    EpisodeKey {
+                        actor_id: id,
+                        env_id: env,
+                        episode_id: 0,
+                    },
+                    1.0,
+                );
+            }
+            cap_maps(&mut returns, &mut seen);
+            assert!(seen.len() <= MAX_TRACKED_ACTORS);
+            assert!(returns.len() <= crate::reconcile::MAX_OPEN_EPISODES);
+        }
+        assert_eq!(seen.len(), MAX_TRACKED_ACTORS);
+        assert!(
+            seen.contains_key(&(MAX_TRACKED_ACTORS as u32 + 99)),
+            "the newest stays"
+        );
+        assert!(!seen.contains_key(&0), "the longest silent goes");
+    }
+
     use super::*;
     use crate::snapshot::{SnapshotMeta, snapshot};
     use crate::train::build_agent;
