@@ -62,6 +62,8 @@
 //! rate_slack = 256             # updates the trainer may owe before actors must wait
 //! max_act_sessions = 64        # Act streams served at once (more: RESOURCE_EXHAUSTED)
 //! actor_timeout_s = 60         # an actor silent this long: its open episodes are freed
+//! max_connections = 256        # gRPC connections at once (more: closed, counted)
+//! call_timeout_s = 30          # a gRPC call's deadline until its answer starts
 //! ```
 
 use std::path::Path;
@@ -362,6 +364,12 @@ impl TrainConfig {
         if d.actor_timeout_s == 0 {
             return Err(err("distributed.actor_timeout_s", "must be > 0"));
         }
+        if d.max_connections == 0 {
+            return Err(err("distributed.max_connections", "must be > 0"));
+        }
+        if d.call_timeout_s == 0 {
+            return Err(err("distributed.call_timeout_s", "must be > 0"));
+        }
         if d.publish_every == 0 {
             return Err(err("distributed.publish_every", "must be > 0"));
         }
@@ -554,6 +562,26 @@ mod tests {
         assert!(e.to_string().contains("unknown field `total_steps`"), "{e}");
         let e = set(&["noequals"]).expect_err("syntax");
         assert!(e.reason.contains("KEY=VALUE"));
+        for key in [
+            "distributed.actor_timeout_s",
+            "distributed.max_connections",
+            "distributed.call_timeout_s",
+        ] {
+            let e = set(&[&format!("{key}=0")]).expect_err("zero");
+            assert!(e.to_string().contains(key), "{e}");
+        }
+        let cfg = set(&[
+            "distributed.max_connections=8",
+            "distributed.call_timeout_s=5",
+        ])
+        .expect("the limits are keys");
+        assert_eq!(
+            (
+                cfg.distributed.max_connections,
+                cfg.distributed.call_timeout_s
+            ),
+            (8, 5)
+        );
     }
 
     #[test]

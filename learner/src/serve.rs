@@ -68,6 +68,11 @@ pub struct DistributedSettings {
     /// Seconds an actor may send nothing before what the learner holds of its open
     /// episodes is freed (counted in `evicted`): an actor that stopped mid-episode.
     pub actor_timeout_s: u64,
+    /// gRPC connections served at once; more are closed as they come (counted).
+    pub max_connections: u32,
+    /// Seconds a gRPC call has until its answer starts (a unary call's answer, a
+    /// stream's opening); then it is cut.
+    pub call_timeout_s: u64,
 }
 
 impl Default for DistributedSettings {
@@ -80,6 +85,8 @@ impl Default for DistributedSettings {
             rate_slack: 256,
             max_act_sessions: 64,
             actor_timeout_s: 60,
+            max_connections: 256,
+            call_timeout_s: 30,
         }
     }
 }
@@ -488,7 +495,8 @@ impl Service {
                 GrpcOptions {
                     token: opts.token.clone(),
                     tls: opts.tls.clone(),
-                    ..GrpcOptions::default()
+                    max_connections: cfg.distributed.max_connections as usize,
+                    call_timeout: Duration::from_secs(cfg.distributed.call_timeout_s),
                 },
             )
             .map_err(transport_err)?;
