@@ -416,25 +416,18 @@ mod tests {
         assert!(p.wait(1, 0.999) < Duration::from_millis(125));
     }
 
-    #[test]
-    fn an_actor_that_keeps_dying_fails_the_run_with_its_last_error() {
-        let dir = std::env::temp_dir().join(format!("delayrl-launch-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).expect("dir");
-        let exe = dir.join("broken-actor");
-        std::fs::write(
-            &exe,
-            "#!/bin/sh\necho \"error: this actor cannot start (test)\" >&2\nexit 3\n",
-        )
-        .expect("script");
-        std::fs::set_permissions(&exe, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+    /// A run of one actor (`exe`, restarted as `restart` says) launched on a thread;
+    /// what `launch` returns arrives on the receiver.
+    fn launch_one(
+        run_dir: PathBuf,
+        exe: PathBuf,
+        restart: RestartPolicy,
+    ) -> mpsc::Receiver<Result<(TrainSummary, Supervision), TrainError>> {
         let cfg = TrainConfig::from_toml(
             "[agent]\nhidden = [8, 8]\n[env]\nid = \"InvertedPendulum-v4\"\n[run]\ntotal_steps = 2000\n",
         )
         .expect("config");
-        let run_dir = dir.join("run");
         let (tx, rx) = mpsc::channel();
-        let started = Instant::now();
         std::thread::spawn(move || {
             let out = launch(
                 &cfg,
@@ -447,16 +440,37 @@ mod tests {
                     train: TrainOptions::default(),
                     stop: CancellationToken::new(),
                     actor_exe: Some(exe),
-                    restart: RestartPolicy {
-                        first: Duration::from_millis(20),
-                        max: Duration::from_millis(100),
-                        budget: 3,
-                        healthy: Duration::from_secs(60),
-                    },
+                    restart,
                 },
             );
             let _ = tx.send(out);
         });
+        rx
+    }
+
+    #[test]
+    fn an_actor_that_keeps_dying_fails_the_run_with_its_last_error() {
+        let dir = std::env::temp_dir().join(format!("delayrl-launch-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        let exe = dir.join("broken-actor");
+        std::fs::write(
+            &exe,
+            "#!/bin/sh\necho \"error: this actor cannot start (test)\" >&2\nexit 3\n",
+        )
+        .expect("script");
+        std::fs::set_permissions(&exe, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+        let started = Instant::now();
+        let rx = launch_one(
+            dir.join("run"),
+            exe,
+            RestartPolicy {
+                first: Duration::from_millis(20),
+                max: Duration::from_millis(100),
+                budget: 3,
+                healthy: Duration::from_secs(60),
+            },
+        );
         let out = rx
             .recv_timeout(Duration::from_secs(60))
             .expect("the run ends instead of restarting the actor forever");
@@ -483,31 +497,13 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("delayrl-launch-sup-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).expect("dir");
-        let cfg = TrainConfig::from_toml(
-            "[agent]\nhidden = [8, 8]\n[env]\nid = \"InvertedPendulum-v4\"\n[run]\ntotal_steps = 2000\n",
-        )
-        .expect("config");
-        // Its own name: the run id (and its shared memory) comes from it.
-        let run_dir = dir.join("supervised");
-        let (tx, rx) = mpsc::channel();
-        std::thread::spawn(move || {
-            let out = launch(
-                &cfg,
-                &run_dir,
-                LaunchOptions {
-                    actors: 1,
-                    listen: None,
-                    token: None,
-                    tls: None,
-                    train: TrainOptions::default(),
-                    stop: CancellationToken::new(),
-                    // The name the supervisor panics at (test builds only).
-                    actor_exe: Some(PathBuf::from("/nonexistent/panic-in-supervisor")),
-                    restart: RestartPolicy::default(),
-                },
-            );
-            let _ = tx.send(out);
-        });
+        // Its own run dir name: the run id (and its shared memory) comes from it. The
+        // executable's name is the one the supervisor panics at (test builds only).
+        let rx = launch_one(
+            dir.join("supervised"),
+            PathBuf::from("/nonexistent/panic-in-supervisor"),
+            RestartPolicy::default(),
+        );
         // Before: the run waited for actors nobody would start, forever.
         let out = rx
             .recv_timeout(Duration::from_secs(60))

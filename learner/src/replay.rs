@@ -486,24 +486,24 @@ pub enum ReplayFileError {
 /// The first bytes of a replay file (`replay.bin` in a checkpoint).
 const REPLAY_MAGIC: &[u8; 8] = b"DRLRPL01";
 
-fn put_u64s(w: &mut impl std::io::Write, xs: &[u64]) -> std::io::Result<()> {
-    for chunk in xs.chunks(8192) {
-        let bytes: Vec<u8> = chunk.iter().flat_map(|x| x.to_le_bytes()).collect();
+/// Writes `xs` as `N`-byte little-endian items (`to`: the type's `to_le_bytes`), in
+/// chunks. The files of a checkpoint that are not safetensors use it (the replay, the
+/// actor log).
+pub(crate) fn put_le<T: Copy, const N: usize>(
+    w: &mut impl std::io::Write,
+    xs: &[T],
+    to: fn(T) -> [u8; N],
+) -> std::io::Result<()> {
+    for chunk in xs.chunks(65536 / N) {
+        let bytes: Vec<u8> = chunk.iter().flat_map(|x| to(*x)).collect();
         w.write_all(&bytes)?;
     }
     Ok(())
 }
 
-fn put_f32s(w: &mut impl std::io::Write, xs: &[f32]) -> std::io::Result<()> {
-    for chunk in xs.chunks(16384) {
-        let bytes: Vec<u8> = chunk.iter().flat_map(|x| x.to_le_bytes()).collect();
-        w.write_all(&bytes)?;
-    }
-    Ok(())
-}
-
-/// Reads `N`-byte little-endian items into `out` (its length says how many).
-fn take<const N: usize, T>(
+/// Reads `N`-byte little-endian items into `out` (its length says how many): the
+/// reverse of [`put_le`].
+pub(crate) fn take<const N: usize, T>(
     r: &mut impl std::io::Read,
     out: &mut [T],
     from: fn([u8; N]) -> T,
@@ -531,7 +531,7 @@ impl Replay {
         w.write_all(REPLAY_MAGIC)?;
         let mut tails: Vec<(EpisodeKey, u64)> = self.tails.iter().map(|(k, s)| (*k, *s)).collect();
         tails.sort();
-        put_u64s(
+        put_le(
             w,
             &[
                 self.cfg.capacity as u64,
@@ -540,21 +540,18 @@ impl Replay {
                 self.inserted,
                 tails.len() as u64,
             ],
+            u64::to_le_bytes,
         )?;
-        put_f32s(w, &self.obs[..n * d])?;
-        put_f32s(w, &self.action[..n * a])?;
-        put_f32s(w, &self.reward[..n])?;
-        let delays: Vec<u8> = self.delay[..n]
-            .iter()
-            .flat_map(|x| x.to_le_bytes())
-            .collect();
-        w.write_all(&delays)?;
+        put_le(w, &self.obs[..n * d], f32::to_le_bytes)?;
+        put_le(w, &self.action[..n * a], f32::to_le_bytes)?;
+        put_le(w, &self.reward[..n], f32::to_le_bytes)?;
+        put_le(w, &self.delay[..n], u16::to_le_bytes)?;
         w.write_all(&self.flags[..n])?;
         for links in [&self.seq, &self.prev, &self.next, &self.first] {
-            put_u64s(w, &links[..n])?;
+            put_le(w, &links[..n], u64::to_le_bytes)?;
         }
         for (k, seq) in tails {
-            put_u64s(
+            put_le(
                 w,
                 &[
                     u64::from(k.actor_id),
@@ -562,6 +559,7 @@ impl Replay {
                     k.episode_id,
                     seq,
                 ],
+                u64::to_le_bytes,
             )?;
         }
         Ok(())

@@ -592,7 +592,7 @@ pub fn train(
             cfg.window_len(),
         )
     };
-    let (actor, log) = match t.take_resumed_actor() {
+    let (mut actor, log) = match t.take_resumed_actor() {
         // The checkpoint's actor log rebuilds the actor as it was, and the reconciler
         // with it: the run goes on as if it had not stopped.
         Some(log) if log.num_envs == num_envs => {
@@ -621,7 +621,6 @@ pub fn train(
             (actor, log)
         }
     };
-    let mut actor = actor;
     t.keep_actor_log(log);
     let (obs_dim, action_dim) = (actor.obs_dim(), actor.action_dim());
     tracing::info!(

@@ -26,7 +26,7 @@ use rand_pcg::Pcg64;
 use crate::agent::Agent;
 use crate::config::TrainConfig;
 use crate::reconcile::{ReconcileStats, ReconciledStep, Reconciler};
-use crate::replay::{Batch, Replay};
+use crate::replay::{Batch, Replay, put_le, take};
 use crate::snapshot::{SnapshotMeta, snapshot};
 use crate::train::{
     RunLog, RunState, TrainError, TrainOptions, TrainSummary, TrainerState, build_agent,
@@ -89,37 +89,25 @@ impl ActorLog {
     /// Writes the log.
     pub fn write_to(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
         w.write_all(ACTOR_LOG_MAGIC)?;
-        for v in [
+        let head = [
             self.seed,
             self.num_envs as u64,
             self.action_dim as u64,
             self.versions.len() as u64,
-        ] {
-            w.write_all(&v.to_le_bytes())?;
-        }
-        for chunk in self.versions.chunks(8192) {
-            let bytes: Vec<u8> = chunk.iter().flat_map(|x| x.to_le_bytes()).collect();
-            w.write_all(&bytes)?;
-        }
-        for chunk in self.actions.chunks(8192) {
-            let bytes: Vec<u8> = chunk.iter().flat_map(|x| x.to_le_bytes()).collect();
-            w.write_all(&bytes)?;
-        }
-        Ok(())
+        ];
+        put_le(w, &head, u64::to_le_bytes)?;
+        put_le(w, &self.versions, u64::to_le_bytes)?;
+        put_le(w, &self.actions, f64::to_le_bytes)
     }
 
     /// Reads a log [`ActorLog::write_to`] wrote.
     pub fn read_from(bytes: &[u8]) -> Result<Self, String> {
-        let word = |i: usize| -> Result<u64, String> {
-            bytes
-                .get(8 + 8 * i..16 + 8 * i)
-                .map(|b| u64::from_le_bytes(b.try_into().expect("invariant: 8 bytes")))
-                .ok_or_else(|| "cut short".to_owned())
-        };
-        if bytes.get(..8) != Some(&ACTOR_LOG_MAGIC[..]) {
+        let Some(mut r) = bytes.strip_prefix(&ACTOR_LOG_MAGIC[..]) else {
             return Err("not an actor log (wrong magic bytes)".into());
-        }
-        let (seed, m, a, steps) = (word(0)?, word(1)?, word(2)?, word(3)?);
+        };
+        let mut head = [0u64; 4];
+        take(&mut r, &mut head, u64::from_le_bytes).map_err(|_| "cut short".to_owned())?;
+        let [seed, m, a, steps] = head;
         let width = m.checked_mul(a).ok_or("impossible shape")?;
         let want = steps
             .checked_mul(8)
@@ -129,20 +117,17 @@ impl ActorLog {
         if bytes.len() as u64 != want {
             return Err(format!("{} bytes where {want} were expected", bytes.len()));
         }
-        let body = &bytes[40..];
-        let (versions, actions) = body.split_at(8 * steps as usize);
+        // The length is right: what follows holds exactly these.
+        let mut versions = vec![0u64; steps as usize];
+        let mut actions = vec![0f64; (steps * width) as usize];
+        take(&mut r, &mut versions, u64::from_le_bytes).map_err(|e| e.to_string())?;
+        take(&mut r, &mut actions, f64::from_le_bytes).map_err(|e| e.to_string())?;
         Ok(Self {
             seed,
             num_envs: m as usize,
             action_dim: a as usize,
-            versions: versions
-                .chunks_exact(8)
-                .map(|b| u64::from_le_bytes(b.try_into().expect("invariant: 8 bytes")))
-                .collect(),
-            actions: actions
-                .chunks_exact(8)
-                .map(|b| f64::from_le_bytes(b.try_into().expect("invariant: 8 bytes")))
-                .collect(),
+            versions,
+            actions,
         })
     }
 }
