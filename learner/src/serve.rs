@@ -370,7 +370,11 @@ impl Intake {
         for ret in self.finished.drain(..) {
             trainer.episode_finished(ret);
         }
-        cap_maps(&mut self.episode_returns, &mut self.last_seen);
+        // An actor dropped from the contact map is forgotten as a silent one would be:
+        // nothing would free its open episodes later.
+        for id in cap_maps(&mut self.episode_returns, &mut self.last_seen) {
+            trainer.forget_actor(id);
+        }
         Ok(())
     }
 }
@@ -378,23 +382,35 @@ impl Intake {
 /// Keeps the maps keyed by the senders' ids bounded: the partial returns of episodes
 /// (at most as many as the reconciler holds open: beyond, they go, as the reconciler's
 /// own would) and the actors' last contact (beyond [`MAX_TRACKED_ACTORS`], those
-/// unheard of for a minute, then the longest silent).
-fn cap_maps(returns: &mut HashMap<EpisodeKey, f64>, last_seen: &mut HashMap<u32, Instant>) {
+/// unheard of for a minute, then the longest silent). Returns the actors dropped.
+fn cap_maps(
+    returns: &mut HashMap<EpisodeKey, f64>,
+    last_seen: &mut HashMap<u32, Instant>,
+) -> Vec<u32> {
     if returns.len() > crate::reconcile::MAX_OPEN_EPISODES {
         returns.clear();
     }
+    let mut dropped = Vec::new();
     if last_seen.len() > MAX_TRACKED_ACTORS {
         let now = Instant::now();
-        last_seen.retain(|_, t| now.duration_since(*t) < Duration::from_secs(60));
+        last_seen.retain(|id, t| {
+            let keep = now.duration_since(*t) < Duration::from_secs(60);
+            if !keep {
+                dropped.push(*id);
+            }
+            keep
+        });
         if last_seen.len() > MAX_TRACKED_ACTORS {
             let mut by_age: Vec<(Instant, u32)> =
                 last_seen.iter().map(|(id, t)| (*t, *id)).collect();
             by_age.sort_unstable();
             for (_, id) in &by_age[..by_age.len() - MAX_TRACKED_ACTORS] {
                 last_seen.remove(id);
+                dropped.push(*id);
             }
         }
     }
+    dropped
 }
 
 impl Intake {
@@ -755,7 +771,11 @@ mod tests {
                     1.0,
                 );
             }
-            cap_maps(&mut returns, &mut seen);
+            let dropped = cap_maps(&mut returns, &mut seen);
+            assert!(
+                dropped.iter().all(|id| !seen.contains_key(id)),
+                "reported as dropped"
+            );
             assert!(seen.len() <= MAX_TRACKED_ACTORS);
             assert!(returns.len() <= crate::reconcile::MAX_OPEN_EPISODES);
         }
