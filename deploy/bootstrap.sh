@@ -20,6 +20,10 @@ MUJOCO_VERSION=3.17.0
 GYMNASIUM_VERSION=1.4.0
 # The Python gRPC client test generates its stubs from proto/ with grpcio-tools.
 GRPCIO_VERSION=1.86.0
+# The Kubernetes manifests (deploy/k8s/) are validated offline against the API's
+# schemas, which kubernetes-validate carries (deploy/k8s/validate.sh, tests/tests/k8s.rs);
+# they are rendered with kubectl's built-in kustomize.
+KUBERNETES_VALIDATE_VERSION=1.37.0
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="$root/.venv"
@@ -33,10 +37,11 @@ for arg in "$@"; do
   esac
 done
 
-stamp="$deps/.bootstrap-$flavour-torch$TORCH_VERSION-mujoco$MUJOCO_VERSION-gym$GYMNASIUM_VERSION-grpc$GRPCIO_VERSION"
+stamp="$deps/.bootstrap-$flavour-torch$TORCH_VERSION-mujoco$MUJOCO_VERSION-gym$GYMNASIUM_VERSION-grpc$GRPCIO_VERSION-kv$KUBERNETES_VALIDATE_VERSION"
 if [ -f "$stamp" ] && [ -e "$deps/libtorch/lib/libtorch_cpu.so" ] \
    && [ -e "$deps/mujoco/libmujoco.so" ] && [ -e "$deps/gym-assets/half_cheetah.xml" ] \
-   && [ -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -e "$deps/flavour" ]; then
+   && [ -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -e "$deps/flavour" ] \
+   && [ -x "$venv/bin/kubernetes-validate" ] && command -v kubectl >/dev/null 2>&1; then
   exit 0
 fi
 
@@ -52,6 +57,10 @@ if command -v python3 >/dev/null 2>&1 && ! python3 -c 'import venv, ensurepip' >
 fi
 # The learning-curve PNG needs a TrueType font.
 [ -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] || need_apt+=(fonts-dejavu-core)
+# kubectl renders deploy/k8s/ (`kubectl kustomize`). Any kubectl on PATH will do;
+# Debian's kubernetes-client is kubectl 1.20 with kustomize v2.0.3, which the
+# manifests are written for as well as for today's kustomize v5.
+command -v kubectl >/dev/null 2>&1 || need_apt+=(kubernetes-client)
 if [ ${#need_apt[@]} -gt 0 ]; then
   log "installing system packages: ${need_apt[*]}"
   if [ "$(id -u)" -eq 0 ]; then sudo=""; else sudo="sudo"; fi
@@ -71,6 +80,8 @@ pip=("$py" -m pip install --disable-pip-version-check -q)
 log "installing mujoco==$MUJOCO_VERSION gymnasium[mujoco]==$GYMNASIUM_VERSION grpcio(-tools)==$GRPCIO_VERSION"
 "${pip[@]}" "mujoco==$MUJOCO_VERSION" "gymnasium[mujoco]==$GYMNASIUM_VERSION" \
   "grpcio==$GRPCIO_VERSION" "grpcio-tools==$GRPCIO_VERSION"
+log "installing kubernetes-validate==$KUBERNETES_VALIDATE_VERSION (Kubernetes schemas, offline)"
+"${pip[@]}" "kubernetes-validate==$KUBERNETES_VALIDATE_VERSION"
 if [ "$flavour" = cuda ]; then
   log "installing torch==$TORCH_VERSION with its CUDA dependencies"
   "${pip[@]}" "torch==$TORCH_VERSION"

@@ -16,7 +16,8 @@ pub struct ActorArgs {
     /// The learner: grpc://HOST:PORT, grpcs://HOST:PORT (TLS) or shm://RUN_ID.
     #[arg(long)]
     pub learner: String,
-    /// This actor's id, unique within the run (default: the process id).
+    /// This actor's id, unique within the run (default: a hash of the host name and the
+    /// process id, so actors in containers, all of them process 1, differ).
     #[arg(long)]
     pub actor_id: Option<u32>,
     /// Envs in this actor (default: the run's num_envs).
@@ -71,6 +72,22 @@ pub enum ActorCliError {
     Actor(#[from] ActorError),
 }
 
+/// An id unique among the actors of a run with high probability: FNV-1a of
+/// `HOSTNAME:PID`, folded to 31 bits (two of 300 actors collide with p ≈ 2e-5).
+pub fn default_actor_id() -> u32 {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+    actor_id_of(host.trim(), std::process::id())
+}
+
+fn actor_id_of(host: &str, pid: u32) -> u32 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in format!("{host}:{pid}").bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    ((h ^ (h >> 32)) & 0x7fff_ffff) as u32
+}
+
 /// Runs an actor process until its learner's run ends or SIGINT/SIGTERM, then prints
 /// its report as one JSON line.
 pub fn run_actor(args: ActorArgs) -> Result<(), ActorCliError> {
@@ -90,7 +107,7 @@ pub fn run_actor(args: ActorArgs) -> Result<(), ActorCliError> {
     tch::set_num_threads(1);
     let opts = ActorOptions {
         learner,
-        actor_id: args.actor_id.unwrap_or_else(std::process::id),
+        actor_id: args.actor_id.unwrap_or_else(default_actor_id),
         num_envs: args.envs,
         batch: args.batch,
         seed: args.seed,
@@ -120,4 +137,22 @@ pub fn run_actor(args: ActorArgs) -> Result<(), ActorCliError> {
         })
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::actor_id_of;
+
+    #[test]
+    fn default_ids_differ_by_host_and_by_process() {
+        let a = actor_id_of("actor-7d9f-abcde", 1);
+        assert_eq!(a, actor_id_of("actor-7d9f-abcde", 1), "stable");
+        assert_ne!(a, actor_id_of("actor-7d9f-fghij", 1), "another pod");
+        assert_ne!(a, actor_id_of("actor-7d9f-abcde", 2), "another process");
+        let ids: std::collections::HashSet<u32> = (0..1000)
+            .map(|i| actor_id_of(&format!("pod-{i}"), 1))
+            .collect();
+        assert_eq!(ids.len(), 1000, "no collision among 1000 pods");
+        assert!(ids.iter().all(|&id| id <= 0x7fff_ffff));
+    }
 }

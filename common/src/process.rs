@@ -5,10 +5,13 @@ use std::path::Path;
 
 use tokio_util::sync::CancellationToken;
 
-/// Logs to stderr with `RUST_LOG`'s filter, or [`crate::cli::DEFAULT_LOG_FILTER_INFO`].
+/// Logs to stderr (in colour on a terminal only) with `RUST_LOG`'s filter, or
+/// [`crate::cli::DEFAULT_LOG_FILTER_INFO`].
 pub fn init_tracing() {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
+        // Colours on a terminal only: not in log files, `docker logs`, CI output.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
                 tracing_subscriber::EnvFilter::new(crate::cli::DEFAULT_LOG_FILTER_INFO)

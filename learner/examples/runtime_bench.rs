@@ -10,6 +10,10 @@
 //!
 //! 4. Throughput again with the sender in a second process (what actors are).
 //!
+//! `runtime_bench --container IMAGE [SECONDS]` instead compares gRPC with the sender in
+//! a container of IMAGE (`deploy/image.sh`: its own address on Docker's bridge) against
+//! the sender as a process on loopback, alternating, in the same run.
+//!
 //! `cargo run --release -p delayrl-learner --example runtime_bench [SECONDS]`
 
 use std::sync::Arc;
@@ -210,6 +214,78 @@ fn cross_process(name: &str, secs: f64, per_batch: u64) {
     println!("{name:4} batch {per_batch:4}, sender in another process: {rate:>10.0} records/s");
 }
 
+/// gRPC records/s with the sender in a container of `image` on Docker's default bridge
+/// (its own address; the learner side here, reached through the bridge's gateway) and,
+/// alternating in the same run, with the sender as a process on loopback.
+fn over_containers(image: &str, secs: f64) {
+    let gateway = docker_out(&[
+        "network",
+        "inspect",
+        "bridge",
+        "--format",
+        "{{(index .IPAM.Config 0).Gateway}}",
+    ]);
+    let exe = std::env::current_exe().expect("exe");
+    for round in 1..=2 {
+        for per_batch in [64u64, 256] {
+            cross_process("grpc", secs, per_batch);
+            let run_id = format!("bench-c-{}-{per_batch}-{round}", std::process::id());
+            let (h, rx) = hub(&run_id, 64);
+            let e =
+                GrpcEndpoint::start(h, "0.0.0.0:0".parse().expect("addr"), Arc::new(NoServices))
+                    .expect("grpc");
+            let addr = format!("{gateway}:{}", e.local_addr().port());
+            let name = format!("delayrl-bench-{}", std::process::id());
+            let mount = format!("{}:/bench:ro", exe.display());
+            let mut child = std::process::Command::new("docker")
+                .args(["run", "--rm", "--name", &name, "-v", &mount])
+                .args([
+                    "-e",
+                    "LD_LIBRARY_PATH=/opt/delayrl/lib",
+                    image,
+                    "/bench",
+                    "--send",
+                    "grpc",
+                ])
+                .args([&addr, &run_id, &per_batch.to_string()])
+                .spawn()
+                .expect("docker run");
+            // The container's start, then a warm-up, then count.
+            let t0 = Instant::now();
+            while rx.recv_timeout(Duration::from_millis(100)).is_err() {
+                assert!(
+                    t0.elapsed() < Duration::from_secs(60),
+                    "no records from the container"
+                );
+            }
+            let t1 = Instant::now();
+            while t1.elapsed() < Duration::from_millis(500) {
+                let _ = rx.recv_timeout(Duration::from_millis(100));
+            }
+            let rate = records_per_s(&rx, secs / 2.0);
+            let _ = std::process::Command::new("docker")
+                .args(["rm", "-f", &name])
+                .output();
+            let _ = child.wait();
+            drop(e);
+            println!("grpc batch {per_batch:4}, sender in a container:     {rate:>10.0} records/s");
+        }
+    }
+}
+
+fn docker_out(args: &[&str]) -> String {
+    let out = std::process::Command::new("docker")
+        .args(args)
+        .output()
+        .expect("docker");
+    assert!(
+        out.status.success(),
+        "docker {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).trim().to_owned()
+}
+
 fn broadcast(n: usize) {
     let cfg = TrainConfig::from_toml(
         "[agent]\nmethod = \"augmented-mlp\"\nhidden = [256, 256]\n[env]\nid = \"HalfCheetah-v4\"\ndelay = { kind = \"fixed\", max = 4 }\n",
@@ -315,6 +391,12 @@ fn main() {
     if args.get(1).map(String::as_str) == Some("--send") {
         let per_batch = args[5].parse().expect("batch size");
         send_forever(&args[2], &args[3], &args[4], per_batch);
+        return;
+    }
+    if args.get(1).map(String::as_str) == Some("--container") {
+        let image = args.get(2).expect("--container IMAGE [SECONDS]");
+        let secs = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(4.0);
+        over_containers(image, secs);
         return;
     }
     let secs: f64 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(4.0);

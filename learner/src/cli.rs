@@ -68,12 +68,24 @@ pub enum Cmd {
         /// Token and TLS of --listen.
         #[command(flatten)]
         security: SecurityArgs,
-        /// Serve Prometheus text metrics (`GET /metrics`) on HOST:PORT.
+        /// Serve Prometheus text metrics (`GET /metrics`, and `GET /healthz`) on HOST:PORT.
         #[arg(long)]
         metrics: Option<SocketAddr>,
+        /// Also serve the standard gRPC health service (`grpc.health.v1.Health`) alone,
+        /// in plain text, on HOST:PORT: for probes that speak neither TLS nor tokens
+        /// (Kubernetes' `grpc` probes). It answers on --listen too.
+        #[arg(long)]
+        health_listen: Option<SocketAddr>,
+        /// Once the run is over, go on serving its final policy (GetPolicy, Act,
+        /// Status, health) until SIGINT/SIGTERM instead of exiting.
+        #[arg(long)]
+        keep_serving: bool,
     },
     /// Run an actor process against a learner.
     Actor(delayrl_actor::cli::ActorArgs),
+    /// Ask a learner over gRPC: its status, its newest policy (`--out` writes it), and
+    /// an episode with actions from `Act` (`--act-steps`); prints one JSON object.
+    Client(crate::client::ClientArgs),
     /// Score a run's latest checkpoint with deterministic episodes.
     Eval {
         /// The run directory.
@@ -103,6 +115,11 @@ pub struct RunArgs {
     /// Continue from the run directory's latest checkpoint.
     #[arg(long, conflicts_with = "overwrite")]
     pub resume: bool,
+    /// Continue from the run directory's latest checkpoint if it has one, else start
+    /// the run there (what a restarted container wants; a run that stopped before its
+    /// first checkpoint starts again).
+    #[arg(long, conflicts_with_all = ["resume", "overwrite"])]
+    pub auto_resume: bool,
     /// Start anew in a run directory that holds a run (its run files are removed).
     #[arg(long)]
     pub overwrite: bool,
@@ -119,6 +136,28 @@ impl RunArgs {
     /// The config (the run's own when resuming without `--config`, `--set` applied on
     /// top), the run directory and the progress/resume options.
     fn resolve(&self) -> Result<(TrainConfig, PathBuf, TrainOptions), CliError> {
+        if self.auto_resume {
+            let dir = self.run_dir.as_deref().ok_or_else(|| ConfigError {
+                key: "--run-dir".into(),
+                reason: "--auto-resume needs the run directory".into(),
+            })?;
+            let resume = train::latest_checkpoint(dir).is_ok_and(|c| c.is_dir());
+            // A run stopped before its first checkpoint cannot go on: it starts again
+            // (else a restarted container would fail the same way forever).
+            let overwrite = !resume && train::holds_a_run(dir);
+            if resume {
+                tracing::info!(run_dir = %dir.display(), "--auto-resume: resuming from its latest checkpoint");
+            } else if overwrite {
+                tracing::warn!(run_dir = %dir.display(), "--auto-resume: the run there has no checkpoint; starting it again");
+            }
+            let args = Self {
+                resume,
+                overwrite,
+                auto_resume: false,
+                ..self.clone()
+            };
+            return args.resolve();
+        }
         let cfg = if self.resume && self.config.is_none() {
             // Resuming: the run's own resolved config, with any --set on top (e.g. a
             // larger run.total_steps for a run that has finished).
@@ -279,6 +318,9 @@ pub enum CliError {
     /// An actor process failed.
     #[error(transparent)]
     Actor(#[from] delayrl_actor::cli::ActorCliError),
+    /// The client failed.
+    #[error("client: {0}")]
+    Client(#[from] crate::client::ClientError),
 }
 
 /// Runs the tool.
@@ -350,6 +392,8 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             dump,
             security,
             metrics,
+            health_listen,
+            keep_serving,
         } => {
             let (cfg, run_dir, train_opts) = run.resolve()?;
             let (token, tls) = security.resolve(Some(listen))?;
@@ -381,12 +425,17 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                         if let Some(addr) = r.metrics {
                             let _ = writeln!(out, "metrics on http://{addr}/metrics");
                         }
+                        if let Some(addr) = r.health {
+                            let _ = writeln!(out, "health checks on grpc://{addr}");
+                        }
                         let _ = out.flush();
                     })),
                     dump,
                     token,
                     tls,
                     metrics,
+                    health_listen,
+                    keep_serving,
                     local_actors: 0,
                 },
             )?;
@@ -394,6 +443,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             Ok(())
         }
         Cmd::Actor(args) => Ok(delayrl_actor::cli::run_actor(args)?),
+        Cmd::Client(args) => Ok(crate::client::run_client(&args)?),
         Cmd::Eval {
             run,
             episodes,

@@ -382,6 +382,8 @@ pub fn launch(
             token: opts.token,
             tls: opts.tls,
             metrics: None,
+            health_listen: None,
+            keep_serving: false,
             local_actors: n,
         },
     );

@@ -1,7 +1,8 @@
 //! The learning curve: evaluation return (± one std) over env steps, as a PNG.
 //!
-//! Text needs a TrueType font: `$DELAYRL_FONT`, else DejaVu Sans (Debian's
-//! `fonts-dejavu-core`, which `deploy/bootstrap.sh` installs).
+//! Text needs a TrueType font: `$DELAYRL_FONT`, else DejaVu Sans from a release
+//! bundle's `share/fonts/` beside its `bin/`, else Debian's (`fonts-dejavu-core`,
+//! which `deploy/bootstrap.sh` installs).
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -19,6 +20,11 @@ fn font() -> Result<(), String> {
     FONT.get_or_init(|| {
         let path = std::env::var_os("DELAYRL_FONT")
             .map(PathBuf::from)
+            .or_else(|| {
+                let exe = std::env::current_exe().ok()?;
+                let bundled = exe.parent()?.parent()?.join("share/fonts/DejaVuSans.ttf");
+                bundled.is_file().then_some(bundled)
+            })
             .or_else(|| {
                 FONT_CANDIDATES
                     .iter()

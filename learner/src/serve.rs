@@ -129,6 +129,11 @@ pub struct ServeOptions {
     pub tls: Option<ServerTls>,
     /// Serve Prometheus text (`GET /metrics`) here.
     pub metrics: Option<SocketAddr>,
+    /// Also serve the gRPC health service alone, in plain text, here.
+    pub health_listen: Option<SocketAddr>,
+    /// Once the run is over, go on serving its final policy (`GetPolicy`, `Act`,
+    /// `Status`, health) until `stop`, instead of returning.
+    pub keep_serving: bool,
     /// Actor processes on this host (they share its cores with the learner; what
     /// `torch_threads = "auto"` leaves them).
     pub local_actors: usize,
@@ -157,6 +162,8 @@ pub struct Ready {
     pub tls: bool,
     /// The metrics address bound, if any.
     pub metrics: Option<SocketAddr>,
+    /// The plain-text health address bound, if any.
+    pub health: Option<SocketAddr>,
     /// Shared memory is served.
     pub shm: bool,
 }
@@ -502,7 +509,7 @@ impl Service {
                 ShmEndpoint::start(hub.clone(), limits).map_err(transport_err)?,
             ));
         }
-        let mut grpc = None;
+        let (mut grpc, mut health) = (None, None);
         if let Some(listen) = opts.listen {
             let e = GrpcEndpoint::start_with(
                 hub.clone(),
@@ -513,10 +520,12 @@ impl Service {
                     tls: opts.tls.clone(),
                     max_connections: cfg.distributed.max_connections as usize,
                     call_timeout: Duration::from_secs(cfg.distributed.call_timeout_s),
+                    health_listen: opts.health_listen,
                 },
             )
             .map_err(transport_err)?;
             grpc = Some(e.local_addr());
+            health = e.health_addr();
             endpoints.push(Box::new(e));
         }
         let metrics_stop = CancellationToken::new();
@@ -545,6 +554,7 @@ impl Service {
                 grpc,
                 tls: opts.tls.is_some(),
                 metrics,
+                health,
                 shm: opts.shm,
             },
             last_maintain: now,
@@ -726,6 +736,18 @@ pub fn serve(
     last.run_finished = true;
     svc.publish(Arc::new(last));
     intake.flush()?;
+    if opts.keep_serving && !opts.stop.is_cancelled() {
+        tracing::info!(
+            policy_version = version,
+            "run finished; serving its final policy until stopped (--keep-serving)"
+        );
+        while !opts.stop.is_cancelled() {
+            svc.maintain(&t, &intake, version);
+            // Records that come after the end are not for this run any more.
+            while svc.rx.try_recv().is_ok() {}
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
     let rejected = svc.counters.rejected_batches.load(Ordering::Relaxed);
     svc.close();
     let rs = t.reconciler_stats();

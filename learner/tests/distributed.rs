@@ -1040,3 +1040,95 @@ fn a_stopped_actors_open_episodes_are_freed_within_its_timeout() {
     let freed = counters().evicted_episodes;
     assert!((1..=4).contains(&freed), "{freed} episodes freed");
 }
+
+#[test]
+fn the_health_service_answers_without_a_token_on_both_ports() {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+    let dir = scratch("health");
+    let token_file = dir.with_extension("token");
+    std::fs::write(&token_file, "health-token\n").expect("token file");
+    // No actor comes: the learner waits, serving, until it is stopped.
+    let mut cmd = Command::new(LEARNER);
+    cmd.args(["serve", "--listen", "127.0.0.1:0", "--no-shm"])
+        .args(["--health-listen", "127.0.0.1:0", "--run-dir"])
+        .arg(&dir)
+        .arg("--token-file")
+        .arg(&token_file)
+        .args(run_args(1000))
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(dir.with_extension("learner.log")).expect("log"));
+    let mut child = cmd.spawn().expect("spawn serve");
+    let stdout = child.stdout.take().expect("stdout");
+    let mut learner = Proc(child);
+    let (mut grpc, mut health) = (None, None);
+    let mut lines = BufReader::new(stdout).lines();
+    for line in lines.by_ref().map_while(Result::ok) {
+        if let Some(a) = line.strip_prefix("listening on grpc://") {
+            grpc = Some(a.to_owned());
+        }
+        if let Some(a) = line.strip_prefix("health checks on grpc://") {
+            health = Some(a.to_owned());
+            break;
+        }
+    }
+    // The rest (its summary at the end) is read too: a closed pipe would fail it.
+    std::thread::spawn(move || lines.for_each(drop));
+    let (grpc, health) = (
+        grpc.expect("the gRPC address"),
+        health.expect("the health address"),
+    );
+    let rt = tokio::runtime::Runtime::new().expect("runtime");
+    rt.block_on(async {
+        for at in [&health, &grpc] {
+            let channel = tonic::transport::Channel::from_shared(format!("http://{at}"))
+                .expect("uri")
+                .connect()
+                .await
+                .expect("connect");
+            let mut client = HealthClient::new(channel);
+            for service in ["", "delayrl.v1.Learner"] {
+                let answer = client
+                    .check(HealthCheckRequest {
+                        service: service.into(),
+                    })
+                    .await
+                    .unwrap_or_else(|e| panic!("{at} {service:?}: {e}"))
+                    .into_inner();
+                assert_eq!(
+                    answer.status,
+                    ServingStatus::Serving as i32,
+                    "{at} {service:?}"
+                );
+            }
+            let unknown = client
+                .check(HealthCheckRequest {
+                    service: "no.such.Service".into(),
+                })
+                .await
+                .expect_err("an unknown service");
+            assert_eq!(unknown.code(), tonic::Code::NotFound);
+        }
+        // The health port serves nothing else; the gRPC port still wants the token.
+        let channel = tonic::transport::Channel::from_shared(format!("http://{health}"))
+            .expect("uri")
+            .connect()
+            .await
+            .expect("connect");
+        let e = LearnerClient::new(channel)
+            .status(v1::StatusRequest {})
+            .await
+            .expect_err("no Learner service on the health port");
+        assert_eq!(e.code(), tonic::Code::Unimplemented, "{e}");
+        let mut learner_client = LearnerClient::connect(format!("http://{grpc}"))
+            .await
+            .expect("connect");
+        let e = learner_client
+            .status(v1::StatusRequest {})
+            .await
+            .expect_err("no token");
+        assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e}");
+    });
+    learner.terminate();
+    assert!(learner.wait_for(Duration::from_secs(30)).success());
+}

@@ -3,6 +3,7 @@
 mod delay;
 mod env_check;
 mod fuzz_corpus;
+mod k8s;
 mod parity;
 mod reconcile;
 mod training;

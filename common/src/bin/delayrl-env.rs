@@ -11,6 +11,8 @@ fn main() -> ExitCode {
     let args = Cli::parse();
     tracing_subscriber::fmt()
         .with_writer(io::stderr)
+        // Colours on a terminal only: not in log files, `docker logs`, CI output.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(cli::DEFAULT_LOG_FILTER)),

@@ -116,11 +116,17 @@ pub fn numpy_pairwise_sum(x: &[f64], f: impl Fn(f64) -> f64) -> f64 {
 }
 
 /// Gymnasium's `envs/mujoco/assets` folder: `$DELAYRL_GYM_ASSETS` at run time, else
-/// the folder the bootstrap linked when this crate was built.
+/// `share/assets` beside the running binary's `bin/` (a release bundle, see
+/// `deploy/package.sh`), else the folder the bootstrap linked when this crate was built.
 pub fn assets_dir() -> Result<PathBuf, EnvError> {
-    let (dir, source) = match std::env::var_os(ASSETS_ENV) {
-        Some(dir) => (PathBuf::from(dir), "$DELAYRL_GYM_ASSETS"),
-        None => match option_env!("DELAYRL_GYM_ASSETS") {
+    let bundled = std::env::current_exe()
+        .ok()
+        .and_then(|exe| Some(exe.parent()?.parent()?.join("share").join("assets")))
+        .filter(|dir| dir.join("half_cheetah.xml").is_file());
+    let (dir, source) = match (std::env::var_os(ASSETS_ENV), bundled) {
+        (Some(dir), _) => (PathBuf::from(dir), "$DELAYRL_GYM_ASSETS"),
+        (None, Some(dir)) => (dir, "the bundle's share/assets"),
+        (None, None) => match option_env!("DELAYRL_GYM_ASSETS") {
             Some(dir) => (PathBuf::from(dir), "the build-time DELAYRL_GYM_ASSETS"),
             None => {
                 return Err(EnvError::Assets {

@@ -8,6 +8,10 @@
 //! status naming what is wrong (`INVALID_ARGUMENT`, or `NOT_FOUND` for another run)
 //! and is counted; the learner goes on. `WatchPolicy`, `GetPolicy` answer from the
 //! hub's policy store; `Act` and `Status` from the learner ([`LearnerServices`]).
+//! The standard `grpc.health.v1.Health` service answers beside it (no token: probes
+//! and load balancers carry none, and it tells nothing but SERVING / NOT_SERVING), on
+//! the same port and, with [`GrpcOptions::health_listen`], alone in plain text on a
+//! second port for probes that speak neither TLS nor tokens (the kubelet's).
 //!
 //! The client ([`GrpcActor`]) keeps one `PushTransitions` and one `WatchPolicy` stream
 //! open on a small runtime of its own, behind the blocking [`ActorLink`] calls.
@@ -398,10 +402,17 @@ fn bearer(
 #[derive(Debug)]
 pub struct GrpcEndpoint {
     addr: SocketAddr,
+    health_addr: Option<SocketAddr>,
+    health: tonic_health::server::HealthReporter,
     stop: CancellationToken,
     runtime: Option<tokio::runtime::Runtime>,
     server: Option<tokio::task::JoinHandle<()>>,
 }
+
+/// Record batches an actor may have sent and not yet seen acknowledged: the learner
+/// takes one per stream at a time (see [`Hub::admit`]), so a few keep the stream busy
+/// while a slow learner holds its actors back with only these waiting.
+pub const MAX_IN_FLIGHT_BATCHES: usize = 4;
 
 /// HTTP/2 streams one connection may have open (an actor uses two: records and
 /// policies).
@@ -494,7 +505,13 @@ pub struct GrpcOptions {
     /// a stream's opening (an `Act` stream must send its `start` within it). The
     /// streams themselves run as long as they are fed.
     pub call_timeout: Duration,
+    /// Also serve the health service alone, in plain text, here (port 0: any free one).
+    pub health_listen: Option<SocketAddr>,
 }
+
+/// HTTP/2 pings, both ways: a peer that does not answer one within this long after it
+/// was sent (every this long) is dropped.
+pub const KEEPALIVE: Duration = Duration::from_secs(10);
 
 /// [`GrpcOptions::call_timeout`] by default.
 pub const CALL_TIMEOUT: Duration = Duration::from_secs(30);
@@ -506,6 +523,7 @@ impl Default for GrpcOptions {
             tls: None,
             max_connections: MAX_CONNECTIONS,
             call_timeout: CALL_TIMEOUT,
+            health_listen: None,
         }
     }
 }
@@ -625,6 +643,51 @@ impl GrpcEndpoint {
             service,
             RequireToken(opts.token.as_deref().map(Arc::from)),
         );
+        let stop = CancellationToken::new();
+        // The whole server ("") and the learner service are SERVING from here until the
+        // endpoint is dropped.
+        let (health, health_service) = tonic_health::server::health_reporter();
+        runtime.block_on(async {
+            for name in ["", LEARNER_SERVICE] {
+                health
+                    .set_service_status(name, tonic_health::ServingStatus::Serving)
+                    .await;
+            }
+        });
+        let health_addr = match opts.health_listen {
+            None => None,
+            Some(at) => {
+                let cannot = |e: std::io::Error| TransportError::Unreachable {
+                    addr: at.to_string(),
+                    reason: format!("cannot listen for health checks: {e}"),
+                };
+                let listener = {
+                    let _in = runtime.enter();
+                    std::net::TcpListener::bind(at)
+                        .and_then(|l| l.set_nonblocking(true).map(|()| l))
+                        .and_then(tokio::net::TcpListener::from_std)
+                        .map_err(cannot)?
+                };
+                let bound = listener.local_addr().map_err(cannot)?;
+                let only_health = health_service.clone();
+                let token = stop.clone();
+                runtime.spawn(async move {
+                    let result = tonic::transport::Server::builder()
+                        .timeout(Duration::from_secs(10))
+                        .add_service(only_health)
+                        .serve_with_incoming_shutdown(
+                            TcpListenerStream::new(listener),
+                            token.cancelled(),
+                        )
+                        .await;
+                    if let Err(e) = result {
+                        tracing::error!("gRPC health server stopped: {e}");
+                    }
+                });
+                tracing::info!(addr = %bound, "gRPC health checks listening");
+                Some(bound)
+            }
+        };
         let mut builder = tonic::transport::Server::builder();
         if let Some(tls) = tls {
             builder = builder.tls_config(tls).map_err(|e| TransportError::Tls {
@@ -632,7 +695,6 @@ impl GrpcEndpoint {
                 reason: error_chain(&e),
             })?;
         }
-        let stop = CancellationToken::new();
         let token = stop.clone();
         let server = runtime.spawn(async move {
             // Windows larger than HTTP/2's 64 KiB default: a batch of a few hundred
@@ -645,10 +707,11 @@ impl GrpcEndpoint {
                 // Limits for peers that hold on: streams per connection, and pings
                 // that drop a connection whose peer stopped answering.
                 .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
-                .http2_keepalive_interval(Some(Duration::from_secs(20)))
-                .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+                .http2_keepalive_interval(Some(KEEPALIVE))
+                .http2_keepalive_timeout(Some(KEEPALIVE))
                 .tcp_keepalive(Some(Duration::from_secs(60)))
                 .add_service(service)
+                .add_service(health_service)
                 .serve_with_incoming_shutdown(incoming, token.cancelled())
                 .await;
             if let Err(e) = result {
@@ -658,6 +721,8 @@ impl GrpcEndpoint {
         tracing::info!(%addr, "gRPC listening");
         Ok(Self {
             addr,
+            health_addr,
+            health,
             stop,
             runtime: Some(runtime),
             server: Some(server),
@@ -668,10 +733,35 @@ impl GrpcEndpoint {
     pub fn local_addr(&self) -> SocketAddr {
         self.addr
     }
+
+    /// The plain-text health address bound ([`GrpcOptions::health_listen`]), if any.
+    pub fn health_addr(&self) -> Option<SocketAddr> {
+        self.health_addr
+    }
+
+    /// Tells health checks whether the learner is SERVING (or NOT_SERVING: draining).
+    pub fn set_serving(&self, serving: bool) {
+        let status = if serving {
+            tonic_health::ServingStatus::Serving
+        } else {
+            tonic_health::ServingStatus::NotServing
+        };
+        if let Some(rt) = &self.runtime {
+            rt.block_on(async {
+                for name in ["", LEARNER_SERVICE] {
+                    self.health.set_service_status(name, status).await;
+                }
+            });
+        }
+    }
 }
+
+/// The learner service's full name, as health checks ask for it.
+pub const LEARNER_SERVICE: &str = "delayrl.v1.Learner";
 
 impl Drop for GrpcEndpoint {
     fn drop(&mut self) {
+        self.set_serving(false);
         self.stop.cancel();
         if let (Some(rt), Some(server)) = (self.runtime.take(), self.server.take()) {
             let _ =
@@ -693,6 +783,8 @@ impl LearnerEndpoint for GrpcEndpoint {
 pub struct GrpcActor {
     addr: String,
     batches: Option<mpsc::Sender<v1::RecordBatch>>,
+    /// Batches sent and not yet acknowledged, at most [`MAX_IN_FLIGHT_BATCHES`].
+    in_flight: Arc<tokio::sync::Semaphore>,
     acks_done: Option<tokio::task::JoinHandle<()>>,
     failure: Arc<Mutex<Option<TransportError>>>,
     policies: watch::Receiver<Option<Arc<v1::PolicySnapshot>>>,
@@ -741,6 +833,11 @@ pub async fn channel_with(
     let mut endpoint = tonic::transport::Endpoint::from_shared(format!("{scheme}://{host_port}"))
         .map_err(|e| unreachable(e.to_string()))?
         .connect_timeout(Duration::from_secs(3))
+        // A learner that stopped answering (a partition, a host gone without a reset)
+        // is noticed within 2 × KEEPALIVE, and the actor reconnects.
+        .http2_keep_alive_interval(KEEPALIVE)
+        .keep_alive_timeout(KEEPALIVE)
+        .keep_alive_while_idle(true)
         .initial_stream_window_size(Some(4 << 20))
         .initial_connection_window_size(Some(16 << 20))
         .tcp_nodelay(true);
@@ -828,7 +925,10 @@ impl GrpcActor {
             })?;
         let (batches, brx) = mpsc::channel::<v1::RecordBatch>(4);
         let failure = Arc::new(Mutex::new(None));
+        let in_flight = Arc::new(tokio::sync::Semaphore::new(MAX_IN_FLIGHT_BATCHES));
+        let acked = in_flight.clone();
         let (ptx, policies) = watch::channel(None);
+        let failure_acks = failure.clone();
         let runtime_acks = runtime.block_on(async {
             let ch = channel_with(host_port, tls).await?;
             let mut client = LearnerClient::with_interceptor(ch, auth)
@@ -850,12 +950,21 @@ impl GrpcActor {
                 .await
                 .map_err(|s| status_error(&s))?
                 .into_inner();
-            let acks_done = tokio::spawn(drain(acks, failure.clone(), "record", |_ack| {}));
+            let acks_done = tokio::spawn(async move {
+                let freed = acked.clone();
+                drain(acks, failure_acks, "record", move |_ack| {
+                    freed.add_permits(1)
+                })
+                .await;
+                // Senders waiting for room hear of the failure.
+                acked.close();
+            });
             Ok::<_, TransportError>(acks_done)
         })?;
         Ok(Self {
             addr: host_port.to_owned(),
             batches: Some(batches),
+            in_flight,
             acks_done: Some(runtime_acks),
             failure,
             policies,
@@ -922,6 +1031,23 @@ impl ActorLink for GrpcActor {
         let Some(batches) = &self.batches else {
             return Err(TransportError::Disconnected("closed".into()));
         };
+        // Room first: a learner that takes records slowly holds its actors here, with
+        // at most MAX_IN_FLIGHT_BATCHES unacknowledged (not megabytes of old records in
+        // HTTP/2 windows, which it would train on long after they were chosen).
+        let permit = self
+            ._runtime
+            .block_on(self.in_flight.clone().acquire_owned());
+        match permit {
+            Ok(p) => p.forget(),
+            Err(_) => {
+                return Err(self.failed().unwrap_or_else(|| {
+                    TransportError::Disconnected(format!(
+                        "the stream to grpc://{} closed",
+                        self.addr
+                    ))
+                }));
+            }
+        }
         if batches.blocking_send(batch.clone()).is_err() {
             // The stream ended; its status arrives on the acknowledgement task.
             for _ in 0..100 {

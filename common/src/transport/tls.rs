@@ -196,8 +196,14 @@ pub mod test_pki {
     }
 
     /// A fresh CA and its two certificates.
-    #[allow(clippy::expect_used)] // test support: rcgen failing is a broken test setup
     pub fn pki() -> TestPki {
+        pki_for(&["localhost", "127.0.0.1"])
+    }
+
+    /// A fresh CA and its two certificates, the server's for these names (DNS names
+    /// or IP addresses, e.g. a container's).
+    #[allow(clippy::expect_used)] // test support: rcgen failing is a broken test setup
+    pub fn pki_for(server_names: &[&str]) -> TestPki {
         use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, Issuer, KeyPair};
         let ca_key = KeyPair::generate().expect("ca key");
         let mut ca_params = CertificateParams::new(Vec::new()).expect("ca params");
@@ -220,7 +226,7 @@ pub mod test_pki {
         };
         TestPki {
             ca_pem: ca.pem(),
-            server: leaf(vec!["localhost".into(), "127.0.0.1".into()]),
+            server: leaf(server_names.iter().map(|n| (*n).to_owned()).collect()),
             client: leaf(vec!["actor".into()]),
         }
     }
