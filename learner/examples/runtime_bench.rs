@@ -11,7 +11,7 @@
 //! 4. Throughput again with the sender in a second process (what actors are).
 //!
 //! `runtime_bench --container IMAGE [SECONDS]` instead compares gRPC with the sender in
-//! a container of IMAGE (`deploy/image.sh`: its own address on Docker's bridge) against
+//! a container of IMAGE (`deploy/image.sh`: its own address on a Docker network) against
 //! the sender as a process on loopback, alternating, in the same run.
 //!
 //! `cargo run --release -p delayrl-learner --example runtime_bench [SECONDS]`
@@ -214,14 +214,17 @@ fn cross_process(name: &str, secs: f64, per_batch: u64) {
     println!("{name:4} batch {per_batch:4}, sender in another process: {rate:>10.0} records/s");
 }
 
-/// gRPC records/s with the sender in a container of `image` on Docker's default bridge
-/// (its own address; the learner side here, reached through the bridge's gateway) and,
+/// gRPC records/s with the sender in a container of `image` on a Docker network of its
+/// own (its own address; the learner side here, reached through the network's gateway) and,
 /// alternating in the same run, with the sender as a process on loopback.
 fn over_containers(image: &str, secs: f64) {
+    // A network of its own: Docker gives it a gateway address on this host.
+    let net = format!("delayrl-bench-{}", std::process::id());
+    docker_out(&["network", "create", &net]);
     let gateway = docker_out(&[
         "network",
         "inspect",
-        "bridge",
+        &net,
         "--format",
         "{{(index .IPAM.Config 0).Gateway}}",
     ]);
@@ -238,7 +241,16 @@ fn over_containers(image: &str, secs: f64) {
             let name = format!("delayrl-bench-{}", std::process::id());
             let mount = format!("{}:/bench:ro", exe.display());
             let mut child = std::process::Command::new("docker")
-                .args(["run", "--rm", "--name", &name, "-v", &mount])
+                .args([
+                    "run",
+                    "--rm",
+                    "--name",
+                    &name,
+                    "--network",
+                    &net,
+                    "-v",
+                    &mount,
+                ])
                 .args([
                     "-e",
                     "LD_LIBRARY_PATH=/opt/delayrl/lib",
@@ -271,6 +283,7 @@ fn over_containers(image: &str, secs: f64) {
             println!("grpc batch {per_batch:4}, sender in a container:     {rate:>10.0} records/s");
         }
     }
+    docker_out(&["network", "rm", &net]);
 }
 
 fn docker_out(args: &[&str]) -> String {

@@ -412,7 +412,7 @@ pub struct GrpcEndpoint {
 /// Record batches an actor may have sent and not yet seen acknowledged: the learner
 /// takes one per stream at a time (see [`Hub::admit`]), so a few keep the stream busy
 /// while a slow learner holds its actors back with only these waiting.
-pub const MAX_IN_FLIGHT_BATCHES: usize = 4;
+pub const MAX_IN_FLIGHT_BATCHES: usize = 8;
 
 /// HTTP/2 streams one connection may have open (an actor uses two: records and
 /// policies).
