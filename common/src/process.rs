@@ -6,18 +6,68 @@ use std::path::Path;
 use tokio_util::sync::CancellationToken;
 
 /// Logs to stderr (in colour on a terminal only) with `RUST_LOG`'s filter, or
-/// [`crate::cli::DEFAULT_LOG_FILTER_INFO`].
+/// [`crate::cli::DEFAULT_LOG_FILTER_INFO`]; and, once [`log_to_file`] names one, also
+/// into a file (plain text).
 pub fn init_tracing() {
-    tracing_subscriber::fmt()
+    use tracing_subscriber::prelude::*;
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new(crate::cli::DEFAULT_LOG_FILTER_INFO)
+    });
+    let stderr = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
         // Colours on a terminal only: not in log files, `docker logs`, CI output.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-                tracing_subscriber::EnvFilter::new(crate::cli::DEFAULT_LOG_FILTER_INFO)
-            }),
-        )
-        .init();
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()));
+    let file = tracing_subscriber::fmt::layer()
+        .with_writer(|| LogFile)
+        .with_ansi(false);
+    let installed = tracing_subscriber::registry()
+        .with(stderr)
+        .with(file)
+        .with(filter)
+        .try_init()
+        .is_ok();
+    LOGGING.store(installed, std::sync::atomic::Ordering::Release);
+}
+
+/// This process logs through [`init_tracing`] (tests and libraries embedding the
+/// learner do not: [`log_to_file`] then does nothing).
+static LOGGING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// The file [`init_tracing`]'s second layer writes to, once named.
+static LOG_FILE: std::sync::Mutex<Option<std::fs::File>> = std::sync::Mutex::new(None);
+
+/// Also log into `path` from now on (appended: a resumed run's log goes on), e.g. the
+/// run directory's `learner.log`. Does nothing unless [`init_tracing`] set up this
+/// process's logging.
+pub fn log_to_file(path: &Path) -> std::io::Result<()> {
+    if !LOGGING.load(std::sync::atomic::Ordering::Acquire) {
+        return Ok(());
+    }
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)?;
+    *LOG_FILE.lock().unwrap_or_else(|p| p.into_inner()) = Some(file);
+    Ok(())
+}
+
+/// Writes to [`LOG_FILE`] if one is named (else nowhere).
+struct LogFile;
+
+impl std::io::Write for LogFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        match LOG_FILE.lock().unwrap_or_else(|p| p.into_inner()).as_mut() {
+            Some(f) => f.write_all(buf).map(|()| buf.len()),
+            None => Ok(buf.len()),
+        }
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        match LOG_FILE.lock().unwrap_or_else(|p| p.into_inner()).as_mut() {
+            Some(f) => f.flush(),
+            None => Ok(()),
+        }
+    }
 }
 
 /// A token cancelled by SIGINT or SIGTERM; a second signal exits the process at once

@@ -6,7 +6,7 @@
 # CPU use; and from the learner's Prometheus endpoint (`serve --metrics`) the counters
 # delayrl_records_total, delayrl_updates_total and delayrl_env_steps_total, differenced
 # between samples into records/s (taken in, policy-lag drops included), updates/s and
-# env steps/s (inserted into the replay), with delayrl_records_stale_total. The metrics
+# env steps/s (inserted into the replay), with delayrl_records_dropped_total{reason="stale"}. The metrics
 # have no per-actor labels, so these are the learner's totals (learner rows of the
 # CSV); each actor's own mean rate comes from the JSON report it prints when it stops.
 #
@@ -150,7 +150,8 @@ sample() { # $1 = minute
   scrape || { echo "soak: FAILED: metrics scrape failed at minute $1" >&2; exit 1; }
   local steps rec upd ver stale rps="" ups="" sps=""
   steps=$(metric env_steps_total); rec=$(metric records_total); upd=$(metric updates_total)
-  ver=$(metric policy_version); stale=$(metric records_stale_total)
+  ver=$(metric policy_version)
+  stale=$(awk '/^delayrl_records_dropped_total\{.*reason="stale"/ { print $2; exit }' "$work/metrics.txt")
   if [ -n "$prev_t" ]; then
     rps=$(awk -v a="$rec" -v b="$prev_rec" -v t="$now" -v s="$prev_t" 'BEGIN { printf "%.2f", (a - b) / (t - s) }')
     ups=$(awk -v a="$upd" -v b="$prev_upd" -v t="$now" -v s="$prev_t" 'BEGIN { printf "%.2f", (a - b) / (t - s) }')

@@ -46,6 +46,10 @@ pub enum Cmd {
         /// (deterministic under a seed; what the tests and Table 1 use).
         #[arg(long)]
         in_process: bool,
+        /// Serve Prometheus text metrics (`GET /metrics`, and `GET /healthz`) on
+        /// HOST:PORT (not with --in-process).
+        #[arg(long)]
+        metrics: Option<SocketAddr>,
     },
     /// Serve a run to actors and clients: gRPC on --listen and shared memory, until
     /// `total_steps` env steps are in.
@@ -332,6 +336,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             listen,
             security,
             in_process,
+            metrics,
         } => {
             let (mut cfg, run_dir, opts) = run.resolve()?;
             if let Some(n) = actors {
@@ -341,6 +346,13 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             // `--in-process` or `run.in_process = true`; recorded in the run's config.
             let in_process = in_process || cfg.run.in_process;
             cfg.run.in_process = in_process;
+            if in_process && metrics.is_some() {
+                return Err(ConfigError {
+                    key: "--metrics".into(),
+                    reason: "a one-process run (--in-process) serves nothing; metrics are for the distributed run".into(),
+                }
+                .into());
+            }
             if run.print_config {
                 let local_actors = if in_process {
                     0
@@ -367,6 +379,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                     LaunchOptions {
                         actors: cfg.distributed.actors as usize,
                         listen,
+                        metrics,
                         token,
                         tls,
                         train: opts,

@@ -29,6 +29,8 @@ pub struct LaunchOptions {
     pub actors: usize,
     /// Also serve gRPC here.
     pub listen: Option<SocketAddr>,
+    /// Serve Prometheus text (`GET /metrics`, `GET /healthz`) here.
+    pub metrics: Option<SocketAddr>,
     /// The bearer token gRPC calls must carry.
     pub token: Option<String>,
     /// Serve that gRPC over TLS.
@@ -376,12 +378,15 @@ pub fn launch(
             train: opts.train,
             stop,
             on_ready: Some(Box::new(move |r: &Ready| {
+                if let Some(addr) = r.metrics {
+                    eprintln!("metrics on http://{addr}/metrics");
+                }
                 let _ = ready_tx.send(r.clone());
             })),
             dump: false,
             token: opts.token,
             tls: opts.tls,
-            metrics: None,
+            metrics: opts.metrics,
             health_listen: None,
             keep_serving: false,
             local_actors: n,
@@ -437,6 +442,7 @@ mod tests {
                 LaunchOptions {
                     actors: 1,
                     listen: None,
+                    metrics: None,
                     token: None,
                     tls: None,
                     train: TrainOptions::default(),

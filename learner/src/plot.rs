@@ -77,10 +77,28 @@ pub fn read_curve(metrics: &Path) -> Result<Vec<CurvePoint>, String> {
         .collect()
 }
 
-/// Draws the learning curve of `metrics` into `png`.
+/// A run's title: env, delay, method and algorithm, e.g.
+/// `HalfCheetah-v4 · fixed delay 4 · augmented-mlp SAC`.
+pub fn run_title(cfg: &crate::config::TrainConfig) -> String {
+    let d = &cfg.env.delay;
+    let delay = if d.max == 0 {
+        "no delay".to_owned()
+    } else {
+        format!("{} delay {}", d.kind, d.max)
+    };
+    format!(
+        "{} · {delay} · {} {}",
+        cfg.env.id,
+        cfg.agent.method,
+        cfg.agent.algo.to_string().to_uppercase()
+    )
+}
+
+/// Draws the learning curve of `metrics` into `png`: the evaluation return with its
+/// ± one std band (over the evaluation's episodes).
 pub fn learning_curve(metrics: &Path, png: &Path, title: &str) -> Result<(), String> {
     let rows = read_curve(metrics)?;
-    learning_curves(&[(String::new(), rows)], png, title)
+    learning_curves(&[("evaluation return ± std".to_owned(), rows)], png, title)
 }
 
 /// Draws several labelled curves `(step, mean, std)` into one PNG (a legend when
@@ -107,6 +125,8 @@ pub fn learning_curves(series: &[Series], png: &Path, title: &str) -> Result<(),
         .map_err(|e| draw(e.to_string()))?;
     chart
         .configure_mesh()
+        // Whole env steps, not 2000.0.
+        .x_label_formatter(&|x| format!("{}", x.round() as i64))
         .x_desc("env steps")
         .y_desc("evaluation return")
         .draw()
@@ -143,4 +163,52 @@ pub fn learning_curves(series: &[Series], png: &Path, title: &str) -> Result<(),
             .map_err(|e| draw(e.to_string()))?;
     }
     root.present().map_err(|e| draw(e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_title_names_env_delay_method_and_algorithm() {
+        let cfg = crate::config::TrainConfig::from_toml(
+            "[env]\nid = \"HalfCheetah-v4\"\ndelay = { kind = \"unfixed\", max = 4 }\n[agent]\nmethod = \"augmented-mlp\"\nalgo = \"td3\"\n",
+        )
+        .expect("config");
+        assert_eq!(
+            run_title(&cfg),
+            "HalfCheetah-v4 · unfixed delay 4 · augmented-mlp TD3"
+        );
+        let cfg =
+            crate::config::TrainConfig::from_toml("[env]\nid = \"Hopper-v4\"\n").expect("config");
+        assert!(run_title(&cfg).starts_with("Hopper-v4 · no delay · "));
+    }
+
+    #[test]
+    fn a_curve_is_drawn_from_a_metrics_file() {
+        let dir = std::env::temp_dir().join(format!("delayrl-plot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let csv = dir.join("metrics.csv");
+        std::fs::write(
+            &csv,
+            "step,eval_return,eval_return_std\n1000,10.5,2.0\n2000,55.0,12.5\n3000,140.0,8.0\n",
+        )
+        .expect("csv");
+        assert_eq!(
+            read_curve(&csv).expect("rows"),
+            vec![
+                (1000.0, 10.5, 2.0),
+                (2000.0, 55.0, 12.5),
+                (3000.0, 140.0, 8.0)
+            ]
+        );
+        let png = dir.join("curve.png");
+        learning_curve(&csv, &png, "a title").expect("drawn");
+        let bytes = std::fs::read(&png).expect("png");
+        assert!(bytes.starts_with(b"\x89PNG"), "a PNG");
+        std::fs::write(&csv, "step,eval_return\n1,2\n").expect("csv");
+        let e = learning_curve(&csv, &png, "t").expect_err("no std column");
+        assert!(e.contains("eval_return_std"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -461,6 +461,8 @@ struct Service {
     /// Cancelled at the end: ingest threads waiting for room in the queue give up.
     closing: CancellationToken,
     _metrics: tokio_util::sync::DropGuard,
+    /// The update and broadcast histograms `/metrics` shows.
+    timings: Arc<metrics::Timings>,
     ready: Ready,
     last_maintain: Instant,
     /// When the status was last refreshed, and the env steps and updates then.
@@ -529,14 +531,14 @@ impl Service {
             endpoints.push(Box::new(e));
         }
         let metrics_stop = CancellationToken::new();
+        let timings = Arc::new(metrics::Timings::default());
         let metrics = match opts.metrics {
             Some(listen) => Some(
-                metrics::start(listen, board.clone(), metrics_stop.clone()).map_err(|source| {
-                    TrainError::Io {
+                metrics::start(listen, board.clone(), timings.clone(), metrics_stop.clone())
+                    .map_err(|source| TrainError::Io {
                         path: PathBuf::from(format!("metrics listener {listen}")),
                         source,
-                    }
-                })?,
+                    })?,
             ),
             None => None,
         };
@@ -549,6 +551,7 @@ impl Service {
             rx,
             closing: hub.closed.clone(),
             _metrics: metrics_stop.drop_guard(),
+            timings,
             ready: Ready {
                 run_id: opts.run_id.clone(),
                 grpc,
@@ -566,12 +569,14 @@ impl Service {
     /// watchers read it), then every endpoint hands it on at once.
     fn publish(&mut self, snap: Arc<v1::PolicySnapshot>) {
         let version = snap.version;
+        let started = Instant::now();
         self.store.put(snap);
         for e in self.endpoints.iter_mut() {
             if let Err(err) = e.maintain() {
                 tracing::warn!("{}: publishing policy {version} failed: {err}", e.name());
             }
         }
+        self.timings.broadcast.observe(started.elapsed());
     }
 
     /// Every 5 ms: the endpoints' housekeeping; every 250 ms: the status board.
@@ -684,7 +689,11 @@ pub fn serve(
             last_publish = t.agent().updates();
         }
         let (owed, all_in) = (t.owed(), t.all_in());
+        let update_started = Instant::now();
         let updated = owed > 0 && t.update();
+        if updated {
+            svc.timings.update.observe(update_started.elapsed());
+        }
         if updated && t.agent().updates() - last_publish >= cfg.distributed.publish_every {
             last_publish = t.agent().updates();
             version += 1;

@@ -364,8 +364,9 @@ pub(crate) fn save_checkpoint_with(
 
 /// What a run writes into its directory (`actors/` logs aside, which a new run's
 /// actors overwrite).
-const RUN_FILES: [&str; 6] = [
+const RUN_FILES: [&str; 7] = [
     "config.toml",
+    "learner.log",
     "metrics.csv",
     "checkpoints",
     "learning_curve.png",
@@ -806,7 +807,7 @@ impl RunLog {
         crate::plot::learning_curve(
             &self.metrics_path,
             &self.run_dir.join("learning_curve.png"),
-            &cfg.env.id,
+            &crate::plot::run_title(cfg),
         )
         .unwrap_or_else(|e| tracing::warn!("learning curve not drawn: {e}"));
 

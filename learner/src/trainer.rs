@@ -349,6 +349,9 @@ impl Trainer {
         };
         crate::train::prepare_run_dir(run_dir, opts)?;
         std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
+        // The process's log goes into the run directory too (as its actors' do).
+        let log = run_dir.join("learner.log");
+        delayrl_common::process::log_to_file(&log).map_err(io(&log))?;
         let config_path = run_dir.join("config.toml");
         std::fs::write(&config_path, cfg.to_toml()).map_err(io(&config_path))?;
         let mut agent = build_agent(&cfg)?;

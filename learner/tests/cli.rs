@@ -5,9 +5,13 @@ use std::path::PathBuf;
 use std::process::{Command, Output};
 
 fn run(args: &[&str]) -> Output {
+    run_logging(args, "error")
+}
+
+fn run_logging(args: &[&str], filter: &str) -> Output {
     Command::new(env!("CARGO_BIN_EXE_delayrl-learner"))
         .args(args)
-        .env("RUST_LOG", "error")
+        .env("RUST_LOG", filter)
         .output()
         .expect("delayrl-learner starts")
 }
@@ -70,6 +74,17 @@ fn bad_config_names_the_key() {
         ]),
         "unknown field `colour`",
     );
+    assert_one_error(
+        &run(&[
+            "train",
+            "--run-dir",
+            d,
+            "--in-process",
+            "--metrics",
+            "127.0.0.1:0",
+        ]),
+        "--metrics",
+    );
     assert!(!dir.exists(), "nothing is written for a bad config");
 }
 
@@ -79,29 +94,32 @@ fn a_tiny_run_and_its_evaluation() {
     let d = dir.to_str().expect("utf-8");
     // One process: exact step counts (a distributed run ends within one batch of
     // total_steps; learner/tests/distributed.rs covers it).
-    let out = run(&[
-        "train",
-        "--in-process",
-        "--run-dir",
-        d,
-        "--no-progress",
-        "--set",
-        "env.id=InvertedPendulum-v4",
-        "--set",
-        "env.delay.max=1",
-        "--set",
-        "run.total_steps=300",
-        "--set",
-        "run.warmup_steps=200",
-        "--set",
-        "run.eval_every=150",
-        "--set",
-        "run.eval_episodes=2",
-        "--set",
-        "agent.batch_size=32",
-        "--set",
-        "agent.hidden=[32, 32]",
-    ]);
+    let out = run_logging(
+        &[
+            "train",
+            "--in-process",
+            "--run-dir",
+            d,
+            "--no-progress",
+            "--set",
+            "env.id=InvertedPendulum-v4",
+            "--set",
+            "env.delay.max=1",
+            "--set",
+            "run.total_steps=300",
+            "--set",
+            "run.warmup_steps=200",
+            "--set",
+            "run.eval_every=150",
+            "--set",
+            "run.eval_episodes=2",
+            "--set",
+            "agent.batch_size=32",
+            "--set",
+            "agent.hidden=[32, 32]",
+        ],
+        "info",
+    );
     assert!(
         out.status.success(),
         "{}",
@@ -109,6 +127,16 @@ fn a_tiny_run_and_its_evaluation() {
     );
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains(&format!("run directory: {d}")), "{stdout}");
+    // The learner's log is in the run directory too, as plain text.
+    let log = std::fs::read_to_string(dir.join("learner.log")).expect("learner.log");
+    assert!(
+        log.contains("evaluation") && log.contains("step=300"),
+        "{log}"
+    );
+    assert!(
+        !log.contains('\u{1b}'),
+        "no colour codes in the file: {log}"
+    );
     let csv = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics");
     assert_eq!(
         csv.lines().count(),

@@ -529,6 +529,17 @@ fn clients_get_policies_and_actions_and_bad_input_is_refused() {
     assert!(value("env_steps_total") >= 600.0);
     assert!(value("batches_rejected_total") >= 5.0);
     assert!(value("policy_version") >= 2.0);
+    // The learner's own timings, one observation per update and per publication.
+    assert!(value("update_seconds_count") >= 1.0, "{text}");
+    assert!(value("update_seconds_sum") > 0.0, "{text}");
+    assert!(value("policy_broadcast_seconds_count") >= 2.0, "{text}");
+    assert!(
+        text.contains(&format!(
+            "delayrl_records_dropped_total{{run_id=\"{run_id}\",reason=\"malformed\"}} "
+        )),
+        "{text}"
+    );
+    assert!(text.contains("delayrl_build_info{"), "{text}");
 
     // A client written against the .proto file alone (Python grpcio).
     let python = std::env::var("DELAYRL_PYTHON").unwrap_or_else(|_| ".venv/bin/python".into());

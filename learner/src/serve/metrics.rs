@@ -1,23 +1,104 @@
-//! The learner's HTTP endpoint (`serve --metrics HOST:PORT`): `GET /metrics`
-//! (Prometheus text, from the same status board as the gRPC `Status` call) and
-//! `GET /healthz`; everything else is 404. hyper (through axum) serves it: clients
-//! concurrently, requests bounded by hyper's header limits.
+//! The learner's HTTP endpoint (`serve --metrics HOST:PORT`, `train --metrics`):
+//! `GET /metrics` (Prometheus text: counters and gauges from the same status board as
+//! the gRPC `Status` call, dropped records by reason, histograms of the update time and
+//! the policy broadcast, `delayrl_build_info`) and `GET /healthz`; everything else is
+//! 404. hyper (through axum) serves it: clients concurrently, requests bounded by
+//! hyper's header limits. Rates are for the scraper to take (`rate()`), not gauges.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
 
 use delayrl_common::transport::grpc::LearnerServices;
 use delayrl_proto::v1;
 use tokio_util::sync::CancellationToken;
 
-/// The body of `GET /metrics` for a status.
-pub fn render(st: &v1::StatusResponse) -> String {
+/// A Prometheus histogram of durations: fixed bucket bounds (seconds), lock-free.
+#[derive(Debug)]
+pub struct Histogram {
+    bounds: &'static [f64],
+    /// Observations at most `bounds[i]` (not cumulative; summed when rendered), and one
+    /// more for those above the last bound.
+    counts: Vec<AtomicU64>,
+    sum_ns: AtomicU64,
+}
+
+impl Histogram {
+    /// An empty histogram with these upper bounds (seconds, increasing).
+    pub fn new(bounds: &'static [f64]) -> Self {
+        Self {
+            bounds,
+            counts: (0..=bounds.len()).map(|_| AtomicU64::new(0)).collect(),
+            sum_ns: AtomicU64::new(0),
+        }
+    }
+
+    /// Counts one duration.
+    pub fn observe(&self, d: Duration) {
+        let secs = d.as_secs_f64();
+        let i = self.bounds.partition_point(|&b| b < secs);
+        self.counts[i].fetch_add(1, Ordering::Relaxed);
+        self.sum_ns.fetch_add(
+            u64::try_from(d.as_nanos()).unwrap_or(u64::MAX),
+            Ordering::Relaxed,
+        );
+    }
+
+    fn render(&self, out: &mut String, name: &str, help: &str, labels: &str) {
+        out.push_str(&format!(
+            "# HELP delayrl_{name} {help}\n# TYPE delayrl_{name} histogram\n"
+        ));
+        let mut cumulative = 0;
+        for (i, c) in self.counts.iter().enumerate() {
+            cumulative += c.load(Ordering::Relaxed);
+            let le = self
+                .bounds
+                .get(i)
+                .map_or_else(|| "+Inf".to_owned(), |b| b.to_string());
+            out.push_str(&format!(
+                "delayrl_{name}_bucket{{{labels},le=\"{le}\"}} {cumulative}\n"
+            ));
+        }
+        let sum = self.sum_ns.load(Ordering::Relaxed) as f64 / 1e9;
+        out.push_str(&format!("delayrl_{name}_sum{{{labels}}} {sum}\n"));
+        out.push_str(&format!("delayrl_{name}_count{{{labels}}} {cumulative}\n"));
+    }
+}
+
+/// What the learner times, for `/metrics`.
+#[derive(Debug)]
+pub struct Timings {
+    /// One gradient update (all its critic and actor steps).
+    pub update: Histogram,
+    /// One policy publication: the snapshot into the store and handed to every
+    /// transport (encoded and copied into shared memory, handed to gRPC watchers).
+    pub broadcast: Histogram,
+}
+
+/// Bucket bounds of both histograms: 100 µs to 10 s.
+const DURATION_BOUNDS: [f64; 12] = [
+    0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 1.0, 10.0,
+];
+
+impl Default for Timings {
+    fn default() -> Self {
+        Self {
+            update: Histogram::new(&DURATION_BOUNDS),
+            broadcast: Histogram::new(&DURATION_BOUNDS),
+        }
+    }
+}
+
+/// The body of `GET /metrics` for a status and the learner's timings.
+pub fn render(st: &v1::StatusResponse, timings: &Timings) -> String {
     let c = st.counters.unwrap_or_default();
     let run = st.run_id.replace('\\', "\\\\").replace('"', "\\\"");
+    let labels = format!("run_id=\"{run}\"");
     let mut out = String::new();
     let mut put = |name: &str, kind: &str, help: &str, value: f64| {
         out.push_str(&format!(
-            "# HELP delayrl_{name} {help}\n# TYPE delayrl_{name} {kind}\ndelayrl_{name}{{run_id=\"{run}\"}} {value}\n"
+            "# HELP delayrl_{name} {help}\n# TYPE delayrl_{name} {kind}\ndelayrl_{name}{{{labels}}} {value}\n"
         ));
     };
     put(
@@ -45,46 +126,10 @@ pub fn render(st: &v1::StatusResponse) -> String {
         f64::from(st.connected_actors),
     );
     put(
-        "env_steps_per_second",
-        "gauge",
-        "Env steps inserted per second, last interval.",
-        st.env_steps_per_s,
-    );
-    put(
-        "updates_per_second",
-        "gauge",
-        "Updates per second, last interval.",
-        st.updates_per_s,
-    );
-    put(
         "records_total",
         "counter",
         "Records taken in.",
         c.records as f64,
-    );
-    put(
-        "record_duplicates_total",
-        "counter",
-        "Records or packets that came twice or out of order.",
-        c.duplicates as f64,
-    );
-    put(
-        "record_gaps_total",
-        "counter",
-        "Records or packets that never came.",
-        c.gaps as f64,
-    );
-    put(
-        "record_malformed_total",
-        "counter",
-        "Malformed records or batches.",
-        c.malformed as f64,
-    );
-    put(
-        "records_stale_total",
-        "counter",
-        "Records dropped for policy lag.",
-        c.stale as f64,
     );
     put(
         "batches_rejected_total",
@@ -110,18 +155,50 @@ pub fn render(st: &v1::StatusResponse) -> String {
         "gRPC connections closed as they came (the most were open).",
         c.refused_connections as f64,
     );
+    out.push_str(
+        "# HELP delayrl_records_dropped_total Records or packets not trained on, by reason: \
+         duplicate (came twice or out of order), gap (never came), malformed, stale (policy lag).\n\
+         # TYPE delayrl_records_dropped_total counter\n",
+    );
+    for (reason, n) in [
+        ("duplicate", c.duplicates),
+        ("gap", c.gaps),
+        ("malformed", c.malformed),
+        ("stale", c.stale),
+    ] {
+        out.push_str(&format!(
+            "delayrl_records_dropped_total{{{labels},reason=\"{reason}\"}} {n}\n"
+        ));
+    }
+    timings.update.render(
+        &mut out,
+        "update_seconds",
+        "Time of one gradient update.",
+        &labels,
+    );
+    timings.broadcast.render(
+        &mut out,
+        "policy_broadcast_seconds",
+        "Time to publish one policy snapshot to every transport.",
+        &labels,
+    );
+    out.push_str(&format!(
+        "# HELP delayrl_build_info The learner's version.\n# TYPE delayrl_build_info gauge\n\
+         delayrl_build_info{{{labels},version=\"{}\"}} 1\n",
+        env!("CARGO_PKG_VERSION")
+    ));
     out
 }
 
 /// The body of `GET /metrics`, or 503 while no status is there yet.
-fn metrics_body(services: &dyn LearnerServices) -> axum::response::Response {
+fn metrics_body(services: &dyn LearnerServices, timings: &Timings) -> axum::response::Response {
     use axum::response::IntoResponse;
     (
         [(
             axum::http::header::CONTENT_TYPE,
             "text/plain; version=0.0.4",
         )],
-        render(&services.status()),
+        render(&services.status(), timings),
     )
         .into_response()
 }
@@ -132,6 +209,7 @@ fn metrics_body(services: &dyn LearnerServices) -> axum::response::Response {
 pub fn start(
     listen: SocketAddr,
     services: Arc<dyn LearnerServices>,
+    timings: Arc<Timings>,
     stop: CancellationToken,
 ) -> std::io::Result<SocketAddr> {
     use axum::routing::get;
@@ -158,8 +236,8 @@ pub fn start(
                     .route(
                         "/metrics",
                         get(move || {
-                            let services = services.clone();
-                            async move { metrics_body(services.as_ref()) }
+                            let (services, timings) = (services.clone(), timings.clone());
+                            async move { metrics_body(services.as_ref(), &timings) }
                         }),
                     )
                     .route("/healthz", get(|| async { "ok\n" }))
@@ -197,15 +275,46 @@ mod tests {
             }),
             ..Default::default()
         };
-        let text = render(&st);
+        let timings = Timings::default();
+        timings.update.observe(Duration::from_micros(300));
+        timings.update.observe(Duration::from_millis(2));
+        timings.update.observe(Duration::from_secs(20));
+        let text = render(&st, &timings);
         assert!(
             text.contains("delayrl_env_steps_total{run_id=\"r\\\"1\"} 7\n"),
             "{text}"
         );
         assert!(text.contains("delayrl_policy_version{run_id=\"r\\\"1\"} 3\n"));
-        assert!(text.contains("delayrl_records_stale_total{run_id=\"r\\\"1\"} 2\n"));
+        assert!(
+            text.contains("delayrl_records_dropped_total{run_id=\"r\\\"1\",reason=\"stale\"} 2\n")
+        );
+        assert!(
+            text.contains("delayrl_records_dropped_total{run_id=\"r\\\"1\",reason=\"gap\"} 0\n")
+        );
         assert!(text.contains("delayrl_internal_errors_total{run_id=\"r\\\"1\"} 1\n"));
-        assert_eq!(text.matches("# TYPE ").count(), 15);
+        // Cumulative buckets: 300 µs is in le=0.0005 and above, 2 ms in le=0.0025 and
+        // above, 20 s only in +Inf.
+        let bucket = |le: &str| {
+            let key = format!("delayrl_update_seconds_bucket{{run_id=\"r\\\"1\",le=\"{le}\"}} ");
+            text.lines()
+                .find_map(|l| l.strip_prefix(&key))
+                .unwrap_or_else(|| panic!("no bucket {le}: {text}"))
+                .to_owned()
+        };
+        assert_eq!(bucket("0.00025"), "0");
+        assert_eq!(bucket("0.0005"), "1");
+        assert_eq!(bucket("0.0025"), "2");
+        assert_eq!(bucket("10"), "2");
+        assert_eq!(bucket("+Inf"), "3");
+        assert!(text.contains("delayrl_update_seconds_count{run_id=\"r\\\"1\"} 3\n"));
+        assert!(text.contains("delayrl_policy_broadcast_seconds_count{run_id=\"r\\\"1\"} 0\n"));
+        assert!(text.contains(&format!(
+            "delayrl_build_info{{run_id=\"r\\\"1\",version=\"{}\"}} 1\n",
+            env!("CARGO_PKG_VERSION")
+        )));
+        assert!(!text.contains("per_second"), "rates are for rate(): {text}");
+        // Every family is declared once.
+        assert_eq!(text.matches("# TYPE ").count(), 13);
     }
 
     struct Fixed;
@@ -244,6 +353,7 @@ mod tests {
         let addr = start(
             "127.0.0.1:0".parse().expect("addr"),
             Arc::new(Fixed),
+            Arc::default(),
             stop.clone(),
         )
         .expect("listen");
