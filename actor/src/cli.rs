@@ -35,6 +35,15 @@ pub struct ActorArgs {
     /// Give up when no learner answers for this many seconds (default: never).
     #[arg(long)]
     pub give_up_after: Option<u64>,
+    /// Token and TLS.
+    #[command(flatten)]
+    pub security: ClientSecurityArgs,
+}
+
+/// How a client of a learner (an actor, `delayrl-learner client`) proves who it is and
+/// checks the learner: the bearer token and the TLS material.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ClientSecurityArgs {
     /// A file holding the learner's bearer token (gRPC; default: $DELAYRL_TOKEN). Sent
     /// only over TLS (grpcs://) or to a loopback address.
     #[arg(long)]
@@ -44,12 +53,30 @@ pub struct ActorArgs {
     #[arg(long)]
     pub tls_ca: Option<PathBuf>,
     /// grpcs:// to a learner that asks for client certificates (mutual TLS): this
-    /// actor's certificate (PEM), with --tls-key.
+    /// client's certificate (PEM), with --tls-key.
     #[arg(long, requires = "tls_key")]
     pub tls_cert: Option<PathBuf>,
     /// The private key (PEM) of --tls-cert.
     #[arg(long, requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
+}
+
+impl ClientSecurityArgs {
+    /// The token and TLS to reach `learner` with (TLS files only for `grpcs://`).
+    pub fn resolve(&self, learner: &LearnerAddr) -> Result<ClientAuth, ActorCliError> {
+        let tls_given = self.tls_ca.is_some() || self.tls_cert.is_some();
+        if tls_given && !matches!(learner, LearnerAddr::Grpcs(_)) {
+            return Err(ActorCliError::TlsWithoutGrpcs(learner.to_string()));
+        }
+        Ok(ClientAuth {
+            token: read_token(self.token_file.as_deref())?,
+            tls: ClientTls::from_files(
+                self.tls_ca.as_deref(),
+                self.tls_cert.as_deref(),
+                self.tls_key.as_deref(),
+            )?,
+        })
+    }
 }
 
 /// Why an actor process failed.
@@ -92,18 +119,7 @@ fn actor_id_of(host: &str, pid: u32) -> u32 {
 /// its report as one JSON line.
 pub fn run_actor(args: ActorArgs) -> Result<(), ActorCliError> {
     let learner: LearnerAddr = args.learner.parse().map_err(ActorCliError::Address)?;
-    let tls_given = args.tls_ca.is_some() || args.tls_cert.is_some();
-    if tls_given && !matches!(learner, LearnerAddr::Grpcs(_)) {
-        return Err(ActorCliError::TlsWithoutGrpcs(learner.to_string()));
-    }
-    let auth = ClientAuth {
-        token: read_token(args.token_file.as_deref())?,
-        tls: ClientTls::from_files(
-            args.tls_ca.as_deref(),
-            args.tls_cert.as_deref(),
-            args.tls_key.as_deref(),
-        )?,
-    };
+    let auth = args.security.resolve(&learner)?;
     tch::set_num_threads(1);
     let opts = ActorOptions {
         learner,

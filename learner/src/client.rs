@@ -9,9 +9,8 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use delayrl_actor::cli::ClientSecurityArgs;
 use delayrl_actor::run::ActorSetup;
-use delayrl_common::process::{TokenError, read_token};
-use delayrl_common::transport::tls::TlsFileError;
 use delayrl_common::transport::{ClientTls, LearnerAddr, TransportError, grpc, tls};
 use delayrl_proto::v1;
 use delayrl_proto::v1::learner_client::LearnerClient;
@@ -23,20 +22,9 @@ pub struct ClientArgs {
     /// The learner: grpc://HOST:PORT or grpcs://HOST:PORT (TLS).
     #[arg(long)]
     pub learner: String,
-    /// A file holding the learner's bearer token (default: $DELAYRL_TOKEN). Sent only
-    /// over TLS or to a loopback address.
-    #[arg(long)]
-    pub token_file: Option<PathBuf>,
-    /// grpcs://: the CA (PEM) that signed the learner's certificate (default: the
-    /// system's roots).
-    #[arg(long)]
-    pub tls_ca: Option<PathBuf>,
-    /// Mutual TLS: this client's certificate (PEM), with --tls-key.
-    #[arg(long, requires = "tls_key")]
-    pub tls_cert: Option<PathBuf>,
-    /// The private key (PEM) of --tls-cert.
-    #[arg(long, requires = "tls_cert")]
-    pub tls_key: Option<PathBuf>,
+    /// Token and TLS.
+    #[command(flatten)]
+    pub security: ClientSecurityArgs,
     /// Write the newest policy snapshot here (the `PolicySnapshot` protobuf message).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -57,12 +45,9 @@ pub enum ClientError {
     /// `--learner` is not a gRPC address.
     #[error("--learner: {0}")]
     Address(String),
-    /// The token cannot be read or would go out in clear text.
+    /// The token or a TLS file cannot be used.
     #[error(transparent)]
-    Token(#[from] TokenError),
-    /// A TLS file cannot be used.
-    #[error("TLS: {0}")]
-    Tls(#[from] TlsFileError),
+    Security(#[from] delayrl_actor::cli::ActorCliError),
     /// No connection.
     #[error("{0}")]
     Transport(#[from] TransportError),
@@ -103,30 +88,17 @@ pub fn run_client(args: &ClientArgs) -> Result<(), ClientError> {
         .learner
         .parse()
         .map_err(|e: TransportError| ClientError::Address(e.to_string()))?;
+    let auth = args.security.resolve(&addr)?;
     let (host_port, client_tls) = match &addr {
-        LearnerAddr::Grpc(hp) => {
-            if args.tls_ca.is_some() || args.tls_cert.is_some() {
-                return Err(ClientError::Address(format!(
-                    "--tls-ca/--tls-cert apply to grpcs:// learners only, not {addr}"
-                )));
-            }
-            (hp.clone(), None)
-        }
-        LearnerAddr::Grpcs(hp) => (
-            hp.clone(),
-            Some(ClientTls::from_files(
-                args.tls_ca.as_deref(),
-                args.tls_cert.as_deref(),
-                args.tls_key.as_deref(),
-            )?),
-        ),
+        LearnerAddr::Grpc(hp) => (hp.clone(), None),
+        LearnerAddr::Grpcs(hp) => (hp.clone(), Some(auth.tls)),
         LearnerAddr::Shm(_) => {
             return Err(ClientError::Address(format!(
                 "the client speaks gRPC (grpc:// or grpcs://), not {addr}"
             )));
         }
     };
-    let token = read_token(args.token_file.as_deref())?;
+    let token = auth.token;
     if token.is_some() && !tls::token_allowed(&host_port, client_tls.is_some()) {
         return Err(ClientError::Address(format!(
             "the token is sent only over grpcs:// or to loopback, not to {addr}"
