@@ -675,7 +675,16 @@ pub fn serve(
     let mut warm = t.warming_up();
     let actor_timeout = Duration::from_secs(cfg.distributed.actor_timeout_s);
     let mut last_silence_check = Instant::now();
-    while !opts.stop.is_cancelled() {
+    // A finished run started again (a restarted container with --auto-resume) has
+    // nothing left to do: no second evaluation of the same policy, no new rows.
+    let finished_before = t.all_in();
+    if finished_before {
+        tracing::info!(
+            env_steps = t.state().env_steps,
+            "the run had finished: nothing to train"
+        );
+    }
+    while !finished_before && !opts.stop.is_cancelled() {
         svc.maintain(&t, &intake, version);
         if last_silence_check.elapsed() >= Duration::from_millis(500) {
             last_silence_check = Instant::now();

@@ -827,6 +827,21 @@ fn a_resumed_service_numbers_its_policies_on_from_the_run() {
     assert!(learner.wait_for(Duration::from_secs(300)).success());
     let second = actor_report(&mut b);
     assert_eq!(second["run_finished"], true, "{second}");
+    // Started again once finished (a restarted container, `--auto-resume`): it ends at
+    // once, without evaluating the same policy again or adding rows.
+    let rows = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics");
+    let (mut learner, _) = serve(&dir, &format!("{run_id}-3"), 1200, &["--auto-resume"]);
+    assert!(learner.wait_for(Duration::from_secs(60)).success());
+    assert_eq!(
+        std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics"),
+        rows,
+        "no new rows"
+    );
+    let log = std::fs::read_to_string(dir.with_extension("learner.log")).expect("log");
+    assert!(
+        log.contains("the run had finished: nothing to train"),
+        "{log}"
+    );
 }
 
 /// The pids of `parent`'s children whose command line contains `needle`.
