@@ -35,9 +35,23 @@ pub struct ActorArgs {
     /// Give up when no learner answers for this many seconds (default: never).
     #[arg(long)]
     pub give_up_after: Option<u64>,
+    /// Once the learner says the run is over: `exit` (default), or print the report and
+    /// `wait` for SIGINT/SIGTERM (for Deployments, which would restart an actor that
+    /// exits).
+    #[arg(long, value_enum, default_value_t = AfterFinish::Exit)]
+    pub after_finish: AfterFinish,
     /// Token and TLS.
     #[command(flatten)]
     pub security: ClientSecurityArgs,
+}
+
+/// What an actor process does once its run is over.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum AfterFinish {
+    /// Exit (status 0).
+    Exit,
+    /// Stay, idle, until SIGINT/SIGTERM; then exit (status 0).
+    Wait,
 }
 
 /// How a client of a learner (an actor, `delayrl-learner client`) proves who it is and
@@ -152,6 +166,14 @@ pub fn run_actor(args: ActorArgs) -> Result<(), ActorCliError> {
             "env_steps_per_s": report.env_steps as f64 / report.stepping_seconds.max(1e-9),
         })
     );
+    if report.run_finished && args.after_finish == AfterFinish::Wait {
+        use std::io::Write;
+        let _ = std::io::stdout().flush();
+        tracing::info!("the run is over; waiting for SIGINT/SIGTERM (--after-finish wait)");
+        while !opts.stop.is_cancelled() {
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
     Ok(())
 }
 

@@ -1158,3 +1158,37 @@ fn the_health_service_answers_without_a_token_on_both_ports() {
     learner.terminate();
     assert!(learner.wait_for(Duration::from_secs(30)).success());
 }
+
+#[test]
+fn an_actor_told_to_wait_stays_after_the_run_until_it_is_stopped() {
+    let dir = scratch("wait");
+    let run_id = format!("dist-wait-{}", std::process::id());
+    let (mut learner, _) = serve(&dir, &run_id, 600, &[]);
+    let log = std::fs::File::create(dir.join("actor-1.log")).expect("log");
+    let mut a = Proc(
+        Command::new(actor_bin())
+            .args(["--learner", &format!("shm://{run_id}"), "--actor-id", "1"])
+            .args(["--after-finish", "wait"])
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::piped())
+            .stderr(log)
+            .spawn()
+            .expect("spawn actor"),
+    );
+    assert!(learner.wait_for(Duration::from_secs(300)).success());
+    // The run is over; the actor stays (a Deployment would restart one that exits).
+    std::thread::sleep(Duration::from_secs(2));
+    assert!(
+        a.0.try_wait().expect("try_wait").is_none(),
+        "the actor exited: {}",
+        actor_log(&dir, 1)
+    );
+    a.terminate();
+    let report = actor_report(&mut a);
+    assert_eq!(report["run_finished"], true, "{report}");
+    assert!(
+        actor_log(&dir, 1).contains("waiting for SIGINT/SIGTERM"),
+        "{}",
+        actor_log(&dir, 1)
+    );
+}

@@ -52,6 +52,10 @@ spec:
             - /etc/delayrl/token/token
             - --tls-ca
             - /etc/delayrl/tls/ca.crt
+            # A Deployment restarts a container that exits: once the run is over the
+            # actor idles (its report printed) until it is scaled down or deleted.
+            - --after-finish
+            - wait
           # One env loop per actor: one core; its policy and a few episodes of
           # history fit in a few hundred MiB.
           resources:
