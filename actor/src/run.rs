@@ -245,6 +245,9 @@ pub fn run(opts: &ActorOptions) -> Result<ActorReport, ActorError> {
         }
         report.connections += 1;
         backoff = Duration::from_millis(100);
+        if let Some(n) = first.actors.map(|a| a.max_in_flight).filter(|&n| n > 0) {
+            link.set_in_flight(n as usize);
+        }
         tracing::info!(learner = %opts.learner, version = first.version, "connected");
         // A new run (or the first connection) builds everything; a reconnection to the
         // same run swaps the weights and restarts the episodes.

@@ -64,6 +64,7 @@
 //! actor_timeout_s = 60         # an actor silent this long: its open episodes are freed
 //! max_connections = 256        # gRPC connections at once (more: closed, counted)
 //! call_timeout_s = 30          # a gRPC call's deadline until its answer starts
+//! actor_in_flight = 8          # batches a gRPC actor may have unacknowledged
 //! ```
 
 use std::path::Path;
@@ -369,6 +370,12 @@ impl TrainConfig {
         }
         if d.call_timeout_s == 0 {
             return Err(err("distributed.call_timeout_s", "must be > 0"));
+        }
+        if d.actor_in_flight == 0 || d.actor_in_flight > 1024 {
+            return Err(err(
+                "distributed.actor_in_flight",
+                "must be between 1 and 1024",
+            ));
         }
         if d.publish_every == 0 {
             return Err(err("distributed.publish_every", "must be > 0"));

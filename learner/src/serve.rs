@@ -73,6 +73,10 @@ pub struct DistributedSettings {
     /// Seconds a gRPC call has until its answer starts (a unary call's answer, a
     /// stream's opening); then it is cut.
     pub call_timeout_s: u64,
+    /// Record batches a gRPC actor may have sent and not yet seen acknowledged: what a
+    /// slow learner can have waiting from each actor (lag), against what one stream
+    /// carries over a long round trip (at most this × `actor_batch` records per RTT).
+    pub actor_in_flight: u32,
 }
 
 impl Default for DistributedSettings {
@@ -87,6 +91,7 @@ impl Default for DistributedSettings {
             actor_timeout_s: 60,
             max_connections: 256,
             call_timeout_s: 30,
+            actor_in_flight: delayrl_common::transport::grpc::MAX_IN_FLIGHT_BATCHES as u32,
         }
     }
 }

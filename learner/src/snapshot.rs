@@ -37,6 +37,7 @@ pub fn snapshot(agent: &Agent, cfg: &TrainConfig, meta: SnapshotMeta<'_>) -> v1:
             num_envs: cfg.run.num_envs,
             batch: cfg.distributed.actor_batch,
             run_seed: cfg.run.seed,
+            max_in_flight: cfg.distributed.actor_in_flight,
         }),
     }
 }

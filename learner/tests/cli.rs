@@ -79,6 +79,16 @@ fn bad_config_names_the_key() {
             "train",
             "--run-dir",
             d,
+            "--set",
+            "distributed.actor_in_flight=0",
+        ]),
+        "distributed.actor_in_flight",
+    );
+    assert_one_error(
+        &run(&[
+            "train",
+            "--run-dir",
+            d,
             "--in-process",
             "--metrics",
             "127.0.0.1:0",

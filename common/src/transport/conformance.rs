@@ -862,3 +862,41 @@ fn a_panic_while_taking_a_pushed_batch_answers_internal_and_the_others_go_on() {
     again.send(&batch(&run, 1, 0, 1)).expect("send");
     assert_eq!(recv_n(&s.rx, 1)[0].actor_id, 1);
 }
+
+#[test]
+fn a_grpc_actor_keeps_at_most_its_bound_of_batches_unacknowledged() {
+    // A learner whose queue (of one) nobody reads: every batch past what it holds
+    // waits unacknowledged, and the actor's sends stop at its in-flight bound.
+    let sent_with = |bound: usize| -> usize {
+        let s = setup(Kind::Grpc, 1);
+        let run = s.hub.spec.run_id.clone();
+        let mut link = (s.connect)(1);
+        link.set_in_flight(bound);
+        let sent = Arc::new(AtomicU32::new(0));
+        let counter = sent.clone();
+        let sender = std::thread::spawn(move || {
+            for seq in 0..64 {
+                if link.send(&batch(&run, 1, seq, 2)).is_err() {
+                    return;
+                }
+                counter.fetch_add(1, Ordering::Relaxed);
+            }
+        });
+        std::thread::sleep(Duration::from_millis(1500));
+        let n = sent.load(Ordering::Relaxed) as usize;
+        drop(s);
+        let _ = sender.join();
+        n
+    };
+    let (one, five) = (sent_with(1), sent_with(5));
+    assert!(
+        one < 64 && five < 64,
+        "the sends never stopped: {one}, {five}"
+    );
+    assert_eq!(
+        five - one,
+        4,
+        "the bound moves the stop by its size: {one}, {five}"
+    );
+    assert!(one <= 4, "one in flight plus what the learner holds: {one}");
+}

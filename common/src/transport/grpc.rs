@@ -409,9 +409,10 @@ pub struct GrpcEndpoint {
     server: Option<tokio::task::JoinHandle<()>>,
 }
 
-/// Record batches an actor may have sent and not yet seen acknowledged: the learner
-/// takes one per stream at a time (see [`Hub::admit`]), so a few keep the stream busy
-/// while a slow learner holds its actors back with only these waiting.
+/// Record batches an actor may have sent and not yet seen acknowledged, by default
+/// (the learner's `distributed.actor_in_flight` sets it per run): the learner takes one
+/// per stream at a time (see [`Hub::admit`]), so a few keep the stream busy while a
+/// slow learner holds its actors back with only these waiting.
 pub const MAX_IN_FLIGHT_BATCHES: usize = 8;
 
 /// HTTP/2 streams one connection may have open (an actor uses two: records and
@@ -783,8 +784,10 @@ impl LearnerEndpoint for GrpcEndpoint {
 pub struct GrpcActor {
     addr: String,
     batches: Option<mpsc::Sender<v1::RecordBatch>>,
-    /// Batches sent and not yet acknowledged, at most [`MAX_IN_FLIGHT_BATCHES`].
+    /// Batches sent and not yet acknowledged, at most `limit` (by default
+    /// [`MAX_IN_FLIGHT_BATCHES`]).
     in_flight: Arc<tokio::sync::Semaphore>,
+    limit: usize,
     acks_done: Option<tokio::task::JoinHandle<()>>,
     failure: Arc<Mutex<Option<TransportError>>>,
     policies: watch::Receiver<Option<Arc<v1::PolicySnapshot>>>,
@@ -965,6 +968,7 @@ impl GrpcActor {
             addr: host_port.to_owned(),
             batches: Some(batches),
             in_flight,
+            limit: MAX_IN_FLIGHT_BATCHES,
             acks_done: Some(runtime_acks),
             failure,
             policies,
@@ -1024,6 +1028,18 @@ fn set_failure(slot: &Mutex<Option<TransportError>>, e: TransportError) {
 }
 
 impl ActorLink for GrpcActor {
+    fn set_in_flight(&mut self, batches: usize) {
+        let batches = batches.max(1);
+        if batches > self.limit {
+            self.in_flight.add_permits(batches - self.limit);
+            self.limit = batches;
+        } else {
+            // Before the first send every permit is there to take back (one still out
+            // stays in use; a later call takes it back).
+            self.limit -= self.in_flight.forget_permits(self.limit - batches);
+        }
+    }
+
     fn send(&mut self, batch: &v1::RecordBatch) -> Result<(), TransportError> {
         if let Some(e) = self.failed() {
             return Err(e);

@@ -30,6 +30,10 @@ pub trait ActorLink: Send {
             std::thread::sleep(Duration::from_millis(1));
         }
     }
+    /// At most `batches` record batches sent and not yet acknowledged, from now on;
+    /// called after connecting, before the first send (transports with a bound of
+    /// their own ignore it).
+    fn set_in_flight(&mut self, _batches: usize) {}
 }
 
 /// The learner side of a transport: records arrive through its [`Hub`](super::Hub);
