@@ -9,10 +9,14 @@ use tokio_util::sync::CancellationToken;
 /// [`crate::cli::DEFAULT_LOG_FILTER_INFO`]; and, once [`log_to_file`] names one, also
 /// into a file (plain text).
 pub fn init_tracing() {
+    init_tracing_with(crate::cli::DEFAULT_LOG_FILTER_INFO);
+}
+
+/// As [`init_tracing`], with this filter when `RUST_LOG` is not set.
+pub fn init_tracing_with(default_filter: &str) {
     use tracing_subscriber::prelude::*;
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-        tracing_subscriber::EnvFilter::new(crate::cli::DEFAULT_LOG_FILTER_INFO)
-    });
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_filter));
     let stderr = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
         // Colours on a terminal only: not in log files, `docker logs`, CI output.
@@ -68,6 +72,14 @@ impl std::io::Write for LogFile {
             None => Ok(()),
         }
     }
+}
+
+/// `share/REL` of the release bundle this binary runs from (`deploy/package.sh`: the
+/// folder beside its `bin/`), if it is there.
+pub fn bundled(rel: &str) -> Option<std::path::PathBuf> {
+    let exe = std::env::current_exe().ok()?;
+    let path = exe.parent()?.parent()?.join("share").join(rel);
+    path.exists().then_some(path)
 }
 
 /// A token cancelled by SIGINT or SIGTERM; a second signal exits the process at once

@@ -11,9 +11,8 @@ use std::time::Duration;
 
 use delayrl_actor::cli::ClientSecurityArgs;
 use delayrl_actor::run::ActorSetup;
-use delayrl_common::transport::{ClientTls, LearnerAddr, TransportError, grpc, tls};
+use delayrl_common::transport::{ClientTls, LearnerAddr, TransportError, grpc};
 use delayrl_proto::v1;
-use delayrl_proto::v1::learner_client::LearnerClient;
 use prost::Message;
 
 /// The client's arguments.
@@ -99,11 +98,6 @@ pub fn run_client(args: &ClientArgs) -> Result<(), ClientError> {
         }
     };
     let token = auth.token;
-    if token.is_some() && !tls::token_allowed(&host_port, client_tls.is_some()) {
-        return Err(ClientError::Address(format!(
-            "the token is sent only over grpcs:// or to loopback, not to {addr}"
-        )));
-    }
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -111,14 +105,10 @@ pub fn run_client(args: &ClientArgs) -> Result<(), ClientError> {
     runtime.block_on(client(args, &host_port, client_tls.as_ref(), token))
 }
 
-fn request<T>(msg: T, token: Option<&str>, timeout: Duration) -> tonic::Request<T> {
+/// A request with a deadline (the client sends the token with every call).
+fn request<T>(msg: T, timeout: Duration) -> tonic::Request<T> {
     let mut req = tonic::Request::new(msg);
     req.set_timeout(timeout);
-    if let Some(t) = token
-        && let Ok(v) = format!("Bearer {t}").parse()
-    {
-        req.metadata_mut().insert("authorization", v);
-    }
     req
 }
 
@@ -129,20 +119,17 @@ async fn client(
     token: Option<String>,
 ) -> Result<(), ClientError> {
     let timeout = Duration::from_secs(args.timeout_s.max(1));
-    let channel = tokio::time::timeout(timeout, grpc::channel_with(host_port, client_tls))
-        .await
-        .map_err(|_| {
-            ClientError::Setup(format!("no connection to {host_port} in {timeout:?}"))
-        })??;
-    let mut client = LearnerClient::new(channel).max_decoding_message_size(256 << 20);
-    let token = token.as_deref();
+    let connect = grpc::learner_client(host_port, client_tls, token.as_deref());
+    let mut client = tokio::time::timeout(timeout, connect).await.map_err(|_| {
+        ClientError::Setup(format!("no connection to {host_port} in {timeout:?}"))
+    })??;
     let st = client
-        .status(request(v1::StatusRequest {}, token, timeout))
+        .status(request(v1::StatusRequest {}, timeout))
         .await
         .map_err(status("Status"))?
         .into_inner();
     let snap = client
-        .get_policy(request(v1::GetPolicyRequest::default(), token, timeout))
+        .get_policy(request(v1::GetPolicyRequest::default(), timeout))
         .await
         .map_err(status("GetPolicy"))?
         .into_inner();
@@ -169,7 +156,7 @@ async fn client(
         },
     });
     if args.act_steps > 0 {
-        out["act"] = act_episode(&mut client, &setup, args, token, timeout).await?;
+        out["act"] = act_episode(&mut client, &setup, args, timeout).await?;
     }
     println!("{out}");
     Ok(())
@@ -177,10 +164,9 @@ async fn client(
 
 /// One episode of the run's env with actions from an `Act` session.
 async fn act_episode(
-    client: &mut LearnerClient<tonic::transport::Channel>,
+    client: &mut grpc::TokenClient,
     setup: &ActorSetup,
     args: &ClientArgs,
-    token: Option<&str>,
     timeout: Duration,
 ) -> Result<serde_json::Value, ClientError> {
     use delayrl_common::env::Env;
@@ -217,7 +203,6 @@ async fn act_episode(
     let mut answers = client
         .act(request(
             tokio_stream::wrappers::ReceiverStream::new(rx),
-            token,
             timeout,
         ))
         .await

@@ -21,9 +21,7 @@ fn font() -> Result<(), String> {
         let path = std::env::var_os("DELAYRL_FONT")
             .map(PathBuf::from)
             .or_else(|| {
-                let exe = std::env::current_exe().ok()?;
-                let bundled = exe.parent()?.parent()?.join("share/fonts/DejaVuSans.ttf");
-                bundled.is_file().then_some(bundled)
+                delayrl_common::process::bundled("fonts/DejaVuSans.ttf").filter(|p| p.is_file())
             })
             .or_else(|| {
                 FONT_CANDIDATES

@@ -9,15 +9,7 @@ use delayrl_common::cli::{self, Cli};
 
 fn main() -> ExitCode {
     let args = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_writer(io::stderr)
-        // Colours on a terminal only: not in log files, `docker logs`, CI output.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(cli::DEFAULT_LOG_FILTER)),
-        )
-        .init();
+    delayrl_common::process::init_tracing_with(cli::DEFAULT_LOG_FILTER);
     let stdout = io::stdout();
     let mut out = BufWriter::new(stdout.lock());
     match cli::run(args, &mut out) {

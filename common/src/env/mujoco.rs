@@ -119,10 +119,8 @@ pub fn numpy_pairwise_sum(x: &[f64], f: impl Fn(f64) -> f64) -> f64 {
 /// `share/assets` beside the running binary's `bin/` (a release bundle, see
 /// `deploy/package.sh`), else the folder the bootstrap linked when this crate was built.
 pub fn assets_dir() -> Result<PathBuf, EnvError> {
-    let bundled = std::env::current_exe()
-        .ok()
-        .and_then(|exe| Some(exe.parent()?.parent()?.join("share").join("assets")))
-        .filter(|dir| dir.join("half_cheetah.xml").is_file());
+    let bundled =
+        crate::process::bundled("assets").filter(|dir| dir.join("half_cheetah.xml").is_file());
     let (dir, source) = match (std::env::var_os(ASSETS_ENV), bundled) {
         (Some(dir), _) => (PathBuf::from(dir), "$DELAYRL_GYM_ASSETS"),
         (None, Some(dir)) => (dir, "the bundle's share/assets"),

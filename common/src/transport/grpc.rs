@@ -375,8 +375,36 @@ impl tonic::service::Interceptor for RequireToken {
 }
 
 /// Adds `authorization: Bearer <token>` to every call when a token is set.
-#[derive(Clone)]
-struct SendToken(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+#[derive(Clone, Debug)]
+pub struct SendToken(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+/// A `Learner` client that sends its token with every call ([`learner_client`]).
+pub type TokenClient = LearnerClient<
+    tonic::service::interceptor::InterceptedService<tonic::transport::Channel, SendToken>,
+>;
+
+/// A `Learner` client for `host_port`, over TLS when `tls` is given, sending the bearer
+/// `token` with every call if any, for messages up to [`MAX_SNAPSHOT_BYTES`]. A token
+/// goes only over TLS or to loopback: to any other host in clear text it is refused
+/// here, before anything is sent.
+pub async fn learner_client(
+    host_port: &str,
+    tls: Option<&super::ClientTls>,
+    token: Option<&str>,
+) -> Result<TokenClient, TransportError> {
+    if token.is_some() && !super::tls::token_allowed(host_port, tls.is_some()) {
+        return Err(TransportError::Address {
+            addr: format!("grpc://{host_port}"),
+            reason: "a bearer token is sent only over TLS (grpcs://) or to a loopback address"
+                .into(),
+        });
+    }
+    let auth = SendToken(token.map(bearer).transpose()?);
+    let ch = channel_with(host_port, tls).await?;
+    Ok(LearnerClient::with_interceptor(ch, auth)
+        .max_decoding_message_size(MAX_SNAPSHOT_BYTES)
+        .max_encoding_message_size(MAX_SNAPSHOT_BYTES))
+}
 
 impl tonic::service::Interceptor for SendToken {
     fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, Status> {
@@ -648,13 +676,7 @@ impl GrpcEndpoint {
         // The whole server ("") and the learner service are SERVING from here until the
         // endpoint is dropped.
         let (health, health_service) = tonic_health::server::health_reporter();
-        runtime.block_on(async {
-            for name in ["", LEARNER_SERVICE] {
-                health
-                    .set_service_status(name, tonic_health::ServingStatus::Serving)
-                    .await;
-            }
-        });
+        report_health(&runtime, &health, tonic_health::ServingStatus::Serving);
         let health_addr = match opts.health_listen {
             None => None,
             Some(at) => {
@@ -748,13 +770,22 @@ impl GrpcEndpoint {
             tonic_health::ServingStatus::NotServing
         };
         if let Some(rt) = &self.runtime {
-            rt.block_on(async {
-                for name in ["", LEARNER_SERVICE] {
-                    self.health.set_service_status(name, status).await;
-                }
-            });
+            report_health(rt, &self.health, status);
         }
     }
+}
+
+/// Sets the health of the whole server (`""`) and of the learner service.
+fn report_health(
+    rt: &tokio::runtime::Runtime,
+    health: &tonic_health::server::HealthReporter,
+    status: tonic_health::ServingStatus,
+) {
+    rt.block_on(async {
+        for name in ["", LEARNER_SERVICE] {
+            health.set_service_status(name, status).await;
+        }
+    });
 }
 
 /// The learner service's full name, as health checks ask for it.
@@ -909,14 +940,6 @@ impl GrpcActor {
         tls: Option<&super::ClientTls>,
         token: Option<&str>,
     ) -> Result<Self, TransportError> {
-        if token.is_some() && !super::tls::token_allowed(host_port, tls.is_some()) {
-            return Err(TransportError::Address {
-                addr: format!("grpc://{host_port}"),
-                reason: "a bearer token is sent only over TLS (grpcs://) or to a loopback address"
-                    .into(),
-            });
-        }
-        let auth = SendToken(token.map(bearer).transpose()?);
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .thread_name("grpc-actor")
@@ -933,10 +956,7 @@ impl GrpcActor {
         let (ptx, policies) = watch::channel(None);
         let failure_acks = failure.clone();
         let runtime_acks = runtime.block_on(async {
-            let ch = channel_with(host_port, tls).await?;
-            let mut client = LearnerClient::with_interceptor(ch, auth)
-                .max_decoding_message_size(MAX_SNAPSHOT_BYTES)
-                .max_encoding_message_size(MAX_SNAPSHOT_BYTES);
+            let mut client = learner_client(host_port, tls, token).await?;
             let watch_stream = client
                 .watch_policy(v1::WatchPolicyRequest {
                     run_id: String::new(),
@@ -1048,7 +1068,7 @@ impl ActorLink for GrpcActor {
             return Err(TransportError::Disconnected("closed".into()));
         };
         // Room first: a learner that takes records slowly holds its actors here, with
-        // at most MAX_IN_FLIGHT_BATCHES unacknowledged (not megabytes of old records in
+        // at most `limit` batches unacknowledged (not megabytes of old records in
         // HTTP/2 windows, which it would train on long after they were chosen).
         let permit = self
             ._runtime
