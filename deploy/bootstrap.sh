@@ -10,6 +10,9 @@
 #   .deps/libtorch   -> the torch package (LIBTORCH for tch)
 #   .deps/mujoco     -> a folder holding libmujoco.so (MUJOCO_DYNAMIC_LINK_DIR)
 #   .deps/gym-assets -> gymnasium/envs/mujoco/assets (the MJCF models, never copied)
+# It also installs the Python package `python/` (editable, its gRPC stubs generated
+# from proto/ as it is installed) and pytest into `.venv/`, again whenever proto/ or the
+# package's build files change.
 # Idempotent: when everything is in place it returns in well under a second.
 set -euo pipefail
 
@@ -24,6 +27,10 @@ GRPCIO_VERSION=1.86.0
 # schemas, which kubernetes-validate carries (deploy/k8s/validate.sh, tests/tests/k8s.rs);
 # they are rendered with kubectl's built-in kustomize.
 KUBERNETES_VALIDATE_VERSION=1.37.0
+# The Python package python/ (`delayrl`) and its tests (python/tests, run by
+# learner/tests/python.rs); setuptools builds it (setup.py generates the stubs).
+PYTEST_VERSION=9.2.0
+SETUPTOOLS_VERSION=80.9.0
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="$root/.venv"
@@ -32,20 +39,41 @@ flavour=cpu
 for arg in "$@"; do
   case "$arg" in
     --cuda) flavour=cuda ;;
-    -h|--help) sed -n '2,14p' "${BASH_SOURCE[0]}"; exit 0 ;;
+    -h|--help) sed -n '2,17p' "${BASH_SOURCE[0]}"; exit 0 ;;
     *) echo "bootstrap: unknown option '$arg' (known: --cuda)" >&2; exit 2 ;;
   esac
 done
+
+log() { echo "bootstrap: $*" >&2; }
+
+# The Python package, installed editable (tests always see the sources). Its stubs are
+# generated from proto/ at install time, so it is installed again when the schema or
+# the packaging changes: the stamp holds their hash and the pinned versions.
+python_package() {
+  local want
+  want="$(cat "$root/proto/delayrl/v1/delayrl.proto" "$root/python/pyproject.toml" \
+    "$root/python/setup.py" | sha256sum | cut -c1-16)-pytest$PYTEST_VERSION-setuptools$SETUPTOOLS_VERSION"
+  if [ "$(cat "$deps/.python-package" 2>/dev/null)" = "$want" ] \
+     && [ -e "$root/python/delayrl/_proto/delayrl/v1/delayrl_pb2_grpc.py" ]; then
+    return 0
+  fi
+  log "installing pytest==$PYTEST_VERSION and the delayrl Python package (editable; stubs from proto/)"
+  local pip=("$venv/bin/python" -m pip install --disable-pip-version-check -q)
+  # Usually there already (the install below); here for a version bump alone.
+  "${pip[@]}" "pytest==$PYTEST_VERSION" "setuptools==$SETUPTOOLS_VERSION"
+  # The build requirements (setuptools, grpcio-tools) are the ones pinned here.
+  "${pip[@]}" --no-build-isolation -e "$root/python"
+  echo "$want" > "$deps/.python-package"
+}
 
 stamp="$deps/.bootstrap-$flavour-torch$TORCH_VERSION-mujoco$MUJOCO_VERSION-gym$GYMNASIUM_VERSION-grpc$GRPCIO_VERSION-kv$KUBERNETES_VALIDATE_VERSION"
 if [ -f "$stamp" ] && [ -e "$deps/libtorch/lib/libtorch_cpu.so" ] \
    && [ -e "$deps/mujoco/libmujoco.so" ] && [ -e "$deps/gym-assets/half_cheetah.xml" ] \
    && [ -e /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -e "$deps/flavour" ] \
    && [ -x "$venv/bin/kubernetes-validate" ] && command -v kubectl >/dev/null 2>&1; then
+  python_package
   exit 0
 fi
-
-log() { echo "bootstrap: $*" >&2; }
 
 # System packages: a C/C++ toolchain (torch-sys's shim, mujoco-rs) and Python with venv.
 need_apt=()
@@ -77,9 +105,10 @@ pip=("$py" -m pip install --disable-pip-version-check -q)
 
 # gymnasium and mujoco first: torch goes in last with --no-deps (lean flavour), so
 # pip has no reason to complain about the CUDA wheels the lean set leaves out.
-log "installing mujoco==$MUJOCO_VERSION gymnasium[mujoco]==$GYMNASIUM_VERSION grpcio(-tools)==$GRPCIO_VERSION"
+log "installing mujoco==$MUJOCO_VERSION gymnasium[mujoco]==$GYMNASIUM_VERSION grpcio(-tools)==$GRPCIO_VERSION pytest==$PYTEST_VERSION"
 "${pip[@]}" "mujoco==$MUJOCO_VERSION" "gymnasium[mujoco]==$GYMNASIUM_VERSION" \
-  "grpcio==$GRPCIO_VERSION" "grpcio-tools==$GRPCIO_VERSION"
+  "grpcio==$GRPCIO_VERSION" "grpcio-tools==$GRPCIO_VERSION" \
+  "pytest==$PYTEST_VERSION" "setuptools==$SETUPTOOLS_VERSION"
 log "installing kubernetes-validate==$KUBERNETES_VALIDATE_VERSION (Kubernetes schemas, offline)"
 "${pip[@]}" "kubernetes-validate==$KUBERNETES_VALIDATE_VERSION"
 if [ "$flavour" = cuda ]; then
@@ -107,4 +136,5 @@ ln -sfn "$assets" "$deps/gym-assets"
 rm -f "$deps"/.bootstrap-*
 echo "$flavour" > "$deps/flavour"
 touch "$stamp"
+python_package
 log "ready: LIBTORCH=$deps/libtorch MUJOCO_DYNAMIC_LINK_DIR=$deps/mujoco assets=$deps/gym-assets"

@@ -515,6 +515,106 @@ impl PolicyNet {
         }
     }
 
+    /// The slices of an exported policy's input row, in order: `(name, length,
+    /// shape)` (see `docs/policy-export.md`). MLP methods read `õ_t`, the normalised
+    /// action history and `δ_t / max(T, 1)` as their input selects them; sequence
+    /// methods the window of `õ` and, except `rnn-baseline`, of normalised actions.
+    pub fn row_layout(&self) -> Vec<(&'static str, usize, Vec<usize>)> {
+        let (obs, act) = (self.spec.obs_dim, self.spec.action_dim);
+        let (h, w) = (self.spec.history, self.spec.window);
+        match self.spec.method.actor_input() {
+            Input::Seen | Input::State => vec![("obs", obs, vec![obs])],
+            Input::Augmented => vec![("obs", obs, vec![obs]), ("history", h * act, vec![h, act])],
+            Input::AugmentedDelay => vec![
+                ("obs", obs, vec![obs]),
+                ("history", h * act, vec![h, act]),
+                ("delay", 1, vec![1]),
+            ],
+            Input::Window => vec![
+                ("window_seen", w * obs, vec![w, obs]),
+                ("window_actions", w * act, vec![w, act]),
+            ],
+            Input::SeenWindow => vec![("window_seen", w * obs, vec![w, obs])],
+        }
+    }
+
+    /// Width of an exported policy's input row.
+    pub fn row_width(&self) -> usize {
+        self.row_layout().iter().map(|(_, len, _)| len).sum()
+    }
+
+    /// The input rows of an exported policy for `x` (one per env, [`Self::row_layout`]).
+    pub fn export_rows(&self, x: &PolicyInputs, out: &mut Vec<f32>) {
+        if !self.trunk.has_params() {
+            return self.flat_rows(x, out);
+        }
+        let (obs, act, w) = (self.spec.obs_dim, self.spec.action_dim, self.spec.window);
+        let with_actions = self.spec.method.actor_input() == Input::Window;
+        out.clear();
+        for r in 0..x.num_envs {
+            out.extend(
+                x.window_seen[r * w * obs..(r + 1) * w * obs]
+                    .iter()
+                    .map(|v| *v as f32),
+            );
+            if with_actions {
+                out.extend(
+                    x.window_actions[r * w * act..(r + 1) * w * act]
+                        .iter()
+                        .enumerate()
+                        .map(|(i, v)| (*v as f32 - self.mid[i % act]) / self.half[i % act]),
+                );
+            }
+        }
+    }
+
+    /// The network's [`Inputs`] taken apart from rows `x` `[B, row_width]` by tensor
+    /// ops only (so a trace of it takes any batch).
+    fn inputs_from_rows(&self, x: &Tensor) -> Inputs {
+        let mut at = 0i64;
+        let mut slices = HashMap::new();
+        for (name, len, shape) in self.row_layout() {
+            let mut dims = vec![-1i64];
+            dims.extend(shape.iter().map(|d| *d as i64));
+            let t = x.narrow(1, at, len as i64);
+            // The windows are sequences; every other slice stays flat per row.
+            let t = if name.starts_with("window") {
+                t.reshape(&dims)
+            } else {
+                t
+            };
+            slices.insert(name, t);
+            at += len as i64;
+        }
+        let mut take = |name: &str| slices.remove(name).unwrap_or_else(|| x.narrow(1, 0, 0));
+        let seen = take("obs");
+        Inputs {
+            state: seen.shallow_clone(),
+            seen,
+            history: take("history"),
+            delay: take("delay"),
+            window_seen: take("window_seen"),
+            window_actions: take("window_actions"),
+        }
+    }
+
+    /// The deterministic actor as a TorchScript module (a trace over `set`'s weights,
+    /// which it holds as constants): `forward(x: f32[B, row_width]) -> f32[B,
+    /// action_dim]`, actions in env units. `set` must not require gradients.
+    pub fn trace(&self, set: &ParamSet) -> Result<tch::CModule, tch::TchError> {
+        let a = self.spec.action_dim as i64;
+        let mid = Tensor::from_slice(&self.mid).view([1, a]);
+        let half = Tensor::from_slice(&self.half).view([1, a]);
+        let example = Tensor::zeros([2, self.row_width() as i64], (Kind::Float, Device::Cpu));
+        tch::no_grad(|| {
+            tch::CModule::create_by_tracing("DelayrlPolicy", "forward", &[example], &mut |xs| {
+                let inputs = self.inputs_from_rows(&xs[0]);
+                let (a, _, _) = self.sample(set.exact(), &inputs, true, |t| t.zeros_like());
+                vec![&mid + &half * a]
+            })
+        })
+    }
+
     /// Actions in env units for `x`, read from `set`'s exact `f32` weights on the CPU;
     /// sampled ones draw their noise from `rng`. `work` holds the buffers (and says
     /// whether the fast path is taken).
@@ -902,6 +1002,16 @@ impl SnapshotPolicy {
     /// Whether acting takes the fast path.
     pub fn fast(&self) -> bool {
         self.work.fast()
+    }
+
+    /// The network.
+    pub fn net(&self) -> &PolicyNet {
+        &self.net
+    }
+
+    /// The deterministic actor as a TorchScript module ([`PolicyNet::trace`]).
+    pub fn trace(&self) -> Result<tch::CModule, tch::TchError> {
+        self.net.trace(&self.params)
     }
 }
 

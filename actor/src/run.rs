@@ -64,6 +64,11 @@ pub enum SetupError {
     /// The env spec is wrong.
     #[error("policy snapshot: {0}")]
     Env(#[from] wire::WireError),
+    /// The learner trains on an external env, which only its external actors step.
+    #[error(
+        "this learner trains on an external env (env id \"external\"): only external actors that step it (delayrl.Actor in Python) can act for it"
+    )]
+    External,
 }
 
 impl ActorSetup {
@@ -77,6 +82,9 @@ impl ActorSetup {
     ) -> Result<(SnapshotPolicy, Self), SetupError> {
         let input = s.input.as_ref().ok_or(SnapshotError::MissingSpec)?;
         let env = wire::env_spec_from_wire(input.env.clone().ok_or(SetupError::NoEnv)?)?;
+        if env.is_external() {
+            return Err(SetupError::External);
+        }
         let settings = s.actors.unwrap_or_default();
         let seed = seed.unwrap_or_else(|| actor_seed(settings.run_seed, actor_id));
         let policy = SnapshotPolicy::from_snapshot(s, seed)?;

@@ -181,6 +181,7 @@ impl WrapperArgs {
             sticky_action: self.sticky_action,
             start,
             default_action: None,
+            external: None,
         }
         .validated()
         .map_err(flag)

@@ -34,6 +34,7 @@ macro_rules! delegate_env {
 
 pub mod ant;
 pub mod checker;
+pub mod external;
 pub mod half_cheetah;
 pub mod hopper;
 pub mod humanoid;
@@ -117,6 +118,12 @@ pub enum EnvError {
     /// `step` was called before the first `reset`, or after the episode ended.
     #[error("{0}: call reset first")]
     NeedsReset(&'static str),
+    /// An external env (see [`external`]): not described, or asked to step.
+    #[error("{reason}")]
+    External {
+        /// What is wrong.
+        reason: String,
+    },
     /// The environment does not offer this operation.
     #[error("{id} does not support {what}")]
     Unsupported {

@@ -33,6 +33,7 @@ use std::str::FromStr;
 use serde::{Deserialize, Serialize};
 
 use crate::delay::{DelayKind, DelayProcess, Delayed, StartPolicy};
+use crate::env::external::{Described, EXTERNAL_ID, ExternalEnv};
 use crate::env::wrappers::{ActionDelay, NoisyAction, ObsNoise, StickyAction};
 use crate::env::{self, Env, EnvError};
 
@@ -141,6 +142,8 @@ struct RawSpec {
     start: StartPolicy,
     #[serde(default)]
     default_action: Option<Vec<f64>>,
+    #[serde(default)]
+    external: Option<ExternalEnv>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -173,12 +176,25 @@ pub struct EnvSpec {
     /// The action applied before `T_a` actions exist; zeros when absent.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub default_action: Option<Vec<f64>>,
+    /// With `id = "external"`: the env the external actors step, once described (by
+    /// the first push of an external actor, or in the config).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub external: Option<ExternalEnv>,
 }
 
 impl TryFrom<RawSpec> for EnvSpec {
     type Error = SpecError;
 
     fn try_from(raw: RawSpec) -> Result<Self, SpecError> {
+        if raw.id == EXTERNAL_ID {
+            return Self::external(raw);
+        }
+        if raw.external.is_some() {
+            return Err(SpecError::new(
+                "external",
+                format!("describes an external env; set id = \"{EXTERNAL_ID}\" to train on one"),
+            ));
+        }
         let task = env::task(&raw.id).map_err(|e| SpecError::new("id", e.to_string()))?;
         let nonneg = |field: &str, v: f64| {
             if v.is_finite() && v >= 0.0 {
@@ -227,7 +243,54 @@ impl TryFrom<RawSpec> for EnvSpec {
             sticky_action: raw.sticky_action,
             start: raw.start,
             default_action: raw.default_action,
+            external: None,
         })
+    }
+}
+
+impl EnvSpec {
+    /// The spec of an external env: its actors apply their own wrappers, so only
+    /// the delay model (which the learner's inputs and reconciliation need) is kept.
+    fn external(raw: RawSpec) -> Result<Self, SpecError> {
+        for (field, set) in [
+            ("action_delay", raw.action_delay != 0),
+            ("obs_noise", raw.obs_noise != 0.0),
+            ("noisy_action", raw.noisy_action != 0.0),
+            ("sticky_action", raw.sticky_action != 0.0),
+            ("default_action", raw.default_action.is_some()),
+        ] {
+            if set {
+                return Err(SpecError::new(
+                    field,
+                    format!(
+                        "an external env's actors apply their own wrappers; with id = \"{EXTERNAL_ID}\" only delay and start are set"
+                    ),
+                ));
+            }
+        }
+        if let Some(e) = &raw.external {
+            e.validate()
+                .map_err(|(field, reason)| SpecError::new(&format!("external.{field}"), reason))?;
+        }
+        Ok(Self {
+            id: raw.id,
+            delay: DelaySpec {
+                kind: raw.delay.kind,
+                max: check_delay("delay.max", raw.delay.max)?,
+            },
+            action_delay: 0,
+            obs_noise: 0.0,
+            noisy_action: 0.0,
+            sticky_action: 0.0,
+            start: raw.start,
+            default_action: None,
+            external: raw.external,
+        })
+    }
+
+    /// True for a run on an external env.
+    pub fn is_external(&self) -> bool {
+        self.id == EXTERNAL_ID
     }
 }
 
@@ -248,6 +311,7 @@ impl EnvSpec {
             sticky_action: 0.0,
             start: StartPolicy::default(),
             default_action: None,
+            external: None,
         })
     }
 
@@ -277,11 +341,24 @@ impl EnvSpec {
             sticky_action: self.sticky_action,
             start: self.start,
             default_action: self.default_action,
+            external: self.external,
         })
     }
 
     /// Builds the stack; every wrapper's random stream derives from `seed`.
     pub fn build(&self, seed: u64) -> Result<Delayed<Box<dyn Env>>, EnvError> {
+        let process = DelayProcess::new(self.delay.kind, self.delay.max, derive_seed(seed, 4));
+        if self.is_external() {
+            // The stand-in: the spaces, no dynamics (see `env::external`).
+            let described = self.external.as_ref().ok_or_else(|| EnvError::External {
+                reason: "the external env is not described yet (an external actor's first push describes it)".into(),
+            })?;
+            return Ok(Delayed::new(
+                Box::new(Described::new(described)?),
+                process,
+                self.start,
+            ));
+        }
         let mut env: Box<dyn Env> = Box::new(env::make(&self.id)?);
         if self.obs_noise > 0.0 {
             env = Box::new(ObsNoise::new(env, self.obs_noise, derive_seed(seed, 1)));
@@ -307,7 +384,6 @@ impl EnvSpec {
                 .unwrap_or_else(|| vec![0.0; env.action_space().dim()]);
             env = Box::new(ActionDelay::new(env, self.action_delay as usize, default));
         }
-        let process = DelayProcess::new(self.delay.kind, self.delay.max, derive_seed(seed, 4));
         Ok(Delayed::new(env, process, self.start))
     }
 }

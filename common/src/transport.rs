@@ -36,7 +36,7 @@ pub mod shm;
 mod conformance;
 
 pub use addr::{LearnerAddr, valid_run_id};
-pub use check::{Inbound, IngestSpec, Rejection, StreamCheck};
+pub use check::{ExternalSlot, Inbound, IngestSpec, Rejection, StreamCheck};
 pub use hub::{Counters, Hub, Turns};
 pub use link::{ActorLink, LearnerEndpoint};
 pub use store::{POLICY_VERSIONS_KEPT, PolicyStore};

@@ -8,6 +8,7 @@ use delayrl_proto::v1;
 use prost::Message;
 
 use crate::delay::{DelayKind, Packet, StartPolicy};
+use crate::env::external::ExternalEnv;
 use crate::record::{EpisodeKey, StepRecord};
 use crate::spec::{DelaySpec, EnvSpec};
 
@@ -186,6 +187,7 @@ pub fn encode_batch(batch: &Batch) -> Vec<u8> {
 /// The wire form of a batch.
 pub fn batch_to_wire(batch: &Batch) -> v1::RecordBatch {
     v1::RecordBatch {
+        env: None,
         run_id: batch.run_id.clone(),
         actor_id: batch.actor_id,
         batch_seq: batch.batch_seq,
@@ -250,10 +252,7 @@ impl From<&EnvSpec> for v1::EnvSpec {
     fn from(s: &EnvSpec) -> Self {
         v1::EnvSpec {
             id: s.id.clone(),
-            delay_kind: match s.delay.kind {
-                DelayKind::Fixed => v1::DelayKind::Fixed,
-                DelayKind::Unfixed => v1::DelayKind::Unfixed,
-            } as i32,
+            delay_kind: delay_kind_to_wire(s.delay.kind),
             max_delay: s.delay.max,
             action_delay: s.action_delay,
             obs_noise: s.obs_noise,
@@ -283,18 +282,81 @@ pub fn start_policy_from_wire(v: i32) -> Option<StartPolicy> {
     }
 }
 
+/// A delay model from the wire (the field `env.delay_kind`).
+fn delay_kind_from_wire(v: i32) -> Result<DelayKind, WireError> {
+    match v1::DelayKind::try_from(v) {
+        Ok(v1::DelayKind::Fixed) => Ok(DelayKind::Fixed),
+        Ok(v1::DelayKind::Unfixed) => Ok(DelayKind::Unfixed),
+        _ => Err(invalid("env.delay_kind", format!("unknown value {v}"))),
+    }
+}
+
+/// A delay model's wire value.
+fn delay_kind_to_wire(k: DelayKind) -> i32 {
+    let wire = match k {
+        DelayKind::Fixed => v1::DelayKind::Fixed,
+        DelayKind::Unfixed => v1::DelayKind::Unfixed,
+    };
+    wire as i32
+}
+
+/// An external env as its actor describes it: what the learner must know of it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnvDescription {
+    /// Name, widths and action bounds.
+    pub env: ExternalEnv,
+    /// The delay model the actor applies.
+    pub delay: DelaySpec,
+    /// What the actor's agent sees before its first packet.
+    pub start: StartPolicy,
+}
+
+/// Decodes and checks an external actor's env description; the error names the field.
+pub fn env_description_from_wire(d: &v1::EnvDescription) -> Result<EnvDescription, WireError> {
+    let kind = delay_kind_from_wire(d.delay_kind)?;
+    let start = start_policy_from_wire(d.start)
+        .ok_or_else(|| invalid("env.start", format!("unknown value {}", d.start)))?;
+    if i64::from(d.max_delay) > crate::spec::MAX_DELAY {
+        return Err(invalid(
+            "env.max_delay",
+            format!("{} exceeds {}", d.max_delay, crate::spec::MAX_DELAY),
+        ));
+    }
+    let env = ExternalEnv {
+        name: d.name.clone(),
+        obs_dim: d.obs_dim as usize,
+        action_low: d.action_low.clone(),
+        action_high: d.action_high.clone(),
+    };
+    env.validate()
+        .map_err(|(field, reason)| invalid(format!("env.{field}"), reason))?;
+    Ok(EnvDescription {
+        env,
+        delay: DelaySpec {
+            kind,
+            max: d.max_delay,
+        },
+        start,
+    })
+}
+
+impl From<&EnvDescription> for v1::EnvDescription {
+    fn from(d: &EnvDescription) -> Self {
+        v1::EnvDescription {
+            name: d.env.name.clone(),
+            obs_dim: d.env.obs_dim as u32,
+            action_low: d.env.action_low.clone(),
+            action_high: d.env.action_high.clone(),
+            delay_kind: delay_kind_to_wire(d.delay.kind),
+            max_delay: d.delay.max,
+            start: start_policy_to_wire(d.start),
+        }
+    }
+}
+
 /// Decodes an env spec and validates it as a spec file would be.
 pub fn env_spec_from_wire(s: v1::EnvSpec) -> Result<EnvSpec, WireError> {
-    let kind = match v1::DelayKind::try_from(s.delay_kind) {
-        Ok(v1::DelayKind::Fixed) => DelayKind::Fixed,
-        Ok(v1::DelayKind::Unfixed) => DelayKind::Unfixed,
-        _ => {
-            return Err(invalid(
-                "env.delay_kind",
-                format!("unknown value {}", s.delay_kind),
-            ));
-        }
-    };
+    let kind = delay_kind_from_wire(s.delay_kind)?;
     let start = start_policy_from_wire(s.start)
         .ok_or_else(|| invalid("env.start", format!("unknown value {}", s.start)))?;
     EnvSpec {
@@ -309,6 +371,7 @@ pub fn env_spec_from_wire(s: v1::EnvSpec) -> Result<EnvSpec, WireError> {
         sticky_action: s.sticky_action,
         start,
         default_action: (!s.default_action.is_empty()).then_some(s.default_action),
+        external: None,
     }
     .validated()
     .map_err(|e| invalid(format!("env.{}", e.field), e.reason))
@@ -529,5 +592,36 @@ mod tests {
                 .to_string()
                 .starts_with("env.id")
         );
+    }
+
+    #[test]
+    fn an_env_description_round_trips_and_names_its_bad_field() {
+        let d = EnvDescription {
+            env: ExternalEnv {
+                name: "Pendulum-v1".into(),
+                obs_dim: 3,
+                action_low: vec![-2.0],
+                action_high: vec![2.0],
+            },
+            delay: DelaySpec {
+                kind: DelayKind::Unfixed,
+                max: 4,
+            },
+            start: StartPolicy::Zeros,
+        };
+        let wire = v1::EnvDescription::from(&d);
+        assert_eq!(env_description_from_wire(&wire).expect("decodes"), d);
+        let bad = |f: fn(&mut v1::EnvDescription)| {
+            let mut w = wire.clone();
+            f(&mut w);
+            env_description_from_wire(&w)
+                .expect_err("invalid")
+                .to_string()
+        };
+        assert!(bad(|w| w.delay_kind = 9).starts_with("env.delay_kind"));
+        assert!(bad(|w| w.start = 0).starts_with("env.start"));
+        assert!(bad(|w| w.max_delay = 5000).starts_with("env.max_delay"));
+        assert!(bad(|w| w.obs_dim = 0).starts_with("env.obs_dim"));
+        assert!(bad(|w| w.action_high.clear()).starts_with("env.action_high"));
     }
 }

@@ -55,6 +55,7 @@ fn hub(run_id: &str, queue: usize) -> (Hub, crossbeam_channel::Receiver<Inbound>
                 action_dim: 6,
                 max_delay: 8,
                 max_batch_bytes: 64 << 20,
+                external: None,
             }),
             tx,
             counters: Arc::default(),

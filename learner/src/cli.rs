@@ -90,6 +90,10 @@ pub enum Cmd {
     /// Ask a learner over gRPC: its status, its newest policy (`--out` writes it), and
     /// an episode with actions from `Act` (`--act-steps`); prints one JSON object.
     Client(crate::client::ClientArgs),
+    /// Export a run's policy (its newest checkpoint, or --checkpoint N) for use without
+    /// the learner: policy.safetensors, policy.json, policy.pt (TorchScript) and
+    /// reference.json (see docs/policy-export.md).
+    Export(crate::export::ExportArgs),
     /// Score a run's latest checkpoint with deterministic episodes.
     Eval {
         /// The run directory.
@@ -325,6 +329,9 @@ pub enum CliError {
     /// The client failed.
     #[error("client: {0}")]
     Client(#[from] crate::client::ClientError),
+    /// The export failed.
+    #[error("export: {0}")]
+    Export(#[from] crate::export::ExportError),
 }
 
 /// Runs the tool.
@@ -342,6 +349,13 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             if let Some(n) = actors {
                 cfg.distributed.actors = n;
                 cfg.validate()?;
+            }
+            if cfg.env.is_external() {
+                return Err(ConfigError {
+                    key: "env.id".into(),
+                    reason: "an external env is stepped by external actors: train on it with `delayrl-learner serve` and connect them (README, \"Bring your own environment\")".into(),
+                }
+                .into());
             }
             // `--in-process` or `run.in_process = true`; recorded in the run's config.
             let in_process = in_process || cfg.run.in_process;
@@ -409,6 +423,11 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             keep_serving,
         } => {
             let (cfg, run_dir, train_opts) = run.resolve()?;
+            if run.print_config {
+                let resolved = cfg.resolved(0).map_err(TrainError::from)?;
+                print!("{}", resolved.to_toml());
+                return Ok(());
+            }
             let (token, tls) = security.resolve(Some(listen))?;
             let run_id = run_id.unwrap_or_else(|| launch::run_id_for(&run_dir));
             delayrl_common::transport::valid_run_id(&run_id).map_err(|reason| ConfigError {
@@ -457,6 +476,17 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         }
         Cmd::Actor(args) => Ok(delayrl_actor::cli::run_actor(args)?),
         Cmd::Client(args) => Ok(crate::client::run_client(&args)?),
+        Cmd::Export(args) => {
+            let done = crate::export::export(&args)?;
+            println!(
+                "exported {} (env step {}) to {}: policy.safetensors, policy.json, policy.pt, reference.json ({} steps)",
+                done.checkpoint.display(),
+                done.env_steps,
+                done.out.display(),
+                done.reference_steps
+            );
+            Ok(())
+        }
         Cmd::Eval {
             run,
             episodes,

@@ -22,6 +22,7 @@ pub mod agent;
 pub mod cli;
 pub mod client;
 pub mod config;
+pub mod export;
 pub mod hardware;
 pub mod launch;
 pub mod plot;

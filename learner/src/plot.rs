@@ -46,6 +46,12 @@ pub type Series = (String, Vec<CurvePoint>);
 
 /// `(step, mean, std)` rows of a `metrics.csv`.
 pub fn read_curve(metrics: &Path) -> Result<Vec<CurvePoint>, String> {
+    read_columns(metrics, "eval_return", Some("eval_return_std"))
+}
+
+/// `(step, mean, std)` rows of a `metrics.csv` from the columns `mean` and `std`
+/// (none: 0).
+fn read_columns(metrics: &Path, mean: &str, std: Option<&str>) -> Result<Vec<CurvePoint>, String> {
     let text =
         std::fs::read_to_string(metrics).map_err(|e| format!("{}: {e}", metrics.display()))?;
     let mut lines = text.lines();
@@ -60,7 +66,8 @@ pub fn read_curve(metrics: &Path) -> Result<Vec<CurvePoint>, String> {
             .position(|h| *h == name)
             .ok_or(format!("metrics file has no column {name}"))
     };
-    let (s, m, d) = (col("step")?, col("eval_return")?, col("eval_return_std")?);
+    let (s, m) = (col("step")?, col(mean)?);
+    let d = std.map(col).transpose()?;
     lines
         .filter(|l| !l.trim().is_empty())
         .map(|l| {
@@ -70,7 +77,7 @@ pub fn read_curve(metrics: &Path) -> Result<Vec<CurvePoint>, String> {
                     .and_then(|v| v.parse::<f64>().ok())
                     .ok_or(format!("bad row: {l}"))
             };
-            Ok((num(s)?, num(m)?, num(d)?))
+            Ok((num(s)?, num(m)?, d.map_or(Ok(0.0), num)?))
         })
         .collect()
 }
@@ -94,16 +101,34 @@ pub fn run_title(cfg: &crate::config::TrainConfig) -> String {
 
 /// Draws the learning curve of `metrics` into `png`: the evaluation return with its
 /// ± one std band (over the evaluation's episodes).
+///
+/// A run without evaluations (an external env's: its eval columns are NaN) shows the
+/// mean return of the training episodes instead.
 pub fn learning_curve(metrics: &Path, png: &Path, title: &str) -> Result<(), String> {
     let rows = read_curve(metrics)?;
-    learning_curves(&[("evaluation return ± std".to_owned(), rows)], png, title)
+    if rows.iter().any(|r| r.1.is_finite()) || rows.is_empty() {
+        return learning_curves(&[("evaluation return ± std".to_owned(), rows)], png, title);
+    }
+    let train = read_columns(metrics, "train_return", None)?;
+    learning_curves(
+        &[("training return (last 10 episodes)".to_owned(), train)],
+        png,
+        title,
+    )
 }
 
 /// Draws several labelled curves `(step, mean, std)` into one PNG (a legend when
 /// labels are given).
 pub fn learning_curves(series: &[Series], png: &Path, title: &str) -> Result<(), String> {
     font()?;
-    let all = || series.iter().flat_map(|(_, rows)| rows.iter());
+    // Points that are not numbers (NaN: no evaluation) are not drawn.
+    let drawable = |r: &CurvePoint| r.0.is_finite() && r.1.is_finite() && r.2.is_finite();
+    let all = || {
+        series
+            .iter()
+            .flat_map(|(_, rows)| rows.iter())
+            .filter(|r| drawable(r))
+    };
     if all().next().is_none() {
         return Ok(());
     }
@@ -126,10 +151,11 @@ pub fn learning_curves(series: &[Series], png: &Path, title: &str) -> Result<(),
         // Whole env steps, not 2000.0.
         .x_label_formatter(&|x| format!("{}", x.round() as i64))
         .x_desc("env steps")
-        .y_desc("evaluation return")
+        .y_desc("return")
         .draw()
         .map_err(|e| draw(e.to_string()))?;
     for (i, (label, rows)) in series.iter().enumerate() {
+        let rows: Vec<CurvePoint> = rows.iter().copied().filter(drawable).collect();
         let color = Palette99::pick(i).to_rgba();
         let band: Vec<(f64, f64)> = rows
             .iter()
@@ -207,6 +233,33 @@ mod tests {
         std::fs::write(&csv, "step,eval_return\n1,2\n").expect("csv");
         let e = learning_curve(&csv, &png, "t").expect_err("no std column");
         assert!(e.contains("eval_return_std"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_run_without_evaluations_draws_its_training_return() {
+        let dir = std::env::temp_dir().join(format!("delayrl-plot-nan-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let csv = dir.join("metrics.csv");
+        std::fs::write(
+            &csv,
+            "step,eval_return,eval_return_std,train_return\n1000,NaN,NaN,-1200.5\n2000,NaN,NaN,-400.0\n",
+        )
+        .expect("csv");
+        assert!(read_curve(&csv).expect("rows").iter().all(|r| r.1.is_nan()));
+        assert_eq!(
+            read_columns(&csv, "train_return", None).expect("rows"),
+            vec![(1000.0, -1200.5, 0.0), (2000.0, -400.0, 0.0)]
+        );
+        let png = dir.join("curve.png");
+        learning_curve(&csv, &png, "external").expect("drawn");
+        assert!(std::fs::read(&png).expect("png").starts_with(b"\x89PNG"));
+        // Points that are no numbers are left out, not drawn to infinity.
+        let series = [(
+            "x".to_owned(),
+            vec![(1.0, f64::NAN, f64::NAN), (2.0, 3.0, 1.0)],
+        )];
+        learning_curves(&series, &png, "t").expect("drawn");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -31,8 +31,10 @@ use delayrl_common::record::EpisodeKey;
 use delayrl_common::transport::grpc::{ActSession, GrpcEndpoint, GrpcOptions, LearnerServices};
 use delayrl_common::transport::shm::{ShmEndpoint, ShmLimits};
 use delayrl_common::transport::{
-    Counters, Hub, Inbound, IngestSpec, LearnerEndpoint, PolicyStore, ServerTls, TransportError,
+    Counters, ExternalSlot, Hub, Inbound, IngestSpec, LearnerEndpoint, PolicyStore, ServerTls,
+    TransportError,
 };
+use delayrl_common::wire::EnvDescription;
 use delayrl_proto::v1;
 use prost::Message;
 use tokio_util::sync::CancellationToken;
@@ -177,7 +179,15 @@ pub struct Ready {
 /// the policy store for `Act`.
 #[derive(Debug)]
 struct Board {
+    /// Refreshed by the training thread every 250 ms (and the policy version at
+    /// every publication).
     status: Mutex<v1::StatusResponse>,
+    /// The transports' own counters, read live by [`Board::status`] (a refusal shows
+    /// at once, not at the next refresh).
+    counters: Arc<Counters>,
+    /// The reconciler's malformed records as of the last refresh (the live
+    /// transport count is added to them).
+    reconciler_malformed: AtomicU64,
     store: Arc<PolicyStore>,
     seed: u64,
     sessions: AtomicU64,
@@ -209,10 +219,20 @@ impl Drop for SessionSlot {
 
 impl LearnerServices for Board {
     fn status(&self) -> v1::StatusResponse {
-        self.status
+        let mut st = self
+            .status
             .lock()
             .unwrap_or_else(|p| p.into_inner())
-            .clone()
+            .clone();
+        let c = &self.counters;
+        let counters = st.counters.get_or_insert_with(Default::default);
+        counters.records = c.records.load(Ordering::Relaxed);
+        counters.rejected_batches = c.rejected_batches.load(Ordering::Relaxed);
+        counters.internal_errors = c.internal_errors.load(Ordering::Relaxed);
+        counters.refused_connections = c.refused_connections.load(Ordering::Relaxed);
+        counters.malformed =
+            self.reconciler_malformed.load(Ordering::Relaxed) + c.malformed.load(Ordering::Relaxed);
+        st
     }
 
     fn act_session(&self, start: &v1::ActStart) -> Result<Box<dyn ActSession>, tonic::Status> {
@@ -281,6 +301,7 @@ impl Dump {
 
     fn records(&mut self, b: &Inbound) -> Result<(), TrainError> {
         let wire = v1::RecordBatch {
+            env: None,
             run_id: String::new(),
             actor_id: b.actor_id,
             batch_seq: b.batch_seq,
@@ -475,19 +496,26 @@ struct Service {
 }
 
 impl Service {
-    /// Starts shared memory and gRPC (as `opts` asks) and the metrics listener.
-    fn start(t: &Trainer, opts: &ServeOptions) -> Result<Self, TrainError> {
-        let cfg = t.config();
+    /// Starts shared memory and gRPC (as `opts` asks) and the metrics listener, for
+    /// a run of `cfg` whose env has `dims` (observation, action widths), or whose
+    /// external env is described in `external` (now or by its first actor).
+    fn start(
+        cfg: &TrainConfig,
+        dims: (usize, usize),
+        external: Option<Arc<ExternalSlot>>,
+        opts: &ServeOptions,
+    ) -> Result<Self, TrainError> {
         let (tx, rx) = crossbeam_channel::bounded::<Inbound>(INGEST_QUEUE);
         let counters = Arc::new(Counters::default());
         let store = Arc::new(PolicyStore::default());
         let hub = Hub {
             spec: Arc::new(IngestSpec {
                 run_id: opts.run_id.clone(),
-                obs_dim: t.obs_dim(),
-                action_dim: t.action_space().dim(),
+                obs_dim: dims.0,
+                action_dim: dims.1,
                 max_delay: cfg.env.delay.max,
                 max_batch_bytes: MAX_BATCH_BYTES,
+                external,
             }),
             tx,
             counters: counters.clone(),
@@ -500,6 +528,8 @@ impl Service {
                 run_id: opts.run_id.clone(),
                 ..Default::default()
             }),
+            counters: counters.clone(),
+            reconciler_malformed: AtomicU64::new(0),
             store: store.clone(),
             seed: cfg.run.seed,
             sessions: AtomicU64::new(0),
@@ -566,8 +596,17 @@ impl Service {
                 shm: opts.shm,
             },
             last_maintain: now,
-            rate: (now, t.state().env_steps, t.agent().updates()),
+            rate: (now, 0, 0),
         })
+    }
+
+    /// The endpoints' housekeeping alone (before there is a trainer).
+    fn maintain_endpoints(&mut self) {
+        for e in self.endpoints.iter_mut() {
+            if let Err(err) = e.maintain() {
+                tracing::warn!("{}: {err}", e.name());
+            }
+        }
     }
 
     /// Publishes: into the store (the one way to publish: `GetPolicy`, `Act`, gRPC
@@ -576,6 +615,12 @@ impl Service {
         let version = snap.version;
         let started = Instant::now();
         self.store.put(snap);
+        // `Status` says so at once (the rest of the board is refreshed every 250 ms).
+        self.board
+            .status
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .policy_version = version;
         for e in self.endpoints.iter_mut() {
             if let Err(err) = e.maintain() {
                 tracing::warn!("{}: publishing policy {version} failed: {err}", e.name());
@@ -613,6 +658,9 @@ impl Service {
         st.updates_per_s = (updates - self.rate.2) as f64 / dt;
         let rs = t.reconciler_stats();
         let c = &self.counters;
+        self.board
+            .reconciler_malformed
+            .store(rs.malformed, Ordering::Relaxed);
         st.counters = Some(v1::RecordCounters {
             records: c.records.load(Ordering::Relaxed),
             duplicates: rs.duplicates,
@@ -649,9 +697,8 @@ pub fn serve(
     run_dir: &Path,
     mut opts: ServeOptions,
 ) -> Result<TrainSummary, TrainError> {
-    let mut t = Trainer::open(cfg, run_dir, &opts.train, opts.local_actors)?;
+    let (mut t, mut svc) = open(cfg, run_dir, &mut opts)?;
     let cfg = t.config().clone();
-    let mut svc = Service::start(&t, &opts)?;
     // Versions go on from a resumed run's: its checkpoint holds the last version
     // published before it, and one more (the final `run_finished` snapshot) may have
     // followed, so a resumed service starts two on. Never reused within a run.
@@ -669,6 +716,7 @@ pub fn serve(
     if let Some(cb) = opts.on_ready.take() {
         cb(&svc.ready);
     }
+    svc.rate = (Instant::now(), t.state().env_steps, t.agent().updates());
     let mut intake = Intake {
         lag: LagFilter::new(cfg.distributed.max_policy_lag),
         dump: opts.dump.then(|| Dump::open(run_dir)).transpose()?,
@@ -790,6 +838,91 @@ pub fn serve(
     Ok(t.finish())
 }
 
+/// The trainer and the service of a run. A run on an external env that is not
+/// described yet serves first (announcing itself through `opts.on_ready`) and waits
+/// for an external actor's first push to describe it; the description completes the
+/// config (`[env.external]`, the delay model), which the run directory records, so a
+/// resumed run knows its env from the start.
+fn open(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    opts: &mut ServeOptions,
+) -> Result<(Trainer, Service), TrainError> {
+    if !cfg.env.is_external() {
+        let t = Trainer::open(cfg, run_dir, &opts.train, opts.local_actors)?;
+        let svc = Service::start(
+            t.config(),
+            (t.obs_dim(), t.action_space().dim()),
+            None,
+            opts,
+        )?;
+        return Ok((t, svc));
+    }
+    let known = cfg.env.external.as_ref().map(|env| EnvDescription {
+        env: env.clone(),
+        delay: cfg.env.delay,
+        start: cfg.env.start,
+    });
+    let slot = Arc::new(ExternalSlot::new(known));
+    let mut svc = Service::start(cfg, (0, 0), Some(slot.clone()), opts)?;
+    let described = match slot.get() {
+        Some(d) => d.clone(),
+        None => {
+            if let Some(cb) = opts.on_ready.take() {
+                cb(&svc.ready);
+            }
+            tracing::info!("waiting for an external actor to describe the env");
+            loop {
+                if let Some(d) = slot.get() {
+                    break d.clone();
+                }
+                if opts.stop.is_cancelled() {
+                    svc.close();
+                    return Err(TrainError::Missing(
+                        "stopped before any external actor described the env: nothing was trained"
+                            .into(),
+                    ));
+                }
+                svc.maintain_endpoints();
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+    };
+    let mut cfg = cfg.clone();
+    cfg.env.external = Some(described.env.clone());
+    cfg.env.delay = described.delay;
+    cfg.env.start = described.start;
+    cfg.env = cfg
+        .env
+        .validated()
+        .map_err(|e| TrainError::Missing(format!("the external env's description: {e}")))?;
+    tracing::info!(
+        env = %described.env.name,
+        obs_dim = described.env.obs_dim,
+        action_dim = described.env.action_dim(),
+        delay = %described.delay,
+        start = %described.start,
+        "external env; the learner does not evaluate it (the actors' episode returns are the run's train_return)"
+    );
+    let t = Trainer::open(&cfg, run_dir, &opts.train, opts.local_actors)?;
+    // The run directory says how this run is scored.
+    let note = run_dir.join(EXTERNAL_NOTE);
+    let text = serde_json::json!({
+        "env": described.env,
+        "delay": described.delay.to_string(),
+        "start": described.start.to_string(),
+        "evaluation": "off: the learner cannot step an external env; metrics.csv's eval_return is NaN and train_return is the mean return of the external actors' last 10 episodes (from the rewards their packets carried)",
+    });
+    std::fs::write(&note, format!("{text:#}\n")).map_err(|source| TrainError::Io {
+        path: note.clone(),
+        source,
+    })?;
+    Ok((t, svc))
+}
+
+/// The file of an external env's run that describes the env and its scoring.
+pub const EXTERNAL_NOTE: &str = "external_env.json";
+
 /// Cores of this machine.
 pub fn num_cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -856,6 +989,8 @@ mod tests {
         )));
         let board = Board {
             status: Mutex::default(),
+            counters: Arc::default(),
+            reconciler_malformed: AtomicU64::new(0),
             store,
             seed: 0,
             sessions: AtomicU64::new(0),

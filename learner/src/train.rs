@@ -364,8 +364,9 @@ pub(crate) fn save_checkpoint_with(
 
 /// What a run writes into its directory (`actors/` logs aside, which a new run's
 /// actors overwrite).
-const RUN_FILES: [&str; 7] = [
+const RUN_FILES: [&str; 8] = [
     "config.toml",
+    crate::serve::EXTERNAL_NOTE,
     "learner.log",
     "metrics.csv",
     "checkpoints",
@@ -469,6 +470,34 @@ pub fn load_checkpoint_from(
         run_dir.join("checkpoints").display(),
         failures.join("; ")
     )))
+}
+
+/// Loads the checkpoint the run wrote at env step `step` into `agent`; the error
+/// lists the steps the run has checkpoints of.
+pub fn load_checkpoint_at(
+    run_dir: &Path,
+    step: u64,
+    agent: &mut Agent,
+) -> Result<(RunState, PathBuf), TrainError> {
+    let root = run_dir.join("checkpoints");
+    let found = if root.is_dir() {
+        checkpoints_by_step(&root)?
+    } else {
+        Vec::new()
+    };
+    let Some((_, dir)) = found.iter().find(|(n, _)| *n == step) else {
+        let held: Vec<String> = found.iter().map(|(n, _)| n.to_string()).collect();
+        return Err(TrainError::Missing(format!(
+            "{} has no checkpoint at env step {step} (it has: {})",
+            run_dir.display(),
+            if held.is_empty() {
+                "none".to_owned()
+            } else {
+                held.join(", ")
+            }
+        )));
+    };
+    Ok((load_one(dir, agent)?, dir.clone()))
 }
 
 /// The `step-N` checkpoint folders under `root`, by step (oldest first).
@@ -751,12 +780,18 @@ impl RunLog {
         losses: &Losses,
         record_faults: u64,
     ) -> Result<(), TrainError> {
-        let (eval_return, eval_return_std) = evaluate(
-            agent,
-            cfg,
-            cfg.run.eval_episodes,
-            seed::derive(cfg.run.seed, Stream::Evaluation(state.env_steps)),
-        )?;
+        // An external env is stepped by its actors only: no evaluation (the row's
+        // eval columns are NaN; train_return is the actors' returns).
+        let (eval_return, eval_return_std) = if cfg.env.is_external() {
+            (f64::NAN, f64::NAN)
+        } else {
+            evaluate(
+                agent,
+                cfg,
+                cfg.run.eval_episodes,
+                seed::derive(cfg.run.seed, Stream::Evaluation(state.env_steps)),
+            )?
+        };
         let elapsed = self.start.elapsed().as_secs_f64();
         let row = MetricsRow {
             step: state.env_steps,
@@ -799,7 +834,11 @@ impl RunLog {
             sps = format!("{:.0}", row.env_steps_per_s),
             "evaluation"
         );
-        self.message(format!("eval {:.1}", row.eval_return));
+        self.message(if row.eval_return.is_nan() {
+            format!("train {:.1}", row.train_return)
+        } else {
+            format!("eval {:.1}", row.eval_return)
+        });
         self.rows.push(row);
         while state.next_eval <= state.env_steps {
             state.next_eval += cfg.run.eval_every;

@@ -359,10 +359,16 @@ impl SeqEncoder {
         match self {
             SeqEncoder::Gru(ids) => {
                 let params: Vec<&Tensor> = ids.iter().map(|id| w.get(*id)).collect();
-                let h0 = Tensor::zeros(
-                    [GRU_LAYERS, x.size()[0], SEQ_DIM],
-                    (Kind::Float, x.device()),
-                );
+                // Zeros `[layers, batch, 256]` shaped from `x` by tensor ops, not from
+                // its size read as a number: a traced module (a policy export) then
+                // takes any batch size.
+                let h0 = x
+                    .select(1, 0)
+                    .narrow(1, 0, 1)
+                    .zeros_like()
+                    .unsqueeze(0)
+                    .expand([GRU_LAYERS, -1, SEQ_DIM], false)
+                    .contiguous();
                 let (out, _) = x.gru(&h0, &params, true, GRU_LAYERS, 0.0, true, false, true);
                 out.select(1, -1)
             }

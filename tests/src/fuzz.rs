@@ -62,6 +62,7 @@ pub fn ingest_accepted(data: &[u8]) -> usize {
             action_dim: INGEST_DIMS.1,
             max_delay: 4,
             max_batch_bytes: 1 << 16,
+            external: None,
         }),
         tx,
         counters: Arc::new(Counters::default()),

@@ -2,14 +2,15 @@
 //! is kept: [`IngestSpec`], [`StreamCheck`], [`Rejection`], and the checked [`Inbound`].
 
 use std::collections::HashMap;
+use std::sync::{Arc, OnceLock};
 
 use delayrl_proto::v1;
 
 use crate::record::StepRecord;
-use crate::wire::{self, WireError};
+use crate::wire::{self, EnvDescription, WireError};
 
 /// What the learner accepts: its run, the widths of its env, its limits.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct IngestSpec {
     /// The run id every batch must carry.
     pub run_id: String,
@@ -21,6 +22,34 @@ pub struct IngestSpec {
     pub max_delay: u32,
     /// The largest encoded batch accepted, in bytes.
     pub max_batch_bytes: usize,
+    /// For a learner serving an external env: its description, once an external
+    /// actor has given it (or the run's config had it); the widths and delay bound
+    /// above are then ignored in favour of the description's. `None` for a built-in
+    /// task.
+    pub external: Option<Arc<ExternalSlot>>,
+}
+
+/// The env of a learner serving an external env: described once, by the first
+/// external actor whose batch passes the checks; every later description must equal it.
+#[derive(Debug, Default)]
+pub struct ExternalSlot {
+    described: OnceLock<EnvDescription>,
+}
+
+impl ExternalSlot {
+    /// A slot holding `known` already (a resumed run's), or empty.
+    pub fn new(known: Option<EnvDescription>) -> Self {
+        let slot = Self::default();
+        if let Some(d) = known {
+            let _ = slot.described.set(d);
+        }
+        slot
+    }
+
+    /// The description, once given.
+    pub fn get(&self) -> Option<&EnvDescription> {
+        self.described.get()
+    }
 }
 
 /// A batch number that makes the checks panic, in this crate's tests only.
@@ -85,6 +114,10 @@ pub enum Rejection {
         /// The id.
         actor_id: u32,
     },
+    /// An env description where none is taken, none where one is needed, or one
+    /// that differs from the run's.
+    #[error("{0}")]
+    Env(String),
     /// A stream bound to one actor id sent a batch for another.
     #[error("this stream pushes for actor {bound}, not {got}")]
     ActorIdChanged {
@@ -93,6 +126,22 @@ pub enum Rejection {
         /// The batch's.
         got: u32,
     },
+}
+
+fn env_mismatch(held: &EnvDescription, got: &EnvDescription) -> Rejection {
+    Rejection::Env(format!(
+        "this run's external env is {} (obs {}, action {}, delay {}, start {}); the batch describes {} (obs {}, action {}, delay {}, start {})",
+        held.env.name,
+        held.env.obs_dim,
+        held.env.action_dim(),
+        held.delay,
+        held.start,
+        got.env.name,
+        got.env.obs_dim,
+        got.env.action_dim(),
+        got.delay,
+        got.start
+    ))
 }
 
 /// The per-stream checks of arriving batches: run id, widths, delays, and that steps
@@ -151,25 +200,54 @@ impl StreamCheck {
                 got: batch.run_id,
             });
         }
+        // The env the records must fit: the built-in task's, or the external one's
+        // (described by this batch if nobody has yet).
+        let offered = batch
+            .env
+            .as_ref()
+            .map(wire::env_description_from_wire)
+            .transpose()?;
+        let (obs_dim, action_dim, max_delay, new_description) = match &spec.external {
+            None if offered.is_some() => {
+                return Err(Rejection::Env(
+                    "this learner trains on a built-in task; an env description (RecordBatch.env) is only for a learner serving an external env".into(),
+                ));
+            }
+            None => (spec.obs_dim, spec.action_dim, spec.max_delay, None),
+            Some(slot) => {
+                let d = match (slot.get(), offered) {
+                    (Some(held), Some(d)) if *held != d => return Err(env_mismatch(held, &d)),
+                    (Some(held), _) => held.clone(),
+                    (None, Some(d)) => d,
+                    (None, None) => {
+                        return Err(Rejection::Env(
+                            "this learner serves an external env that is not described yet: the first batch must describe it (RecordBatch.env)".into(),
+                        ));
+                    }
+                };
+                let new = slot.get().is_none().then(|| d.clone());
+                (d.env.obs_dim, d.env.action_dim(), d.delay.max, new)
+            }
+        };
         let b = wire::batch_from_wire(batch)?;
         // Check everything before remembering anything: a refused batch changes nothing.
         let mut seen: HashMap<(u32, u32), (u64, u64, bool)> = HashMap::new();
         for (i, r) in b.records.iter().enumerate() {
             let field = || format!("records[{i}]");
             if let Some(a) = &r.action
-                && a.len() != spec.action_dim
+                && a.len() != action_dim
             {
                 return Err(Rejection::Width {
                     field: format!("{}.action", field()),
-                    expected: spec.action_dim,
+                    expected: action_dim,
                     got: a.len(),
                 });
             }
             for (j, p) in r.packets.iter().enumerate() {
-                if p.obs.len() != spec.obs_dim {
+                if p.obs.len() != obs_dim {
                     return Err(Rejection::Width {
                         field: format!("{}.packets[{j}].obs", field()),
-                        expected: spec.obs_dim,
+                        expected: obs_dim,
                         got: p.obs.len(),
                     });
                 }
@@ -191,10 +269,10 @@ impl StreamCheck {
                 }
                 .into());
             }
-            if r.delay > spec.max_delay {
+            if r.delay > max_delay {
                 return Err(WireError::Invalid {
                     field: format!("{}.delay", field()),
-                    reason: format!("{} exceeds the run's max delay {}", r.delay, spec.max_delay),
+                    reason: format!("{} exceeds the run's max delay {max_delay}", r.delay),
                 }
                 .into());
             }
@@ -228,6 +306,16 @@ impl StreamCheck {
                 reason: format!("more than {MAX_STREAM_ENVS} (actor, env) pairs on one stream"),
             }
             .into());
+        }
+        // Everything passed: the description (if this batch is the first) becomes
+        // the run's; one that lost a race to another actor's must equal it.
+        if let (Some(d), Some(slot)) = (new_description, &spec.external)
+            && let Err(d) = slot.described.set(d)
+        {
+            let held = slot.get().expect("invariant: set by the winner");
+            if *held != d {
+                return Err(env_mismatch(held, &d));
+            }
         }
         self.last.extend(seen);
         Ok(Inbound {
@@ -277,6 +365,7 @@ mod tests {
             action_dim: 1,
             max_delay: 2,
             max_batch_bytes: 1 << 20,
+            external: None,
         };
         let mut check = StreamCheck::new();
         check
@@ -305,6 +394,7 @@ mod tests {
             action_dim: 1,
             max_delay: 2,
             max_batch_bytes: 64 << 20,
+            external: None,
         };
         let many = |first: u32, n: u32| {
             let mut b = batch(&vec![0; n as usize]);
@@ -329,5 +419,117 @@ mod tests {
         let mut shm = StreamCheck::unordered();
         shm.check(&spec, many(0, 1000), 10, "test").expect("taken");
         assert!(shm.last.is_empty());
+    }
+
+    fn description(obs_dim: u32, max_delay: u32) -> v1::EnvDescription {
+        v1::EnvDescription {
+            name: "Pendulum-v1".into(),
+            obs_dim,
+            action_low: vec![-2.0],
+            action_high: vec![2.0],
+            delay_kind: v1::DelayKind::Fixed as i32,
+            max_delay,
+            start: v1::StartPolicy::RepeatFirst as i32,
+        }
+    }
+
+    fn with_packet(mut b: v1::RecordBatch, width: usize) -> v1::RecordBatch {
+        b.records[0].packets.push(v1::Packet {
+            origin_step: 0,
+            sensed_at_ns: 1,
+            obs: vec![0.5; width],
+            reward: 0.0,
+        });
+        b
+    }
+
+    #[test]
+    fn an_external_env_is_described_by_the_first_batch_that_passes() {
+        let spec = IngestSpec {
+            run_id: "r".into(),
+            obs_dim: 0,
+            action_dim: 0,
+            max_delay: 0,
+            max_batch_bytes: 1 << 20,
+            external: Some(Arc::new(ExternalSlot::new(None))),
+        };
+        let slot = spec.external.clone().expect("slot");
+        // Nothing is taken before the env is described.
+        let e = StreamCheck::new()
+            .check(&spec, batch(&[0]), 10, "test")
+            .expect_err("undescribed");
+        assert!(e.to_string().contains("not described yet"), "{e}");
+        // A description whose batch fails its checks describes nothing.
+        let mut bad = with_packet(batch(&[0]), 4);
+        bad.env = Some(description(3, 2));
+        let e = StreamCheck::new()
+            .check(&spec, bad, 10, "test")
+            .expect_err("width 4 against the description's 3");
+        assert!(
+            matches!(
+                e,
+                Rejection::Width {
+                    expected: 3,
+                    got: 4,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(slot.get().is_none(), "a refused batch changes nothing");
+        // An invalid description names its field.
+        let mut invalid = batch(&[0]);
+        invalid.env = Some(v1::EnvDescription {
+            action_high: vec![-3.0],
+            ..description(3, 2)
+        });
+        let e = StreamCheck::new()
+            .check(&spec, invalid, 10, "test")
+            .expect_err("low > high");
+        assert!(e.to_string().contains("env.action_high"), "{e}");
+        // The first good one is the run's env; records are checked against it.
+        let mut first = with_packet(batch(&[0]), 3);
+        first.env = Some(description(3, 2));
+        let mut check = StreamCheck::new();
+        check.check(&spec, first, 10, "test").expect("described");
+        let held = slot.get().expect("held");
+        assert_eq!((held.env.obs_dim, held.delay.max), (3, 2));
+        check
+            .check(&spec, with_packet(batch(&[1]), 3), 10, "test")
+            .expect("no description needed any more");
+        let e = check
+            .check(&spec, with_packet(batch(&[2]), 5), 10, "test")
+            .expect_err("width");
+        assert!(matches!(e, Rejection::Width { expected: 3, .. }), "{e}");
+        // The same description again is fine; another one is refused, and named.
+        let mut same = batch(&[0]);
+        same.env = Some(description(3, 2));
+        StreamCheck::new()
+            .check(&spec, same, 10, "test")
+            .expect("same");
+        let mut other = batch(&[0]);
+        other.env = Some(description(3, 5));
+        let e = StreamCheck::new()
+            .check(&spec, other, 10, "test")
+            .expect_err("another env");
+        assert!(matches!(e, Rejection::Env(_)), "{e}");
+        assert!(
+            e.to_string().contains("delay fixed:2") && e.to_string().contains("delay fixed:5"),
+            "{e}"
+        );
+        // A learner on a built-in task takes no description.
+        let builtin = IngestSpec {
+            external: None,
+            obs_dim: 3,
+            action_dim: 1,
+            max_delay: 2,
+            ..spec
+        };
+        let mut described = batch(&[0]);
+        described.env = Some(description(3, 2));
+        let e = StreamCheck::new()
+            .check(&builtin, described, 10, "test")
+            .expect_err("built-in");
+        assert!(e.to_string().contains("built-in task"), "{e}");
     }
 }

@@ -73,6 +73,7 @@ fn setup(kind: Kind, queue: usize) -> Setup {
             action_dim: ACT,
             max_delay: 4,
             max_batch_bytes: 1 << 20,
+            external: None,
         }),
         tx,
         counters: Arc::default(),
@@ -328,6 +329,7 @@ fn a_refused_batch_is_counted_and_the_learner_goes_on(kind: Kind) {
     // 100 000 empty records: 200 kB on the wire, ~60× that decoded (refused on the
     // bytes over shm and gRPC, before decoding; malformed in-process).
     let flood = v1::RecordBatch {
+        env: None,
         run_id: run.clone(),
         actor_id: 1,
         batch_seq: 0,

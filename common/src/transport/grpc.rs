@@ -84,6 +84,7 @@ pub fn status_of(r: &Rejection) -> Status {
         Rejection::UnknownRun { .. } => Status::not_found(r.to_string()),
         // Retryable: the other connection may be this actor's previous, not yet gone.
         Rejection::ActorIdTaken { .. } => Status::already_exists(r.to_string()),
+        Rejection::Env(_) => Status::failed_precondition(r.to_string()),
         _ => Status::invalid_argument(r.to_string()),
     }
 }

@@ -457,6 +457,7 @@ mod tests {
                 action_dim: 1,
                 max_delay: 0,
                 max_batch_bytes: 1 << 20,
+                external: None,
             }),
             tx,
             counters: Arc::default(),
@@ -477,6 +478,7 @@ mod tests {
         let mut actor =
             ShmActor::connect_with(&run_id, 1, Duration::from_millis(300)).expect("actor");
         let batch = v1::RecordBatch {
+            env: None,
             run_id,
             actor_id: 1,
             batch_seq: 0,

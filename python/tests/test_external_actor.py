@@ -1,0 +1,223 @@
+"""External actors: a Gymnasium env delayrl does not have, trained through
+``delayrl-learner serve`` with ``env.id = "external"``, and the learner's checks
+refusing a broken actor's records."""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+import subprocess
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+import pytest
+
+import delayrl
+from delayrl._proto import pb
+from delayrl.actor import _Stream
+from delayrl.gym import DelayedObservation
+
+CONFIG = """
+[env]
+id = "external"
+
+[agent]
+method = "augmented-mlp"
+algo = "sac"
+hidden = [64, 64]
+batch_size = 128
+
+[run]
+seed = 0
+total_steps = {total}
+warmup_steps = 1000
+eval_every = 2000
+
+[distributed]
+actor_batch = 16
+publish_every = 20
+"""
+
+
+class Learner:
+    """A ``delayrl-learner serve`` process on a free loopback port."""
+
+    def __init__(self, binary: Path, run_dir: Path, total: int) -> None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        config = run_dir.parent / f"{run_dir.name}.toml"
+        config.write_text(CONFIG.format(total=total))
+        self.run_dir = run_dir
+        self.proc = subprocess.Popen(
+            [
+                str(binary),
+                "serve",
+                "--listen",
+                "127.0.0.1:0",
+                "--no-shm",
+                "--no-progress",
+                "--config",
+                str(config),
+                "--run-dir",
+                str(run_dir),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        assert self.proc.stdout is not None
+        self.stderr: list[str] = []
+        threading.Thread(target=self._drain, daemon=True).start()
+        for line in self.proc.stdout:
+            m = re.match(r"listening on (grpc://\S+)", line)
+            if m:
+                self.address = m.group(1)
+                break
+        else:
+            self.proc.wait(timeout=10)
+            raise AssertionError(f"serve did not start: {''.join(self.stderr)}")
+        threading.Thread(target=self.proc.stdout.read, daemon=True).start()
+
+    def _drain(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.stderr.append(line)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+@pytest.fixture
+def learner(bin_path: Any, tmp_path: Path) -> Iterator[Learner]:
+    served = Learner(bin_path("delayrl-learner"), tmp_path / "run", total=3000)
+    yield served
+    served.stop()
+
+
+def pendulum(max_delay: int = 2) -> gymnasium.Env[Any, Any]:
+    return DelayedObservation(gymnasium.make("Pendulum-v1"), kind="fixed", max=max_delay, seed=0)
+
+
+def test_a_python_actor_trains_pendulum_under_a_fixed_delay(bin_path: Any, tmp_path: Path) -> None:
+    served = Learner(bin_path("delayrl-learner"), tmp_path / "run", total=8000)
+    try:
+        with delayrl.Client(served.address) as client:
+            stats = delayrl.Actor(client, pendulum(), seed=0).run(steps=50_000)
+        assert stats.run_finished, "the actor stops when the learner's run is over"
+        assert served.proc.wait(timeout=60) == 0, "".join(served.stderr)
+    finally:
+        served.stop()
+    returns = stats.returns
+    assert len(returns) >= 25, returns
+    # Warm-up episodes act uniformly at random; the last ones act with the policy.
+    random, trained = np.mean(returns[:5]), np.mean(returns[-5:])
+    assert trained > random + 400, (random, trained, returns)
+    assert trained > -700, (random, trained, returns)
+    # The run directory records the env the actor described and how it is scored.
+    config = (served.run_dir / "config.toml").read_text()
+    assert 'id = "external"' in config and 'name = "Pendulum-v1"' in config, config
+    note = json.loads((served.run_dir / "external_env.json").read_text())
+    assert note["env"]["obs_dim"] == 3 and note["delay"] == "fixed:2"
+    assert note["evaluation"].startswith("off")
+    with (served.run_dir / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert rows and all(r["eval_return"] == "NaN" for r in rows), rows
+    assert float(rows[-1]["train_return"]) > random + 400, rows[-1]
+
+
+class WidensAt(gymnasium.ObservationWrapper[Any, Any, Any]):
+    """A broken env: from step ``at`` on, its observations have one value too many."""
+
+    def __init__(self, env: gymnasium.Env[Any, Any], at: int) -> None:
+        super().__init__(env)
+        self.at, self.t = at, 0
+
+    def reset(self, **kwargs: Any) -> Any:
+        self.t = 0
+        return super().reset(**kwargs)
+
+    def step(self, action: Any) -> Any:
+        self.t += 1
+        return super().step(action)
+
+    def observation(self, observation: Any) -> Any:
+        return np.append(observation, 1.0) if self.t >= self.at else observation
+
+
+class NanAt(WidensAt):
+    """A broken env: at step ``at`` its observation is NaN."""
+
+    def observation(self, observation: Any) -> Any:
+        return np.full_like(observation, np.nan) if self.t == self.at else observation
+
+
+def test_the_learner_refuses_a_broken_actors_records_with_a_clear_status(learner: Learner) -> None:
+    with delayrl.Client(learner.address) as client:
+        # Wrong width: the packet of step 3 has 4 values for the described 3.
+        wide = DelayedObservation(WidensAt(gymnasium.make("Pendulum-v1"), at=3), kind="fixed", max=0)
+        with pytest.raises(delayrl.RpcError) as e:
+            delayrl.Actor(client, wide, actor_id=11, batch=8).run(steps=100)
+        assert e.value.code == "INVALID_ARGUMENT", e.value
+        assert "packets[0].obs: width 4, this run's env has 3" in e.value.details, e.value
+
+        # NaN in an observation.
+        nan = DelayedObservation(NanAt(gymnasium.make("Pendulum-v1"), at=5), kind="fixed", max=0)
+        with pytest.raises(delayrl.RpcError) as e:
+            delayrl.Actor(client, nan, actor_id=12, batch=8).run(steps=100)
+        assert e.value.code == "INVALID_ARGUMENT", e.value
+        assert "NaN" in e.value.details or "finite" in e.value.details, e.value
+
+        # Steps out of order within an episode.
+        run_id = client.status().run_id
+        stream = _Stream(client, run_id, 13)
+        try:
+            stream.max_in_flight = 1
+
+            def record(step: int) -> Any:
+                return pb.StepRecord(
+                    key=pb.EpisodeKey(actor_id=13, env_id=0, episode_id=0),
+                    step=step,
+                    action=[0.0],
+                    policy_version=1,
+                )
+
+            stream.send([record(0), record(1)])
+            stream.send([record(1)])
+            with pytest.raises(delayrl.RpcError) as e:
+                stream.wait_all()
+            assert e.value.code == "INVALID_ARGUMENT", e.value
+            assert "step 1 of episode 0 after step 1" in e.value.details, e.value
+        finally:
+            stream.close()
+
+        # Another env than the run's: refused as a failed precondition, named.
+        other = DelayedObservation(gymnasium.make("MountainCarContinuous-v0"), kind="fixed", max=0)
+        with pytest.raises(delayrl.RpcError) as e:
+            delayrl.Actor(client, other, actor_id=14).run(steps=10)
+        assert e.value.code == "FAILED_PRECONDITION", e.value
+        assert "Pendulum-v1" in e.value.details and "MountainCarContinuous-v0" in e.value.details
+
+        # The learner counted the refusals and keeps serving.
+        status = client.status()
+        assert status.counters["rejected_batches"] >= 4, (status, "".join(learner.stderr))
+        assert status.run_id == run_id
+
+
+def test_an_actor_needs_the_delay_wrapper_and_box_spaces(learner: Learner) -> None:
+    with delayrl.Client(learner.address) as client:
+        with pytest.raises(ValueError, match="DelayedObservation"):
+            delayrl.Actor(client, gymnasium.make("Pendulum-v1"))
+        with pytest.raises(ValueError, match="action space must be a 1-D Box"):
+            delayrl.Actor(client, DelayedObservation(gymnasium.make("CartPole-v1"), max=1))
+        with pytest.raises(ValueError, match="steps, episodes"):
+            delayrl.Actor(client, pendulum()).run()
