@@ -478,12 +478,15 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Cmd::Client(args) => Ok(crate::client::run_client(&args)?),
         Cmd::Export(args) => {
             let done = crate::export::export(&args)?;
+            let reference = match done.reference_steps {
+                0 => "no reference.json (an external env cannot be stepped here)".to_owned(),
+                n => format!("reference.json ({n} steps)"),
+            };
             println!(
-                "exported {} (env step {}) to {}: policy.safetensors, policy.json, policy.pt, reference.json ({} steps)",
+                "exported {} (env step {}) to {}: policy.safetensors, policy.json, policy.pt, {reference}",
                 done.checkpoint.display(),
                 done.env_steps,
                 done.out.display(),
-                done.reference_steps
             );
             Ok(())
         }

@@ -4,8 +4,9 @@
 //! - `policy.safetensors`: the actor network's weights (the snapshot's tensors, `f32`);
 //! - `policy.json`: the typed policy spec, the input row's layout, the network's parts;
 //! - `policy.pt`: a TorchScript trace of the deterministic actor over input rows;
-//! - `reference.json`: an episode of the run's env acted by the learner's own actor,
-//!   per step the inputs and the action, to check any port of the policy against.
+//! - `reference.json`: episodes of the run's env acted by the learner's own actor, per
+//!   step the inputs and the action, to check any port of the policy against (none for
+//!   an external env, which the learner cannot step).
 
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -88,7 +89,7 @@ pub struct Exported {
     pub checkpoint: PathBuf,
     /// Its env steps.
     pub env_steps: u64,
-    /// Steps of the reference episodes.
+    /// Steps of the reference episodes (0: none written, an external env's run).
     pub reference_steps: usize,
 }
 
@@ -190,15 +191,26 @@ pub fn export(args: &ExportArgs) -> Result<Exported, ExportError> {
     })?;
     fs::rename(&tmp, &module).map_err(io(&module))?;
 
-    let steps = reference(&mut agent, policy.net(), &cfg, args)?;
-    let n = steps.len();
-    let reference = json!({"deterministic": true, "seed": args.seed, "steps": steps});
-    write_file(
-        &args.out.join("reference.json"),
-        serde_json::to_string(&reference)
-            .expect("invariant: JSON values serialise")
-            .as_bytes(),
-    )?;
+    // An external env cannot be stepped here: its export has no reference.
+    let reference_path = args.out.join("reference.json");
+    let n = if cfg.env.is_external() {
+        match fs::remove_file(&reference_path) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(io(&reference_path)(e));
+            }
+            _ => 0,
+        }
+    } else {
+        let steps = reference(&mut agent, policy.net(), &cfg, args)?;
+        let reference = json!({"deterministic": true, "seed": args.seed, "steps": steps});
+        write_file(
+            &reference_path,
+            serde_json::to_string(&reference)
+                .expect("invariant: JSON values serialise")
+                .as_bytes(),
+        )?;
+        steps.len()
+    };
     Ok(Exported {
         out: args.out.clone(),
         checkpoint,

@@ -612,15 +612,16 @@ impl Service {
     /// Publishes: into the store (the one way to publish: `GetPolicy`, `Act`, gRPC
     /// watchers read it), then every endpoint hands it on at once.
     fn publish(&mut self, snap: Arc<v1::PolicySnapshot>) {
-        let version = snap.version;
+        let (version, env_steps) = (snap.version, snap.learner_env_steps);
         let started = Instant::now();
         self.store.put(snap);
-        // `Status` says so at once (the rest of the board is refreshed every 250 ms).
-        self.board
-            .status
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .policy_version = version;
+        // `Status` says so at once, with the env steps the snapshot was published at
+        // (the rest of the board is refreshed every 250 ms).
+        {
+            let mut st = self.board.status.lock().unwrap_or_else(|p| p.into_inner());
+            st.policy_version = version;
+            st.env_steps = st.env_steps.max(env_steps);
+        }
         for e in self.endpoints.iter_mut() {
             if let Err(err) = e.maintain() {
                 tracing::warn!("{}: publishing policy {version} failed: {err}", e.name());
@@ -858,10 +859,20 @@ fn open(
         )?;
         return Ok((t, svc));
     }
-    let known = cfg.env.external.as_ref().map(|env| EnvDescription {
+    // A resumed run knows its env from its own config.toml, whatever config it is
+    // resumed with.
+    let recorded = if opts.train.resume && cfg.env.external.is_none() {
+        let path = run_dir.join("config.toml");
+        TrainConfig::load(Some(&path), &[])
+            .map_err(|e| TrainError::Missing(format!("{}: {e}", path.display())))?
+            .env
+    } else {
+        cfg.env.clone()
+    };
+    let known = recorded.external.as_ref().map(|env| EnvDescription {
         env: env.clone(),
-        delay: cfg.env.delay,
-        start: cfg.env.start,
+        delay: recorded.delay,
+        start: recorded.start,
     });
     let slot = Arc::new(ExternalSlot::new(known));
     let mut svc = Service::start(cfg, (0, 0), Some(slot.clone()), opts)?;

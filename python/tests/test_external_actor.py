@@ -45,9 +45,10 @@ publish_every = 20
 
 
 class Learner:
-    """A ``delayrl-learner serve`` process on a free loopback port."""
+    """A ``delayrl-learner serve`` process on a free loopback port (``extra``: more
+    arguments, e.g. ``--resume``)."""
 
-    def __init__(self, binary: Path, run_dir: Path, total: int) -> None:
+    def __init__(self, binary: Path, run_dir: Path, total: int, extra: tuple[str, ...] = ()) -> None:
         run_dir.mkdir(parents=True, exist_ok=True)
         config = run_dir.parent / f"{run_dir.name}.toml"
         config.write_text(CONFIG.format(total=total))
@@ -64,6 +65,7 @@ class Learner:
                 str(config),
                 "--run-dir",
                 str(run_dir),
+                *extra,
             ],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -133,6 +135,42 @@ def test_a_python_actor_trains_pendulum_under_a_fixed_delay(bin_path: Any, tmp_p
         rows = list(csv.DictReader(f))
     assert rows and all(r["eval_return"] == "NaN" for r in rows), rows
     assert float(rows[-1]["train_return"]) > random + 400, rows[-1]
+    assert (served.run_dir / "learning_curve.png").read_bytes().startswith(b"\x89PNG")
+
+    # Resumed, the run knows its env from its config.toml: it serves its policy with
+    # no actor to describe the env again.
+    resumed = Learner(
+        bin_path("delayrl-learner"), served.run_dir, total=8000, extra=("--resume", "--keep-serving")
+    )
+    try:
+        with delayrl.Client(resumed.address) as client:
+            snapshot = client.get_policy()
+            assert snapshot.spec.obs_dim == 3 and snapshot.spec.max_delay == 2
+    finally:
+        resumed.stop()
+
+    # Exported (no reference episode: the learner cannot step the env), the policy runs
+    # with numpy and acts far better than at random.
+    out = tmp_path / "exported"
+    done = subprocess.run(
+        [str(bin_path("delayrl-learner")), "export", "--run", str(served.run_dir), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "no reference.json" in done.stdout, done.stdout
+    assert not (out / "reference.json").exists()
+    policy = delayrl.Policy.load(out)
+    env = pendulum()
+    obs, info = env.reset(seed=1)
+    policy.reset(obs)
+    total, ended = 0.0, False
+    while not ended:
+        obs, reward, terminated, truncated, info = env.step(policy.act(obs, info["delay"]))
+        total += float(reward)
+        ended = terminated or truncated
+    assert total > random + 400, (total, random)
 
 
 class WidensAt(gymnasium.ObservationWrapper[Any, Any, Any]):
