@@ -90,6 +90,12 @@ pub enum Cmd {
     /// Ask a learner over gRPC: its status, its newest policy (`--out` writes it), and
     /// an episode with actions from `Act` (`--act-steps`); prints one JSON object.
     Client(crate::client::ClientArgs),
+    /// Run a grid of runs (a grid file: base config, axes, cells, seeds) into a folder,
+    /// in parallel; resumable: finished runs are skipped, interrupted ones resume.
+    Sweep(crate::sweep::SweepArgs),
+    /// Tables and figures of a sweep's runs (report.md, report.csv, figures/ in its
+    /// folder; with --results, also into a Markdown file between markers).
+    Report(crate::report::ReportArgs),
     /// Export a run's policy (its newest checkpoint, or --checkpoint N) for use without
     /// the learner: policy.safetensors, policy.json, policy.pt (TorchScript) and
     /// reference.json (see docs/policy-export.md).
@@ -332,6 +338,12 @@ pub enum CliError {
     /// The export failed.
     #[error("export: {0}")]
     Export(#[from] crate::export::ExportError),
+    /// The sweep failed or was stopped.
+    #[error("sweep: {0}")]
+    Sweep(#[from] crate::sweep::SweepError),
+    /// The report failed.
+    #[error("report: {0}")]
+    Report(#[from] crate::report::ReportError),
 }
 
 /// Runs the tool.
@@ -476,6 +488,20 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         }
         Cmd::Actor(args) => Ok(delayrl_actor::cli::run_actor(args)?),
         Cmd::Client(args) => Ok(crate::client::run_client(&args)?),
+        Cmd::Sweep(args) => Ok(crate::sweep::sweep(&args, &shutdown_on_signals())?),
+        Cmd::Report(args) => {
+            let done = crate::report::report(&args)?;
+            println!(
+                "report: {} and {} ({} figures)",
+                done.markdown.display(),
+                done.csv.display(),
+                done.figures.len()
+            );
+            if let Some(results) = &args.results {
+                println!("report: written into {}", results.display());
+            }
+            Ok(())
+        }
         Cmd::Export(args) => {
             let done = crate::export::export(&args)?;
             let reference = match done.reference_steps {

@@ -120,6 +120,17 @@ pub fn learning_curve(metrics: &Path, png: &Path, title: &str) -> Result<(), Str
 /// Draws several labelled curves `(step, mean, std)` into one PNG (a legend when
 /// labels are given).
 pub fn learning_curves(series: &[Series], png: &Path, title: &str) -> Result<(), String> {
+    curves(series, png, title, ("env steps", "return"))
+}
+
+/// Draws labelled curves `(x, mean, band)` into one PNG with these axis labels
+/// `(x, y)`; the band is ± the third value (a std or an S.E.M.).
+pub fn curves(
+    series: &[Series],
+    png: &Path,
+    title: &str,
+    (x_desc, y_desc): (&str, &str),
+) -> Result<(), String> {
     font()?;
     // Points that are not numbers (NaN: no evaluation) are not drawn.
     let drawable = |r: &CurvePoint| r.0.is_finite() && r.1.is_finite() && r.2.is_finite();
@@ -150,8 +161,8 @@ pub fn learning_curves(series: &[Series], png: &Path, title: &str) -> Result<(),
         .configure_mesh()
         // Whole env steps, not 2000.0.
         .x_label_formatter(&|x| format!("{}", x.round() as i64))
-        .x_desc("env steps")
-        .y_desc("return")
+        .x_desc(x_desc)
+        .y_desc(y_desc)
         .draw()
         .map_err(|e| draw(e.to_string()))?;
     for (i, (label, rows)) in series.iter().enumerate() {

@@ -521,10 +521,26 @@ fn three_actor_containers_train_over_tls_through_a_kill_and_a_partition_and_a_cl
         "{}",
         learner_log()
     );
+    // The run's length depends on this machine's speed (40k updates: about 100 s
+    // where the learner has AMX, 300 s and more on a CPU without it): wait while
+    // the learner makes progress, fail if it stalls for a minute.
+    let mut progress = (Instant::now(), -1.0);
     wait_until(
-        Duration::from_secs(300),
+        Duration::from_secs(1800),
         "the run finishes",
-        || learner_log().contains("run finished"),
+        || {
+            let steps = metric(&ip, "env_steps_total").unwrap_or(progress.1);
+            if steps > progress.1 {
+                progress = (Instant::now(), steps);
+            }
+            assert!(
+                progress.0.elapsed() < Duration::from_secs(60),
+                "the learner made no progress for 60 s at {} env steps:\n{}",
+                progress.1,
+                learner_log()
+            );
+            learner_log().contains("run finished")
+        },
         learner_log,
     );
     let finished = learner_log();

@@ -1,0 +1,733 @@
+//! `delayrl-learner report`: a sweep's runs as the paper's tables and figures.
+//!
+//! Reads `DIR/sweep.json` and every run's `config.toml` and `metrics.csv`. A run's
+//! score is the mean of its last `--last` evaluation returns; runs that differ only in
+//! their seed form a group, scored mean ± S.E.M. over the seeds. Per env, each group
+//! is also given in percent of the baseline group's score (`--baseline`, by default
+//! vanilla at delay 0) at the same budget. Written:
+//!
+//! - `report.md` and `report.csv` in DIR: per env and delay setting, every method's
+//!   score and percent; the Table-1 form (methods × delay settings, the percent
+//!   averaged over envs, its S.E.M. from the per-env ones), the best per column and
+//!   those within its S.E.M. in bold; the runs, each linked to its `config.toml`;
+//! - figures in `DIR/figures/`: percent against `T` (one line per method, S.E.M.
+//!   bands) per delay kind, and learning curves per env and delay setting (mean ±
+//!   S.E.M. over seeds at each evaluation);
+//! - with `--results FILE`: the same Markdown between the markers
+//!   `<!-- report:NAME -->` and `<!-- /report:NAME -->` of FILE (appended when they
+//!   are not there yet), links made relative to FILE, so the text around stays.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::fs;
+use std::path::{Component, Path, PathBuf};
+
+use crate::config::TrainConfig;
+use crate::sweep::Sweep;
+
+/// What to report.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ReportArgs {
+    /// The sweep's folder (`sweep.json` and the runs).
+    pub dir: PathBuf,
+    /// The baseline per env: `method=M,delay=T` (T a number, or `fixed:T` /
+    /// `unfixed:T`).
+    #[arg(long, default_value = "method=vanilla,delay=0")]
+    pub baseline: String,
+    /// Evaluations averaged into a run's score (its last ones).
+    #[arg(long, default_value_t = 3)]
+    pub last: usize,
+    /// Also write the report into this Markdown file, between its markers.
+    #[arg(long)]
+    pub results: Option<PathBuf>,
+    /// The markers' name (default: the sweep folder's name).
+    #[arg(long)]
+    pub section: Option<String>,
+}
+
+/// Errors of a report.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    /// The sweep or a run cannot be read.
+    #[error("{0}")]
+    Input(String),
+    /// A file could not be written.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A figure could not be drawn.
+    #[error("figure {}: {reason}", path.display())]
+    Figure {
+        /// The PNG.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
+    move |source| ReportError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// One run as the report sees it.
+#[derive(Debug, Clone)]
+struct Run {
+    name: String,
+    seed: u64,
+    /// `(step, eval_return)` of every evaluation.
+    curve: Vec<(f64, f64)>,
+    score: f64,
+    budget: u64,
+}
+
+/// Runs that differ only in their seed.
+#[derive(Debug, Clone)]
+struct Group {
+    env: String,
+    kind: String,
+    max: u32,
+    method: String,
+    /// Other settings the grid varies, `key=value`.
+    extra: String,
+    runs: Vec<Run>,
+}
+
+/// Mean and S.E.M. (sample std / √n; 0 for one value).
+fn mean_sem(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    if xs.len() < 2 {
+        return (mean, 0.0);
+    }
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    (mean, (var / n).sqrt())
+}
+
+impl Group {
+    fn delay(&self) -> String {
+        if self.max == 0 {
+            "no delay".into()
+        } else {
+            format!("{} {}", self.kind, self.max)
+        }
+    }
+
+    fn score(&self) -> (f64, f64) {
+        mean_sem(&self.runs.iter().map(|r| r.score).collect::<Vec<_>>())
+    }
+
+    fn label(&self) -> String {
+        if self.extra.is_empty() {
+            self.method.clone()
+        } else {
+            format!("{} ({})", self.method, self.extra)
+        }
+    }
+}
+
+/// `(step, eval_return)` rows of a `metrics.csv`.
+fn curve(metrics: &Path) -> Result<Vec<(f64, f64)>, String> {
+    Ok(crate::plot::read_curve(metrics)?
+        .into_iter()
+        .map(|(s, m, _)| (s, m))
+        .collect())
+}
+
+/// The baseline filter: `(method, kind, max)`; kind `None` matches both.
+fn baseline_filter(text: &str) -> Result<(String, Option<String>, u32), ReportError> {
+    let bad = |why: &str| {
+        ReportError::Input(format!(
+            "--baseline {text:?}: {why} (expected method=M,delay=T)"
+        ))
+    };
+    let (mut method, mut delay) = (None, None);
+    for part in text.split(',') {
+        match part.trim().split_once('=') {
+            Some(("method", m)) => method = Some(m.to_owned()),
+            Some(("delay", d)) => delay = Some(d.to_owned()),
+            _ => return Err(bad(&format!("{part:?} is not method=… or delay=…"))),
+        }
+    }
+    let method = method.ok_or_else(|| bad("no method"))?;
+    let delay = delay.ok_or_else(|| bad("no delay"))?;
+    let (kind, max) = match delay.split_once(':') {
+        Some((k, t)) => (Some(k.to_owned()), t),
+        None => (None, delay.as_str()),
+    };
+    let max = max
+        .parse()
+        .map_err(|_| bad(&format!("{delay:?} is not a delay")))?;
+    Ok((method, kind, max))
+}
+
+/// Loads the sweep's runs into groups.
+fn groups(dir: &Path, last: usize) -> Result<Vec<Group>, ReportError> {
+    let listing = dir.join("sweep.json");
+    let text = fs::read_to_string(&listing).map_err(|e| {
+        ReportError::Input(format!(
+            "{}: {e} (is {} a sweep's folder?)",
+            listing.display(),
+            dir.display()
+        ))
+    })?;
+    let sweep: Sweep = serde_json::from_str(&text)
+        .map_err(|e| ReportError::Input(format!("{}: {e}", listing.display())))?;
+    let mut by_key: BTreeMap<Vec<String>, Group> = BTreeMap::new();
+    let mut order = Vec::new();
+    for r in &sweep.runs {
+        let run_dir = dir.join(&r.name);
+        let config = run_dir.join("config.toml");
+        let cfg = TrainConfig::load(Some(&config), &[])
+            .map_err(|e| ReportError::Input(format!("run {}: {e}", r.name)))?;
+        let rows = curve(&run_dir.join("metrics.csv"))
+            .map_err(|e| ReportError::Input(format!("run {}: {e}", r.name)))?;
+        let budget = cfg.run.total_steps;
+        if rows.last().is_none_or(|(s, _)| (*s as u64) < budget) {
+            return Err(ReportError::Input(format!(
+                "run {} has not finished ({} of {budget} steps evaluated): run the sweep again",
+                r.name,
+                rows.last().map_or(0, |(s, _)| *s as u64)
+            )));
+        }
+        let tail: Vec<f64> = rows[rows.len().saturating_sub(last.max(1))..]
+            .iter()
+            .map(|(_, v)| *v)
+            .collect();
+        let score = tail.iter().sum::<f64>() / tail.len() as f64;
+        let key: Vec<String> = r
+            .overrides
+            .iter()
+            .filter(|o| !o.starts_with("run.seed="))
+            .cloned()
+            .collect();
+        let extra: Vec<String> = r
+            .overrides
+            .iter()
+            .filter(|o| {
+                let k = o.split('=').next().unwrap_or("");
+                !matches!(
+                    k,
+                    "env.id" | "env.delay.kind" | "env.delay.max" | "agent.method" | "run.seed"
+                )
+            })
+            .filter(|o| !sweep.runs.iter().all(|other| other.overrides.contains(o)))
+            .map(|o| o.replace('"', ""))
+            .collect();
+        let run = Run {
+            name: r.name.clone(),
+            seed: cfg.run.seed,
+            curve: rows,
+            score,
+            budget,
+        };
+        if !by_key.contains_key(&key) {
+            order.push(key.clone());
+        }
+        by_key
+            .entry(key)
+            .or_insert_with(|| Group {
+                env: cfg.env.id.clone(),
+                kind: cfg.env.delay.kind.to_string(),
+                max: cfg.env.delay.max,
+                method: cfg.agent.method.to_string(),
+                extra: extra.join(", "),
+                runs: Vec::new(),
+            })
+            .runs
+            .push(run);
+    }
+    Ok(order
+        .into_iter()
+        .filter_map(|k| by_key.remove(&k))
+        .collect())
+}
+
+/// `path` relative to the folder `from` (both made absolute).
+fn relative(path: &Path, from: &Path) -> PathBuf {
+    let abs = |p: &Path| -> Vec<std::ffi::OsString> {
+        std::path::absolute(p)
+            .unwrap_or_else(|_| p.to_owned())
+            .components()
+            .filter(|c| !matches!(c, Component::CurDir))
+            .map(|c| c.as_os_str().to_owned())
+            .collect()
+    };
+    let (p, f) = (abs(path), abs(from));
+    let common = p.iter().zip(&f).take_while(|(a, b)| a == b).count();
+    let mut out = PathBuf::new();
+    for _ in common..f.len() {
+        out.push("..");
+    }
+    for c in &p[common..] {
+        out.push(c);
+    }
+    out
+}
+
+fn fmt_pm(mean: f64, sem: f64) -> String {
+    format!("{mean:.1} ± {sem:.1}")
+}
+
+/// What a report produced.
+#[derive(Debug, Clone)]
+pub struct Reported {
+    /// The Markdown (links relative to DIR).
+    pub markdown: PathBuf,
+    /// The CSV.
+    pub csv: PathBuf,
+    /// The figures.
+    pub figures: Vec<PathBuf>,
+}
+
+/// Writes the report of the sweep in `args.dir`.
+pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
+    let groups = groups(&args.dir, args.last)?;
+    if groups.is_empty() {
+        return Err(ReportError::Input(format!(
+            "{}: the sweep has no runs",
+            args.dir.display()
+        )));
+    }
+    let (b_method, b_kind, b_max) = baseline_filter(&args.baseline)?;
+    let is_baseline = |g: &Group| {
+        g.method == b_method && g.max == b_max && b_kind.as_ref().is_none_or(|k| *k == g.kind)
+    };
+    // Per env: the baseline's mean score.
+    let mut baseline: BTreeMap<String, f64> = BTreeMap::new();
+    for g in groups.iter().filter(|g| is_baseline(g)) {
+        if baseline.insert(g.env.clone(), g.score().0).is_some() {
+            return Err(ReportError::Input(format!(
+                "--baseline {}: more than one group of {} matches",
+                args.baseline, g.env
+            )));
+        }
+    }
+    let percent = |g: &Group| -> Option<(f64, f64)> {
+        let b = *baseline.get(&g.env)?;
+        let (m, s) = g.score();
+        Some((100.0 * m / b.abs(), 100.0 * s / b.abs()))
+    };
+    let envs: Vec<String> = {
+        let mut v: Vec<String> = groups.iter().map(|g| g.env.clone()).collect();
+        v.dedup();
+        v.sort();
+        v.dedup();
+        v
+    };
+    let budgets: Vec<u64> = {
+        let mut b: Vec<u64> = groups
+            .iter()
+            .flat_map(|g| g.runs.iter().map(|r| r.budget))
+            .collect();
+        b.sort();
+        b.dedup();
+        b
+    };
+    let seeds: usize = groups.iter().map(|g| g.runs.len()).max().unwrap_or(0);
+
+    let figures_dir = args.dir.join("figures");
+    fs::create_dir_all(&figures_dir).map_err(io(&figures_dir))?;
+    let mut figures = Vec::new();
+    let mut md = String::new();
+    let _ = writeln!(
+        md,
+        "Budget: {} env steps per run; up to {seeds} seeds per setting; a run's score is the mean of its last {} evaluation returns; ± is the S.E.M. over seeds. Percent: of `{}` on the same env at the same budget.\n",
+        budgets
+            .iter()
+            .map(u64::to_string)
+            .collect::<Vec<_>>()
+            .join(", "),
+        args.last,
+        args.baseline
+    );
+
+    // Per env: every setting's score and percent.
+    let mut csv = String::from(
+        "env,delay_kind,delay_max,method,extra,seeds,score_mean,score_sem,percent,percent_sem,runs\n",
+    );
+    let _ = writeln!(md, "#### Scores per env\n");
+    let _ = writeln!(
+        md,
+        "| env | delay | method | seeds | score | % of baseline |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|");
+    for g in &groups {
+        let (m, s) = g.score();
+        let pct = percent(g);
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} | {} | {} |",
+            g.env,
+            g.delay(),
+            g.label(),
+            g.runs.len(),
+            fmt_pm(m, s),
+            pct.map_or("—".into(), |(p, e)| fmt_pm(p, e))
+        );
+        let _ = writeln!(
+            csv,
+            "{},{},{},{},\"{}\",{},{m:.3},{s:.3},{},{},{}",
+            g.env,
+            g.kind,
+            g.max,
+            g.method,
+            g.extra,
+            g.runs.len(),
+            pct.map_or(String::new(), |(p, _)| format!("{p:.2}")),
+            pct.map_or(String::new(), |(_, e)| format!("{e:.2}")),
+            g.runs
+                .iter()
+                .map(|r| r.name.as_str())
+                .collect::<Vec<_>>()
+                .join(" ")
+        );
+    }
+
+    // Table-1 form: methods × delay settings, the percent averaged over envs.
+    let mut settings: Vec<(String, u32)> = groups
+        .iter()
+        .filter(|g| g.max > 0)
+        .map(|g| (g.kind.clone(), g.max))
+        .collect();
+    settings.sort();
+    settings.dedup();
+    let mut methods: Vec<String> = Vec::new();
+    for g in &groups {
+        if !methods.contains(&g.label()) {
+            methods.push(g.label());
+        }
+    }
+    let mut cells: BTreeMap<(String, String, u32), (f64, f64, usize)> = BTreeMap::new();
+    for label in &methods {
+        for (kind, max) in &settings {
+            let per_env: Vec<(f64, f64)> = groups
+                .iter()
+                .filter(|g| g.label() == *label && g.kind == *kind && g.max == *max)
+                .filter_map(percent)
+                .collect();
+            if per_env.is_empty() {
+                continue;
+            }
+            let n = per_env.len() as f64;
+            let mean = per_env.iter().map(|p| p.0).sum::<f64>() / n;
+            let sem = per_env.iter().map(|p| p.1 * p.1).sum::<f64>().sqrt() / n;
+            cells.insert(
+                (label.clone(), kind.clone(), *max),
+                (mean, sem, per_env.len()),
+            );
+        }
+    }
+    if !settings.is_empty() && !cells.is_empty() {
+        let _ = writeln!(
+            md,
+            "\n#### Table 1 form: percent of the baseline, averaged over the envs ({})\n",
+            envs.join(", ")
+        );
+        let header: Vec<String> = settings.iter().map(|(k, t)| format!("{k} {t}")).collect();
+        let _ = writeln!(md, "| method | {} |", header.join(" | "));
+        let _ = writeln!(md, "|---|{}", "---|".repeat(settings.len()));
+        // Per column: the best, and those within its S.E.M.
+        let best: BTreeMap<(String, u32), (f64, f64)> = settings
+            .iter()
+            .filter_map(|(k, t)| {
+                cells
+                    .iter()
+                    .filter(|((_, ck, ct), _)| ck == k && ct == t)
+                    .map(|(_, v)| (v.0, v.1))
+                    .max_by(|a, b| a.0.total_cmp(&b.0))
+                    .map(|b| ((k.clone(), *t), b))
+            })
+            .collect();
+        for label in &methods {
+            let row: Vec<String> = settings
+                .iter()
+                .map(|(k, t)| match cells.get(&(label.clone(), k.clone(), *t)) {
+                    None => "—".into(),
+                    Some((m, s, n)) => {
+                        let text = if *n < envs.len() {
+                            format!("{} ({n} envs)", fmt_pm(*m, *s))
+                        } else {
+                            fmt_pm(*m, *s)
+                        };
+                        let (bm, bs) = best[&(k.clone(), *t)];
+                        if bm - m <= bs {
+                            format!("**{text}**")
+                        } else {
+                            text
+                        }
+                    }
+                })
+                .collect();
+            if row.iter().any(|c| c != "—") {
+                let _ = writeln!(md, "| {label} | {} |", row.join(" | "));
+            }
+        }
+    }
+
+    // Figures: percent against T per delay kind; learning curves per env and setting.
+    let mut kinds: Vec<String> = settings.iter().map(|(k, _)| k.clone()).collect();
+    kinds.dedup();
+    let mut figure_md = String::new();
+    for kind in &kinds {
+        let series: Vec<crate::plot::Series> = methods
+            .iter()
+            .filter_map(|label| {
+                let pts: Vec<(f64, f64, f64)> = settings
+                    .iter()
+                    .filter(|(k, _)| k == kind)
+                    .filter_map(|(k, t)| {
+                        cells
+                            .get(&(label.clone(), k.clone(), *t))
+                            .map(|(m, s, _)| (f64::from(*t), *m, *s))
+                    })
+                    .collect();
+                (!pts.is_empty()).then(|| (label.clone(), pts))
+            })
+            .collect();
+        if series.is_empty() {
+            continue;
+        }
+        let png = figures_dir.join(format!("percent-vs-delay-{kind}.png"));
+        crate::plot::curves(
+            &series,
+            &png,
+            &format!("{kind} delay: percent of {}", args.baseline),
+            ("delay T (steps)", "percent of baseline"),
+        )
+        .map_err(|reason| ReportError::Figure {
+            path: png.clone(),
+            reason,
+        })?;
+        let _ = writeln!(
+            figure_md,
+            "![percent vs delay, {kind}]({})\n",
+            relative(&png, &args.dir).display()
+        );
+        figures.push(png);
+    }
+    let mut curve_sets: Vec<(String, String, u32)> = groups
+        .iter()
+        .map(|g| (g.env.clone(), g.kind.clone(), g.max))
+        .collect();
+    curve_sets.sort();
+    curve_sets.dedup();
+    for (env, kind, max) in &curve_sets {
+        let series: Vec<crate::plot::Series> = groups
+            .iter()
+            .filter(|g| g.env == *env && g.kind == *kind && g.max == *max)
+            .map(|g| {
+                // Mean ± S.E.M. over seeds at each evaluation step all runs have.
+                let steps: Vec<f64> = g.runs[0].curve.iter().map(|(s, _)| *s).collect();
+                let pts = steps
+                    .iter()
+                    .filter_map(|s| {
+                        let vals: Vec<f64> = g
+                            .runs
+                            .iter()
+                            .filter_map(|r| r.curve.iter().find(|(rs, _)| rs == s).map(|p| p.1))
+                            .collect();
+                        (vals.len() == g.runs.len()).then(|| {
+                            let (m, e) = mean_sem(&vals);
+                            (*s, m, e)
+                        })
+                    })
+                    .collect();
+                (g.label(), pts)
+            })
+            .collect();
+        let delay = if *max == 0 {
+            "d0".to_owned()
+        } else {
+            format!("{kind}{max}")
+        };
+        let png = figures_dir.join(format!("curves-{env}-{delay}.png"));
+        let title = format!(
+            "{env} · {} · mean ± S.E.M. over seeds",
+            if *max == 0 {
+                "no delay".to_owned()
+            } else {
+                format!("{kind} delay {max}")
+            }
+        );
+        crate::plot::curves(&series, &png, &title, ("env steps", "evaluation return")).map_err(
+            |reason| ReportError::Figure {
+                path: png.clone(),
+                reason,
+            },
+        )?;
+        let _ = writeln!(
+            figure_md,
+            "![{env} {delay}]({})\n",
+            relative(&png, &args.dir).display()
+        );
+        figures.push(png);
+    }
+    let _ = writeln!(md, "\n#### Figures\n\n{figure_md}");
+
+    // The runs and their configs.
+    let _ = writeln!(md, "#### Runs\n");
+    for g in &groups {
+        let links: Vec<String> = g
+            .runs
+            .iter()
+            .map(|r| {
+                format!(
+                    "[seed {}]({}) ({:.1})",
+                    r.seed,
+                    Path::new(&r.name).join("config.toml").display(),
+                    r.score
+                )
+            })
+            .collect();
+        let _ = writeln!(
+            md,
+            "- {} · {} · {}: {}",
+            g.env,
+            g.delay(),
+            g.label(),
+            links.join(", ")
+        );
+    }
+
+    let markdown = args.dir.join("report.md");
+    fs::write(&markdown, &md).map_err(io(&markdown))?;
+    let csv_path = args.dir.join("report.csv");
+    fs::write(&csv_path, &csv).map_err(io(&csv_path))?;
+    if let Some(results) = &args.results {
+        let section = args.section.clone().unwrap_or_else(|| {
+            args.dir
+                .file_name()
+                .map_or("sweep".into(), |n| n.to_string_lossy().into_owned())
+        });
+        let base = results.parent().unwrap_or(Path::new("."));
+        let prefix = relative(&args.dir, base);
+        let prefixed = relink(&md, &prefix);
+        splice(results, &section, &prefixed)?;
+    }
+    Ok(Reported {
+        markdown,
+        csv: csv_path,
+        figures,
+    })
+}
+
+/// The Markdown's relative links `](x)` made `](prefix/x)`.
+fn relink(md: &str, prefix: &Path) -> String {
+    let mut out = String::with_capacity(md.len());
+    let mut rest = md;
+    while let Some(at) = rest.find("](") {
+        out.push_str(&rest[..at + 2]);
+        rest = &rest[at + 2..];
+        if !rest.starts_with("http") {
+            out.push_str(&prefix.display().to_string());
+            out.push('/');
+        }
+    }
+    out.push_str(rest);
+    out
+}
+
+/// Replaces what stands between the section's markers in `file` with `body`, or
+/// appends the markers and `body` when the file has none; the rest stays as it is.
+fn splice(file: &Path, section: &str, body: &str) -> Result<(), ReportError> {
+    let begin = format!("<!-- report:{section} -->");
+    let end = format!("<!-- /report:{section} -->");
+    let text = match fs::read_to_string(file) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+        Err(e) => return Err(io(file)(e)),
+    };
+    let generated = format!(
+        "{begin}\n<!-- generated by `delayrl-learner report`: edit outside the markers -->\n\n{body}\n{end}"
+    );
+    let new = match (text.find(&begin), text.find(&end)) {
+        (Some(b), Some(e)) if b < e => {
+            format!("{}{generated}{}", &text[..b], &text[e + end.len()..])
+        }
+        (None, None) => {
+            let sep = if text.is_empty() || text.ends_with("\n\n") {
+                ""
+            } else if text.ends_with('\n') {
+                "\n"
+            } else {
+                "\n\n"
+            };
+            format!("{text}{sep}{generated}\n")
+        }
+        _ => {
+            return Err(ReportError::Input(format!(
+                "{}: the markers of section {section} are broken (one missing, or in the wrong order)",
+                file.display()
+            )));
+        }
+    };
+    let tmp = file.with_extension("md.tmp");
+    fs::write(&tmp, new).map_err(io(&tmp))?;
+    fs::rename(&tmp, file).map_err(io(file))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mean_and_sem_of_seeds() {
+        assert_eq!(mean_sem(&[2.0]), (2.0, 0.0));
+        let (m, s) = mean_sem(&[1.0, 2.0, 3.0]);
+        assert!((m - 2.0).abs() < 1e-12 && (s - (1.0f64 / 3.0).sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_baseline_filter_is_parsed_and_bad_ones_are_named() {
+        assert_eq!(
+            baseline_filter("method=vanilla,delay=0").expect("ok"),
+            ("vanilla".into(), None, 0)
+        );
+        assert_eq!(
+            baseline_filter("delay=fixed:4,method=augmented-mlp").expect("ok"),
+            ("augmented-mlp".into(), Some("fixed".into()), 4)
+        );
+        for bad in ["method=vanilla", "delay=0", "method=v,delay=x", "speed=1"] {
+            assert!(baseline_filter(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn links_are_made_relative_and_the_markers_keep_the_text_around() {
+        assert_eq!(
+            relative(Path::new("/a/b/c/d.png"), Path::new("/a/x")),
+            PathBuf::from("../b/c/d.png")
+        );
+        assert_eq!(
+            relink(
+                "see [a](r/config.toml) and [b](https://x.org)",
+                Path::new("results")
+            ),
+            "see [a](results/r/config.toml) and [b](https://x.org)"
+        );
+        let dir = std::env::temp_dir().join(format!("delayrl-splice-{}", std::process::id()));
+        fs::create_dir_all(&dir).expect("dir");
+        let file = dir.join("results.md");
+        fs::write(&file, "# Results\n\nhand-written\n").expect("file");
+        splice(&file, "t1", "first").expect("appended");
+        splice(&file, "t1", "second").expect("replaced");
+        let text = fs::read_to_string(&file).expect("file");
+        assert!(text.starts_with("# Results\n\nhand-written\n"), "{text}");
+        assert!(text.contains("second") && !text.contains("first"), "{text}");
+        assert_eq!(text.matches("<!-- report:t1 -->").count(), 1);
+        fs::write(&file, "<!-- /report:t1 -->\n<!-- report:t1 -->\n").expect("file");
+        assert!(
+            splice(&file, "t1", "x").is_err(),
+            "broken markers are refused"
+        );
+        let _ = fs::remove_dir_all(&dir);
+    }
+}

@@ -1,0 +1,234 @@
+//! `delayrl-learner sweep` and `report` as a user runs them: a tiny grid (2 methods ×
+//! 2 seeds on InvertedPendulum-v4) runs, is interrupted, resumes, and is reported
+//! into a results file whose hand-written text stays.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const LEARNER: &str = env!("CARGO_BIN_EXE_delayrl-learner");
+
+const GRID: &str = r#"
+seeds = [0, 1]
+[set]
+"env.id" = "InvertedPendulum-v4"
+"env.delay.max" = 2
+"run.total_steps" = 2000
+"run.warmup_steps" = 200
+"run.eval_every" = 500
+"run.eval_episodes" = 2
+"run.checkpoint_every" = 250
+"agent.hidden" = [32, 32]
+"agent.batch_size" = 32
+[axes]
+"agent.method" = ["vanilla", "augmented-mlp"]
+"#;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("delayrl-sweep-{name}-{}", std::process::id()));
+    let _ = fs::remove_dir_all(&dir);
+    fs::create_dir_all(&dir).expect("scratch dir");
+    dir
+}
+
+fn sweep(grid: &Path, out: &Path) -> Command {
+    let mut cmd = Command::new(LEARNER);
+    cmd.args(["sweep", "--parallel", "1", "--grid"])
+        .arg(grid)
+        .arg("--out")
+        .arg(out);
+    cmd
+}
+
+/// `step,eval_return` of every evaluation of a run (not the wall time).
+fn eval_returns(run: &Path) -> Vec<String> {
+    let text = fs::read_to_string(run.join("metrics.csv")).expect("metrics");
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            format!("{},{}", f[0], f[2])
+        })
+        .collect()
+}
+
+const RUNS: [&str; 4] = [
+    "InvertedPendulum-v4-fixed2-vanilla-seed0",
+    "InvertedPendulum-v4-fixed2-vanilla-seed1",
+    "InvertedPendulum-v4-fixed2-augmented-mlp-seed0",
+    "InvertedPendulum-v4-fixed2-augmented-mlp-seed1",
+];
+
+#[test]
+fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
+    let dir = scratch("grid");
+    let grid = dir.join("tiny.toml");
+    fs::write(&grid, GRID).expect("grid");
+    let out = dir.join("out");
+
+    // Interrupted once the first run has written a checkpoint.
+    let child = sweep(&grid, &out)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("sweep");
+    let first = out.join(RUNS[0]);
+    let started = Instant::now();
+    while !first.join("checkpoints/latest").exists() {
+        assert!(
+            started.elapsed() < Duration::from_secs(120),
+            "no checkpoint of the first run"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // SAFETY: kill(2) on the child this test spawned.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+    }
+    let stopped = child.wait_with_output().expect("sweep output");
+    let text = String::from_utf8_lossy(&stopped.stdout).into_owned()
+        + &String::from_utf8_lossy(&stopped.stderr);
+    assert!(!stopped.status.success(), "{text}");
+    assert!(
+        text.contains("run the same command again to go on"),
+        "{text}"
+    );
+    let listing: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(out.join("sweep.json")).expect("sweep.json"))
+            .expect("json");
+    let names: Vec<&str> = listing["runs"]
+        .as_array()
+        .expect("runs")
+        .iter()
+        .map(|r| r["name"].as_str().expect("name"))
+        .collect();
+    assert_eq!(names, RUNS);
+
+    // Again: what finished is skipped, the interrupted run resumes, the rest run.
+    let again = sweep(&grid, &out).output().expect("sweep");
+    let text = String::from_utf8_lossy(&again.stdout).into_owned()
+        + &String::from_utf8_lossy(&again.stderr);
+    assert!(again.status.success(), "{text}");
+    assert!(text.contains(&format!("resume {}", RUNS[0])), "{text}");
+    assert!(text.contains("sweep: all 4 runs done"), "{text}");
+    assert!(
+        fs::read_to_string(first.join("learner.log"))
+            .expect("log")
+            .contains("resumed from the latest checkpoint"),
+        "the first run went on from its checkpoint"
+    );
+    // A third time there is nothing to do.
+    let third = sweep(&grid, &out).output().expect("sweep");
+    let text = String::from_utf8_lossy(&third.stdout);
+    assert!(text.contains("4 finished before, 0 to run"), "{text}");
+
+    // An uninterrupted sweep of the same grid gives the same evaluations: resuming
+    // changed nothing (one-process runs are deterministic under their seed).
+    let twin = dir.join("twin");
+    let done = sweep(&grid, &twin).output().expect("twin sweep");
+    assert!(done.status.success());
+    for run in RUNS {
+        assert_eq!(
+            eval_returns(&out.join(run)),
+            eval_returns(&twin.join(run)),
+            "{run}"
+        );
+    }
+
+    // The report, into a results file with hand-written text around it.
+    let results = dir.join("results.md");
+    fs::write(&results, "# Results\n\nWritten by hand.\n").expect("results");
+    let report = Command::new(LEARNER)
+        .arg("report")
+        .arg(&out)
+        .args(["--baseline", "method=vanilla,delay=2", "--results"])
+        .arg(&results)
+        .args(["--section", "tiny"])
+        .output()
+        .expect("report");
+    assert!(
+        report.status.success(),
+        "{}",
+        String::from_utf8_lossy(&report.stderr)
+    );
+    let md = fs::read_to_string(&results).expect("results");
+    assert!(md.starts_with("# Results\n\nWritten by hand.\n"), "{md}");
+    assert!(md.contains("<!-- report:tiny -->") && md.contains("<!-- /report:tiny -->"));
+    assert!(
+        md.contains("| InvertedPendulum-v4 | fixed 2 | vanilla | 2 |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| 100.0 ±"),
+        "the baseline is 100 % of itself: {md}"
+    );
+    assert!(
+        md.contains("(out/InvertedPendulum-v4-fixed2-augmented-mlp-seed1/config.toml)"),
+        "links relative to the results file: {md}"
+    );
+    let csv = fs::read_to_string(out.join("report.csv")).expect("csv");
+    assert_eq!(csv.lines().count(), 3, "a header and two groups: {csv}");
+    for png in [
+        "figures/percent-vs-delay-fixed.png",
+        "figures/curves-InvertedPendulum-v4-fixed2.png",
+    ] {
+        let bytes = fs::read(out.join(png)).expect(png);
+        assert!(bytes.starts_with(b"\x89PNG"), "{png}");
+    }
+    // Reported again, the section is replaced, not repeated.
+    let again = Command::new(LEARNER)
+        .arg("report")
+        .arg(&out)
+        .args(["--baseline", "method=vanilla,delay=2", "--results"])
+        .arg(&results)
+        .args(["--section", "tiny"])
+        .output()
+        .expect("report");
+    assert!(again.status.success());
+    let md2 = fs::read_to_string(&results).expect("results");
+    assert_eq!(md2.matches("<!-- report:tiny -->").count(), 1);
+    assert_eq!(md, md2, "the same runs give the same report");
+    let _ = fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_grid_that_changed_under_its_runs_is_refused() {
+    let dir = scratch("changed");
+    let grid = dir.join("g.toml");
+    let small = GRID
+        .replace("\"run.total_steps\" = 2000", "\"run.total_steps\" = 400")
+        .replace("seeds = [0, 1]", "seeds = [0]")
+        .replace("[\"vanilla\", \"augmented-mlp\"]", "[\"vanilla\"]");
+    fs::write(&grid, &small).expect("grid");
+    let out = dir.join("out");
+    assert!(sweep(&grid, &out).output().expect("sweep").status.success());
+    fs::write(
+        &grid,
+        small.replace("\"agent.batch_size\" = 32", "\"agent.batch_size\" = 64"),
+    )
+    .expect("grid");
+    let e = sweep(&grid, &out).output().expect("sweep");
+    let text = String::from_utf8_lossy(&e.stderr);
+    assert!(!e.status.success());
+    assert!(
+        text.contains("holds a run of other settings than this grid's"),
+        "{text}"
+    );
+    // A report of an unfinished sweep says which run is missing.
+    let missing = dir.join("missing");
+    fs::create_dir_all(&missing).expect("dir");
+    let e = Command::new(LEARNER)
+        .arg("report")
+        .arg(&missing)
+        .output()
+        .expect("report");
+    assert!(!e.status.success());
+    assert!(
+        String::from_utf8_lossy(&e.stderr).contains("is")
+            && String::from_utf8_lossy(&e.stderr).contains("sweep"),
+        "{}",
+        String::from_utf8_lossy(&e.stderr)
+    );
+    let _ = fs::remove_dir_all(&dir);
+}
