@@ -425,6 +425,16 @@ impl PolicyNet {
         }
     }
 
+    /// `actions` (whole actions one after another, env units) normalised to
+    /// [−1, 1] per dimension: `(a − mid) / half`.
+    fn normalised<'a>(&'a self, actions: &'a [f64]) -> impl Iterator<Item = f32> + 'a {
+        let a = self.spec.action_dim;
+        actions
+            .iter()
+            .enumerate()
+            .map(move |(i, v)| (*v as f32 - self.mid[i % a]) / self.half[i % a])
+    }
+
     /// Policy inputs as CPU tensors (actions normalised, delays scaled); `staging`
     /// is reused host memory.
     pub fn inputs(&self, x: &PolicyInputs, staging: &mut Vec<f32>) -> Inputs {
@@ -436,21 +446,14 @@ impl PolicyNet {
             window,
         } = self.spec.dims();
         let w = if x.window_seen.is_empty() { 0 } else { window };
-        let (mid, half, a) = (&self.mid, &self.half, action as usize);
-        let norm = |i: usize, v: f64| (v as f32 - mid[i % a]) / half[i % a];
         let scale = self.delay_scale();
         let s = staging;
         s.clear();
         s.extend(x.obs.iter().map(|v| *v as f32));
-        s.extend(x.history.iter().enumerate().map(|(i, v)| norm(i, *v)));
+        s.extend(self.normalised(&x.history));
         s.extend(x.delay.iter().map(|d| *d as f32 / scale));
         s.extend(x.window_seen.iter().map(|v| *v as f32));
-        s.extend(
-            x.window_actions
-                .iter()
-                .enumerate()
-                .map(|(i, v)| norm(i, *v)),
-        );
+        s.extend(self.normalised(&x.window_actions));
         let flat = Tensor::from_slice(s);
         let mut at = 0i64;
         let mut take = |shape: &[i64]| {
@@ -502,12 +505,7 @@ impl PolicyNet {
         for r in 0..x.num_envs {
             out.extend(x.obs[r * obs..(r + 1) * obs].iter().map(|v| *v as f32));
             if matches!(input, Input::Augmented | Input::AugmentedDelay) {
-                out.extend(
-                    x.history[r * h..(r + 1) * h]
-                        .iter()
-                        .enumerate()
-                        .map(|(i, v)| (*v as f32 - self.mid[i % act]) / self.half[i % act]),
-                );
+                out.extend(self.normalised(&x.history[r * h..(r + 1) * h]));
             }
             if input == Input::AugmentedDelay {
                 out.push(x.delay[r] as f32 / scale);
@@ -558,12 +556,7 @@ impl PolicyNet {
                     .map(|v| *v as f32),
             );
             if with_actions {
-                out.extend(
-                    x.window_actions[r * w * act..(r + 1) * w * act]
-                        .iter()
-                        .enumerate()
-                        .map(|(i, v)| (*v as f32 - self.mid[i % act]) / self.half[i % act]),
-                );
+                out.extend(self.normalised(&x.window_actions[r * w * act..(r + 1) * w * act]));
             }
         }
     }

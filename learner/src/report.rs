@@ -317,7 +317,6 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
     };
     let envs: Vec<String> = {
         let mut v: Vec<String> = groups.iter().map(|g| g.env.clone()).collect();
-        v.dedup();
         v.sort();
         v.dedup();
         v

@@ -183,11 +183,9 @@ struct Board {
     /// every publication).
     status: Mutex<v1::StatusResponse>,
     /// The transports' own counters, read live by [`Board::status`] (a refusal shows
-    /// at once, not at the next refresh).
+    /// at once, not at the next refresh); the refresh writes only the training
+    /// thread's.
     counters: Arc<Counters>,
-    /// The reconciler's malformed records as of the last refresh (the live
-    /// transport count is added to them).
-    reconciler_malformed: AtomicU64,
     store: Arc<PolicyStore>,
     seed: u64,
     sessions: AtomicU64,
@@ -230,8 +228,8 @@ impl LearnerServices for Board {
         counters.rejected_batches = c.rejected_batches.load(Ordering::Relaxed);
         counters.internal_errors = c.internal_errors.load(Ordering::Relaxed);
         counters.refused_connections = c.refused_connections.load(Ordering::Relaxed);
-        counters.malformed =
-            self.reconciler_malformed.load(Ordering::Relaxed) + c.malformed.load(Ordering::Relaxed);
+        // The refresh holds the reconciler's malformed records; the transports' add.
+        counters.malformed += c.malformed.load(Ordering::Relaxed);
         st
     }
 
@@ -529,7 +527,6 @@ impl Service {
                 ..Default::default()
             }),
             counters: counters.clone(),
-            reconciler_malformed: AtomicU64::new(0),
             store: store.clone(),
             seed: cfg.run.seed,
             sessions: AtomicU64::new(0),
@@ -600,7 +597,7 @@ impl Service {
         })
     }
 
-    /// The endpoints' housekeeping alone (before there is a trainer).
+    /// The endpoints' housekeeping (alone, before there is a trainer).
     fn maintain_endpoints(&mut self) {
         for e in self.endpoints.iter_mut() {
             if let Err(err) = e.maintain() {
@@ -636,11 +633,7 @@ impl Service {
             return;
         }
         self.last_maintain = Instant::now();
-        for e in self.endpoints.iter_mut() {
-            if let Err(err) = e.maintain() {
-                tracing::warn!("{}: {err}", e.name());
-            }
-        }
+        self.maintain_endpoints();
         if self.rate.0.elapsed() < Duration::from_millis(250) {
             return;
         }
@@ -658,20 +651,14 @@ impl Service {
         st.env_steps_per_s = (env_steps - self.rate.1) as f64 / dt;
         st.updates_per_s = (updates - self.rate.2) as f64 / dt;
         let rs = t.reconciler_stats();
-        let c = &self.counters;
-        self.board
-            .reconciler_malformed
-            .store(rs.malformed, Ordering::Relaxed);
+        // The training thread's counters; `Board::status` adds the transports' live.
         st.counters = Some(v1::RecordCounters {
-            records: c.records.load(Ordering::Relaxed),
             duplicates: rs.duplicates,
             gaps: rs.gaps,
-            malformed: rs.malformed + c.malformed.load(Ordering::Relaxed),
+            malformed: rs.malformed,
             stale: intake.lag.stale(),
-            rejected_batches: c.rejected_batches.load(Ordering::Relaxed),
-            internal_errors: c.internal_errors.load(Ordering::Relaxed),
             evicted_episodes: rs.evicted,
-            refused_connections: c.refused_connections.load(Ordering::Relaxed),
+            ..Default::default()
         });
         self.rate = (Instant::now(), env_steps, updates);
     }
@@ -1001,7 +988,6 @@ mod tests {
         let board = Board {
             status: Mutex::default(),
             counters: Arc::default(),
-            reconciler_malformed: AtomicU64::new(0),
             store,
             seed: 0,
             sessions: AtomicU64::new(0),

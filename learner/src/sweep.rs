@@ -158,6 +158,10 @@ pub struct SweepRun {
     pub name: String,
     /// The `--set` overrides on top of the base config, in order.
     pub overrides: Vec<String>,
+    /// Its `run.total_steps`, from the config the base and overrides make (not
+    /// stored: they decide it).
+    #[serde(skip)]
+    pub total_steps: u64,
 }
 
 /// A sweep: the base config and the runs.
@@ -320,6 +324,7 @@ impl Sweep {
                         runs.push(SweepRun {
                             name: run_name(&cfg, &varied),
                             overrides,
+                            total_steps: cfg.run.total_steps,
                         });
                     }
                 }
@@ -363,8 +368,8 @@ fn last_row(metrics: &Path) -> Option<(u64, f64)> {
     Some((f.get(step)?.parse().ok()?, f.get(ret)?.parse().ok()?))
 }
 
-/// What the sweep finds in `dir` for `run` (of `total_steps` steps).
-fn state(dir: &Path, run: &SweepRun, total_steps: u64) -> Result<RunState, SweepError> {
+/// What the sweep finds in `dir` for `run`.
+fn state(dir: &Path, run: &SweepRun) -> Result<RunState, SweepError> {
     let record = dir.join("sweep-run.json");
     if let Ok(text) = fs::read_to_string(&record) {
         let held: SweepRun = serde_json::from_str(&text).map_err(|e| SweepError::Changed {
@@ -387,7 +392,7 @@ fn state(dir: &Path, run: &SweepRun, total_steps: u64) -> Result<RunState, Sweep
             reason: "it has no sweep-run.json: not a run of a sweep".into(),
         });
     }
-    if last_row(&dir.join("metrics.csv")).is_some_and(|(step, _)| step >= total_steps) {
+    if last_row(&dir.join("metrics.csv")).is_some_and(|(step, _)| step >= run.total_steps) {
         return Ok(RunState::Finished);
     }
     if crate::train::latest_checkpoint(dir).is_ok_and(|c| c.is_dir()) {
@@ -433,15 +438,8 @@ pub fn sweep(
     let mut todo = Vec::new();
     let mut done = 0;
     for (i, run) in plan.runs.iter().enumerate() {
-        let cfg = TrainConfig::load(plan.base.as_deref(), &run.overrides).map_err(|source| {
-            SweepError::Config {
-                path: args.grid.clone(),
-                run: run.name.clone(),
-                source,
-            }
-        })?;
         let dir = args.out.join(&run.name);
-        let st = state(&dir, run, cfg.run.total_steps)?;
+        let st = state(&dir, run)?;
         if args.dry_run {
             println!(
                 "{:<11} {}  [{}]",
@@ -561,16 +559,11 @@ pub fn sweep(
             let run = &plan.runs[r.index];
             let dir = args.out.join(&run.name);
             let took = elapsed(r.started.elapsed());
-            let finished = status.success()
-                && TrainConfig::load(plan.base.as_deref(), &run.overrides)
-                    .ok()
-                    .is_some_and(|cfg| {
-                        last_row(&dir.join("metrics.csv"))
-                            .is_some_and(|(s, _)| s >= cfg.run.total_steps)
-                    });
-            if finished {
+            let last = last_row(&dir.join("metrics.csv"));
+            if let Some((step, ret)) =
+                last.filter(|(step, _)| status.success() && *step >= run.total_steps)
+            {
                 done += 1;
-                let (step, ret) = last_row(&dir.join("metrics.csv")).unwrap_or((0, f64::NAN));
                 println!(
                     "[{done}/{total}] done   {}: eval return {ret:.1} at {step} steps ({took})",
                     run.name

@@ -41,6 +41,18 @@ fn sweep(grid: &Path, out: &Path) -> Command {
     cmd
 }
 
+/// `report OUT` into section `tiny` of `results`, vanilla at delay 2 the baseline.
+fn report_into(out: &Path, results: &Path) -> std::process::Output {
+    Command::new(LEARNER)
+        .arg("report")
+        .arg(out)
+        .args(["--baseline", "method=vanilla,delay=2", "--results"])
+        .arg(results)
+        .args(["--section", "tiny"])
+        .output()
+        .expect("report")
+}
+
 /// `step,eval_return` of every evaluation of a run (not the wall time).
 fn eval_returns(run: &Path) -> Vec<String> {
     let text = fs::read_to_string(run.join("metrics.csv")).expect("metrics");
@@ -139,14 +151,7 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
     // The report, into a results file with hand-written text around it.
     let results = dir.join("results.md");
     fs::write(&results, "# Results\n\nWritten by hand.\n").expect("results");
-    let report = Command::new(LEARNER)
-        .arg("report")
-        .arg(&out)
-        .args(["--baseline", "method=vanilla,delay=2", "--results"])
-        .arg(&results)
-        .args(["--section", "tiny"])
-        .output()
-        .expect("report");
+    let report = report_into(&out, &results);
     assert!(
         report.status.success(),
         "{}",
@@ -177,14 +182,7 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
         assert!(bytes.starts_with(b"\x89PNG"), "{png}");
     }
     // Reported again, the section is replaced, not repeated.
-    let again = Command::new(LEARNER)
-        .arg("report")
-        .arg(&out)
-        .args(["--baseline", "method=vanilla,delay=2", "--results"])
-        .arg(&results)
-        .args(["--section", "tiny"])
-        .output()
-        .expect("report");
+    let again = report_into(&out, &results);
     assert!(again.status.success());
     let md2 = fs::read_to_string(&results).expect("results");
     assert_eq!(md2.matches("<!-- report:tiny -->").count(), 1);

@@ -214,20 +214,21 @@ impl StreamCheck {
                 ));
             }
             None => (spec.obs_dim, spec.action_dim, spec.max_delay, None),
-            Some(slot) => {
-                let d = match (slot.get(), offered) {
-                    (Some(held), Some(d)) if *held != d => return Err(env_mismatch(held, &d)),
-                    (Some(held), _) => held.clone(),
-                    (None, Some(d)) => d,
-                    (None, None) => {
-                        return Err(Rejection::Env(
-                            "this learner serves an external env that is not described yet: the first batch must describe it (RecordBatch.env)".into(),
-                        ));
-                    }
-                };
-                let new = slot.get().is_none().then(|| d.clone());
-                (d.env.obs_dim, d.env.action_dim(), d.delay.max, new)
-            }
+            Some(slot) => match (slot.get(), offered) {
+                (Some(held), Some(d)) if *held != d => return Err(env_mismatch(held, &d)),
+                (Some(held), _) => (
+                    held.env.obs_dim,
+                    held.env.action_dim(),
+                    held.delay.max,
+                    None,
+                ),
+                (None, Some(d)) => (d.env.obs_dim, d.env.action_dim(), d.delay.max, Some(d)),
+                (None, None) => {
+                    return Err(Rejection::Env(
+                        "this learner serves an external env that is not described yet: the first batch must describe it (RecordBatch.env)".into(),
+                    ));
+                }
+            },
         };
         let b = wire::batch_from_wire(batch)?;
         // Check everything before remembering anything: a refused batch changes nothing.
