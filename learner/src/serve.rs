@@ -607,17 +607,20 @@ impl Service {
     }
 
     /// Publishes: into the store (the one way to publish: `GetPolicy`, `Act`, gRPC
-    /// watchers read it), then every endpoint hands it on at once.
-    fn publish(&mut self, snap: Arc<v1::PolicySnapshot>) {
+    /// watchers read it), then every endpoint hands it on at once. `updates` are the
+    /// trainer's gradient updates at publication.
+    fn publish(&mut self, snap: Arc<v1::PolicySnapshot>, updates: u64) {
         let (version, env_steps) = (snap.version, snap.learner_env_steps);
         let started = Instant::now();
         self.store.put(snap);
-        // `Status` says so at once, with the env steps the snapshot was published at
-        // (the rest of the board is refreshed every 250 ms).
+        // `Status` says so at once, with the env steps and updates the snapshot was
+        // published at (the rest of the board is refreshed every 250 ms): a client
+        // that sees this version never sees older counts beside it.
         {
             let mut st = self.board.status.lock().unwrap_or_else(|p| p.into_inner());
             st.policy_version = version;
             st.env_steps = st.env_steps.max(env_steps);
+            st.updates = st.updates.max(updates);
         }
         for e in self.endpoints.iter_mut() {
             if let Err(err) = e.maintain() {
@@ -694,7 +697,10 @@ pub fn serve(
         0 => 1,
         last => last + 2,
     };
-    svc.publish(Arc::new(t.snapshot(&opts.run_id, version)));
+    svc.publish(
+        Arc::new(t.snapshot(&opts.run_id, version)),
+        t.agent().updates(),
+    );
     tracing::info!(
         run_id = %svc.ready.run_id, grpc = ?svc.ready.grpc, shm = svc.ready.shm,
         env = %cfg.env.id, delay = %cfg.env.delay, method = %cfg.agent.method, algo = %cfg.agent.algo,
@@ -735,7 +741,10 @@ pub fn serve(
             warm = false;
             t.learning_started();
             version += 1;
-            svc.publish(Arc::new(t.snapshot(&opts.run_id, version)));
+            svc.publish(
+                Arc::new(t.snapshot(&opts.run_id, version)),
+                t.agent().updates(),
+            );
             last_publish = t.agent().updates();
         }
         let (owed, all_in) = (t.owed(), t.all_in());
@@ -747,7 +756,10 @@ pub fn serve(
         if updated && t.agent().updates() - last_publish >= cfg.distributed.publish_every {
             last_publish = t.agent().updates();
             version += 1;
-            svc.publish(Arc::new(t.snapshot(&opts.run_id, version)));
+            svc.publish(
+                Arc::new(t.snapshot(&opts.run_id, version)),
+                t.agent().updates(),
+            );
         }
         let batch = match t.limiter().admit(owed, updated, all_in) {
             Admit::Nothing => None,
@@ -793,7 +805,7 @@ pub fn serve(
     version += 1;
     let mut last = t.snapshot(&opts.run_id, version);
     last.run_finished = true;
-    svc.publish(Arc::new(last));
+    svc.publish(Arc::new(last), t.agent().updates());
     intake.flush()?;
     if opts.keep_serving && !opts.stop.is_cancelled() {
         tracing::info!(
