@@ -43,6 +43,10 @@ pub struct ReportArgs {
     /// The markers' name (default: the sweep folder's name).
     #[arg(long)]
     pub section: Option<String>,
+    /// Report the finished runs of a sweep still under way and list the others
+    /// (without it, an unfinished run is an error).
+    #[arg(long)]
+    pub partial: bool,
 }
 
 /// Errors of a report.
@@ -168,8 +172,17 @@ fn baseline_filter(text: &str) -> Result<(String, Option<String>, u32), ReportEr
     Ok((method, kind, max))
 }
 
-/// Loads the sweep's runs into groups.
-fn groups(dir: &Path, last: usize) -> Result<Vec<Group>, ReportError> {
+/// A run of the sweep that has not finished: its name, and the env steps evaluated of
+/// its budget once it has started.
+type Unfinished = (String, Option<(u64, u64)>);
+
+/// Loads the sweep's runs into groups; with `partial`, the unfinished runs are left
+/// out and returned beside them (without it, the first one is an error).
+fn groups(
+    dir: &Path,
+    last: usize,
+    partial: bool,
+) -> Result<(Vec<Group>, Vec<Unfinished>), ReportError> {
     let listing = dir.join("sweep.json");
     let text = fs::read_to_string(&listing).map_err(|e| {
         ReportError::Input(format!(
@@ -182,19 +195,40 @@ fn groups(dir: &Path, last: usize) -> Result<Vec<Group>, ReportError> {
         .map_err(|e| ReportError::Input(format!("{}: {e}", listing.display())))?;
     let mut by_key: BTreeMap<Vec<String>, Group> = BTreeMap::new();
     let mut order = Vec::new();
+    let mut unfinished = Vec::new();
     for r in &sweep.runs {
         let run_dir = dir.join(&r.name);
         let config = run_dir.join("config.toml");
+        let metrics = run_dir.join("metrics.csv");
+        if !(config.exists() && metrics.exists()) {
+            if partial {
+                unfinished.push((r.name.clone(), None));
+                continue;
+            }
+            return Err(ReportError::Input(format!(
+                "run {} has not started (no {}): run the sweep again, or report with --partial",
+                r.name,
+                if config.exists() {
+                    "metrics.csv"
+                } else {
+                    "config.toml"
+                }
+            )));
+        }
         let cfg = TrainConfig::load(Some(&config), &[])
             .map_err(|e| ReportError::Input(format!("run {}: {e}", r.name)))?;
-        let rows = curve(&run_dir.join("metrics.csv"))
-            .map_err(|e| ReportError::Input(format!("run {}: {e}", r.name)))?;
+        let rows =
+            curve(&metrics).map_err(|e| ReportError::Input(format!("run {}: {e}", r.name)))?;
         let budget = cfg.run.total_steps;
-        if rows.last().is_none_or(|(s, _)| (*s as u64) < budget) {
+        let evaluated = rows.last().map_or(0, |(s, _)| *s as u64);
+        if evaluated < budget {
+            if partial {
+                unfinished.push((r.name.clone(), Some((evaluated, budget))));
+                continue;
+            }
             return Err(ReportError::Input(format!(
-                "run {} has not finished ({} of {budget} steps evaluated): run the sweep again",
-                r.name,
-                rows.last().map_or(0, |(s, _)| *s as u64)
+                "run {} has not finished ({evaluated} of {budget} steps evaluated): run the sweep again, or report with --partial",
+                r.name
             )));
         }
         let tail: Vec<f64> = rows[rows.len().saturating_sub(last.max(1))..]
@@ -244,10 +278,24 @@ fn groups(dir: &Path, last: usize) -> Result<Vec<Group>, ReportError> {
             .runs
             .push(run);
     }
-    Ok(order
+    let groups = order
         .into_iter()
         .filter_map(|k| by_key.remove(&k))
-        .collect())
+        .collect();
+    Ok((groups, unfinished))
+}
+
+/// `m ± s` in percent of a baseline `b ± sb` (independent runs): the S.E.M. by the
+/// delta method, `100 · √(s² + (m/b)² · sb²) / |b|`, so the baseline's own spread is
+/// in every percent's error bar; the baseline itself is exactly 100 % of itself, its
+/// bar its own `100 · s / |b|`.
+fn percent_of(m: f64, s: f64, b: f64, sb: f64, itself: bool) -> (f64, f64) {
+    let sem = if itself {
+        s
+    } else {
+        (s * s + (m / b).powi(2) * sb * sb).sqrt()
+    };
+    (100.0 * m / b.abs(), 100.0 * sem / b.abs())
 }
 
 /// `path` relative to the folder `from` (both made absolute).
@@ -289,21 +337,22 @@ pub struct Reported {
 
 /// Writes the report of the sweep in `args.dir`.
 pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
-    let groups = groups(&args.dir, args.last)?;
+    let (groups, unfinished) = groups(&args.dir, args.last, args.partial)?;
     if groups.is_empty() {
         return Err(ReportError::Input(format!(
-            "{}: the sweep has no runs",
-            args.dir.display()
+            "{}: the sweep has no {}runs",
+            args.dir.display(),
+            if args.partial { "finished " } else { "" }
         )));
     }
     let (b_method, b_kind, b_max) = baseline_filter(&args.baseline)?;
     let is_baseline = |g: &Group| {
         g.method == b_method && g.max == b_max && b_kind.as_ref().is_none_or(|k| *k == g.kind)
     };
-    // Per env: the baseline's mean score.
-    let mut baseline: BTreeMap<String, f64> = BTreeMap::new();
+    // Per env: the baseline's score, mean and S.E.M.
+    let mut baseline: BTreeMap<String, (f64, f64)> = BTreeMap::new();
     for g in groups.iter().filter(|g| is_baseline(g)) {
-        if baseline.insert(g.env.clone(), g.score().0).is_some() {
+        if baseline.insert(g.env.clone(), g.score()).is_some() {
             return Err(ReportError::Input(format!(
                 "--baseline {}: more than one group of {} matches",
                 args.baseline, g.env
@@ -311,9 +360,9 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         }
     }
     let percent = |g: &Group| -> Option<(f64, f64)> {
-        let b = *baseline.get(&g.env)?;
+        let (b, sb) = *baseline.get(&g.env)?;
         let (m, s) = g.score();
-        Some((100.0 * m / b.abs(), 100.0 * s / b.abs()))
+        Some(percent_of(m, s, b, sb, is_baseline(g)))
     };
     let envs: Vec<String> = {
         let mut v: Vec<String> = groups.iter().map(|g| g.env.clone()).collect();
@@ -338,7 +387,7 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
     let mut md = String::new();
     let _ = writeln!(
         md,
-        "Budget: {} env steps per run; up to {seeds} seeds per setting; a run's score is the mean of its last {} evaluation returns; ± is the S.E.M. over seeds. Percent: of `{}` on the same env at the same budget.\n",
+        "Budget: {} env steps per run; up to {seeds} seeds per setting; a run's score is the mean of its last {} evaluation returns; ± is the S.E.M. over seeds. Percent: of `{}` on the same env at the same budget (its ± includes the baseline's S.E.M.).\n",
         budgets
             .iter()
             .map(u64::to_string)
@@ -347,6 +396,14 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         args.last,
         args.baseline
     );
+    if !unfinished.is_empty() {
+        let finished: usize = groups.iter().map(|g| g.runs.len()).sum();
+        let _ = writeln!(
+            md,
+            "**A sweep under way:** {finished} of {} runs finished; the rest (listed at the end) are not in these numbers yet.\n",
+            finished + unfinished.len()
+        );
+    }
 
     // Per env: every setting's score and percent.
     let mut csv = String::from(
@@ -469,6 +526,34 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                 let _ = writeln!(md, "| {label} | {} |", row.join(" | "));
             }
         }
+    }
+
+    // Per env and delay setting: the best method, and how it stands to the baseline.
+    let mut best_rows = String::new();
+    for env in &envs {
+        for (kind, max) in &settings {
+            let best = groups
+                .iter()
+                .filter(|g| g.env == *env && g.kind == *kind && g.max == *max)
+                .filter_map(|g| percent(g).map(|p| (g, p)))
+                .max_by(|a, b| a.1.0.total_cmp(&b.1.0));
+            if let Some((g, (p, e))) = best {
+                let _ = writeln!(
+                    best_rows,
+                    "| {env} | {kind} {max} | {} | {} | {} | {} |",
+                    g.label(),
+                    g.runs.len(),
+                    fmt_pm(g.score().0, g.score().1),
+                    fmt_pm(p, e)
+                );
+            }
+        }
+    }
+    if !best_rows.is_empty() {
+        let _ = writeln!(
+            md,
+            "\n#### The best method per env and delay setting\n\n| env | delay | best method | seeds | score | % of baseline |\n|---|---|---|---|---|---|\n{best_rows}"
+        );
     }
 
     // Figures: percent against T per delay kind; learning curves per env and setting.
@@ -596,6 +681,18 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         );
     }
 
+    if !unfinished.is_empty() {
+        let _ = writeln!(md, "\n#### Not finished yet\n");
+        for (name, progress) in &unfinished {
+            let _ = match progress {
+                None => writeln!(md, "- {name}: not started"),
+                Some((done, budget)) => {
+                    writeln!(md, "- {name}: {done} of {budget} env steps evaluated")
+                }
+            };
+        }
+    }
+
     let markdown = args.dir.join("report.md");
     fs::write(&markdown, &md).map_err(io(&markdown))?;
     let csv_path = args.dir.join("report.csv");
@@ -682,6 +779,17 @@ mod tests {
         assert_eq!(mean_sem(&[2.0]), (2.0, 0.0));
         let (m, s) = mean_sem(&[1.0, 2.0, 3.0]);
         assert!((m - 2.0).abs() < 1e-12 && (s - (1.0f64 / 3.0).sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_percent_carries_the_baselines_spread() {
+        // The baseline itself: 100 %, its own spread only.
+        assert_eq!(percent_of(50.0, 5.0, 50.0, 5.0, true), (100.0, 10.0));
+        // Another group at half the baseline: √(2² + 0.5² · 4²) = √8 of 50.
+        let (p, e) = percent_of(25.0, 2.0, 50.0, 4.0, false);
+        assert!((p - 50.0).abs() < 1e-12 && (e - 200.0 * 8f64.sqrt() / 100.0).abs() < 1e-12);
+        // A negative baseline is scaled by its size: the sign of the score stays.
+        assert_eq!(percent_of(-10.0, 0.0, -20.0, 0.0, false), (-50.0, 0.0));
     }
 
     #[test]

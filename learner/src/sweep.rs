@@ -25,7 +25,10 @@
 //! `set`, one value of every axis, one expansion of one cell and one seed on top, in
 //! `OUT/<name>`, where the name is readable and stable: env, delay, method, then any
 //! other key the grid varies, then the seed (`Hopper-v4-fixed4-augmented-mlp-seed0`).
-//! Every config is built and checked before anything runs. Runs are
+//! Every config is built and checked before anything runs. They run seed by seed
+//! (every run of the first seed before any of the second), cell by cell in the
+//! grid's order, each cell expansion on every axis value in turn, so a long sweep
+//! fills whole rows of its table first: list the cells that matter most first. Runs are
 //! `delayrl-learner train` child processes (`--in-process` unless `--distributed`),
 //! at most `--parallel` at once, each with `run.torch_threads = 1` unless the grid
 //! says otherwise, its output in `OUT/<name>.log`. A run whose `metrics.csv` reaches
@@ -300,10 +303,14 @@ impl Sweep {
             source,
         })?;
         let mut runs = Vec::new();
-        for axis in product(&grid.axes) {
+        // Seeds outermost, axes innermost: each cell (a row of the table) runs on every
+        // axis value (every env) before the next cell starts, and every cell's first
+        // seed before any second seed, so in a long sweep whole rows of the table
+        // (without error bars yet) come early, in the order the grid lists its cells.
+        for seed in &seeds {
             for cell in &cells {
                 for expansion in product(cell) {
-                    for seed in &seeds {
+                    for axis in product(&grid.axes) {
                         let varied: Vec<(String, toml::Value)> =
                             axis.iter().chain(&expansion).cloned().collect();
                         let mut overrides = fixed.clone();
@@ -650,8 +657,15 @@ seeds = [0, 1]
         // 2 envs × (1 + 2 × 2) cell expansions × 2 seeds.
         assert_eq!(s.runs.len(), 20);
         let names: Vec<&str> = s.runs.iter().map(|r| r.name.as_str()).collect();
+        // Seeds outermost (all ten runs of seed 0 first), axes innermost (each cell
+        // expansion on both envs before the next).
         assert_eq!(names[0], "InvertedPendulum-v4-d0-vanilla-seed0");
-        assert_eq!(names[1], "InvertedPendulum-v4-d0-vanilla-seed1");
+        assert_eq!(names[1], "Hopper-v4-d0-vanilla-seed0");
+        assert!(
+            names[..10].iter().all(|n| n.ends_with("-seed0")),
+            "{names:?}"
+        );
+        assert_eq!(names[10], "InvertedPendulum-v4-d0-vanilla-seed1");
         assert!(
             names.contains(&"Hopper-v4-unfixed4-delay-aware-actor_lr0.001-seed1"),
             "{names:?}"

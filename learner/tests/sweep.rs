@@ -65,10 +65,11 @@ fn eval_returns(run: &Path) -> Vec<String> {
         .collect()
 }
 
+/// In the sweep's order: every run of seed 0 first.
 const RUNS: [&str; 4] = [
     "InvertedPendulum-v4-fixed2-vanilla-seed0",
-    "InvertedPendulum-v4-fixed2-vanilla-seed1",
     "InvertedPendulum-v4-fixed2-augmented-mlp-seed0",
+    "InvertedPendulum-v4-fixed2-vanilla-seed1",
     "InvertedPendulum-v4-fixed2-augmented-mlp-seed1",
 ];
 
@@ -187,6 +188,39 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
     let md2 = fs::read_to_string(&results).expect("results");
     assert_eq!(md2.matches("<!-- report:tiny -->").count(), 1);
     assert_eq!(md, md2, "the same runs give the same report");
+
+    // A sweep still under way: refused as it is, reported with --partial, which
+    // says what is missing and reports the rest.
+    fs::remove_dir_all(twin.join(RUNS[3])).expect("remove a run");
+    let e = Command::new(LEARNER)
+        .arg("report")
+        .arg(&twin)
+        .output()
+        .expect("report");
+    let text = String::from_utf8_lossy(&e.stderr);
+    assert!(!e.status.success());
+    assert!(
+        text.contains(&format!("run {} has not started", RUNS[3])) && text.contains("--partial"),
+        "{text}"
+    );
+    let part = Command::new(LEARNER)
+        .arg("report")
+        .arg(&twin)
+        .args(["--partial", "--baseline", "method=vanilla,delay=2"])
+        .output()
+        .expect("report");
+    assert!(
+        part.status.success(),
+        "{}",
+        String::from_utf8_lossy(&part.stderr)
+    );
+    let md = fs::read_to_string(twin.join("report.md")).expect("report.md");
+    assert!(md.contains("3 of 4 runs finished"), "{md}");
+    assert!(md.contains(&format!("- {}: not started", RUNS[3])), "{md}");
+    assert!(
+        md.contains("| InvertedPendulum-v4 | fixed 2 | augmented-mlp | 1 |"),
+        "the group has one seed left: {md}"
+    );
     let _ = fs::remove_dir_all(&dir);
 }
 
