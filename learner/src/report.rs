@@ -509,7 +509,8 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                     None => "—".into(),
                     Some((m, s, n)) => {
                         let text = if *n < envs.len() {
-                            format!("{} ({n} envs)", fmt_pm(*m, *s))
+                            let envs = if *n == 1 { "env" } else { "envs" };
+                            format!("{} ({n} {envs})", fmt_pm(*m, *s))
                         } else {
                             fmt_pm(*m, *s)
                         };
@@ -684,12 +685,27 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
     if !unfinished.is_empty() {
         let _ = writeln!(md, "\n#### Not finished yet\n");
         for (name, progress) in &unfinished {
-            let _ = match progress {
-                None => writeln!(md, "- {name}: not started"),
-                Some((done, budget)) => {
-                    writeln!(md, "- {name}: {done} of {budget} env steps evaluated")
-                }
-            };
+            if let Some((done, budget)) = progress {
+                let _ = writeln!(md, "- {name}: {done} of {budget} env steps evaluated");
+            }
+        }
+        let waiting: Vec<&str> = unfinished
+            .iter()
+            .filter(|(_, p)| p.is_none())
+            .map(|(n, _)| n.as_str())
+            .collect();
+        match waiting.as_slice() {
+            [] => {}
+            [one] => {
+                let _ = writeln!(md, "- {one}: not started");
+            }
+            [first, .., last] => {
+                let _ = writeln!(
+                    md,
+                    "- {} runs not started, in the sweep's order from {first} to {last} (`sweep --dry-run` lists them)",
+                    waiting.len()
+                );
+            }
         }
     }
 

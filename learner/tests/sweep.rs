@@ -1,6 +1,8 @@
 //! `delayrl-learner sweep` and `report` as a user runs them: a tiny grid (2 methods ×
 //! 2 seeds on InvertedPendulum-v4) runs, is interrupted, resumes, and is reported
-//! into a results file whose hand-written text stays.
+//! into a results file whose hand-written text stays (and, with `--partial`, while a
+//! run is missing); the same grid as distributed runs (a learner and its actor
+//! processes each) runs and reports too.
 
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -261,6 +263,65 @@ fn a_grid_that_changed_under_its_runs_is_refused() {
             && String::from_utf8_lossy(&e.stderr).contains("sweep"),
         "{}",
         String::from_utf8_lossy(&e.stderr)
+    );
+    let _ = fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_distributed_sweep_runs_learner_and_actor_processes_and_reports() {
+    let dir = scratch("distributed");
+    let grid = dir.join("d.toml");
+    let small = GRID
+        .replace("\"run.total_steps\" = 2000", "\"run.total_steps\" = 1000")
+        .replace("seeds = [0, 1]", "seeds = [0]")
+        .replace(
+            "\"run.checkpoint_every\" = 250",
+            "\"run.checkpoint_every\" = 500\n\"distributed.actor_batch\" = 8\n\"distributed.publish_every\" = 20",
+        );
+    fs::write(&grid, &small).expect("grid");
+    let out = dir.join("out");
+    let run = sweep(&grid, &out)
+        .arg("--distributed")
+        .output()
+        .expect("sweep");
+    let text =
+        String::from_utf8_lossy(&run.stdout).into_owned() + &String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{text}");
+    assert!(text.contains("sweep: all 2 runs done"), "{text}");
+    for name in [RUNS[0], RUNS[1]] {
+        let run_dir = out.join(name);
+        // Its last evaluation at the end: a distributed learner evaluates at the first
+        // step count past each multiple (batches of 8 arrive), so at ≥ 1000.
+        let rows = eval_returns(&run_dir);
+        let last: u64 = rows
+            .last()
+            .and_then(|r| r.split(',').next()?.parse().ok())
+            .unwrap_or(0);
+        assert!((1000..1000 + 64).contains(&last), "{name}: {rows:?}");
+        // A distributed run: its learner served actor processes over the transports.
+        let log = fs::read_to_string(out.join(format!("{name}.log"))).expect("log");
+        assert!(
+            log.contains("serving"),
+            "{name} was not a served run: {log}"
+        );
+        let config = fs::read_to_string(run_dir.join("config.toml")).expect("config");
+        assert!(config.contains("in_process = false"), "{config}");
+    }
+    let report = Command::new(LEARNER)
+        .arg("report")
+        .arg(&out)
+        .args(["--baseline", "method=vanilla,delay=2"])
+        .output()
+        .expect("report");
+    assert!(
+        report.status.success(),
+        "{}",
+        String::from_utf8_lossy(&report.stderr)
+    );
+    let md = fs::read_to_string(out.join("report.md")).expect("report.md");
+    assert!(
+        md.contains("| InvertedPendulum-v4 | fixed 2 | augmented-mlp | 1 |"),
+        "{md}"
     );
     let _ = fs::remove_dir_all(&dir);
 }
