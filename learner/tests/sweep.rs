@@ -43,16 +43,34 @@ fn sweep(grid: &Path, out: &Path) -> Command {
     cmd
 }
 
-/// `report OUT` into section `tiny` of `results`, vanilla at delay 2 the baseline.
-fn report_into(out: &Path, results: &Path) -> std::process::Output {
+/// `report OUT ARGS…`.
+fn report(out: &Path, args: &[&str]) -> std::process::Output {
     Command::new(LEARNER)
         .arg("report")
         .arg(out)
-        .args(["--baseline", "method=vanilla,delay=2", "--results"])
-        .arg(results)
-        .args(["--section", "tiny"])
+        .args(args)
         .output()
         .expect("report")
+}
+
+/// `report OUT ARGS…` with vanilla at delay 2 the baseline, which must succeed; its
+/// `report.md`.
+fn reported(out: &Path, args: &[&str]) -> String {
+    let mut all = vec!["--baseline", "method=vanilla,delay=2"];
+    all.extend_from_slice(args);
+    let done = report(out, &all);
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    fs::read_to_string(out.join("report.md")).expect("report.md")
+}
+
+/// `report OUT` into section `tiny` of `results`, vanilla at delay 2 the baseline.
+fn report_into(out: &Path, results: &Path) {
+    let results = results.to_str().expect("a UTF-8 path");
+    reported(out, &["--results", results, "--section", "tiny"]);
 }
 
 /// `step,eval_return` of every evaluation of a run (not the wall time).
@@ -154,12 +172,7 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
     // The report, into a results file with hand-written text around it.
     let results = dir.join("results.md");
     fs::write(&results, "# Results\n\nWritten by hand.\n").expect("results");
-    let report = report_into(&out, &results);
-    assert!(
-        report.status.success(),
-        "{}",
-        String::from_utf8_lossy(&report.stderr)
-    );
+    report_into(&out, &results);
     let md = fs::read_to_string(&results).expect("results");
     assert!(md.starts_with("# Results\n\nWritten by hand.\n"), "{md}");
     assert!(md.contains("<!-- report:tiny -->") && md.contains("<!-- /report:tiny -->"));
@@ -185,8 +198,7 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
         assert!(bytes.starts_with(b"\x89PNG"), "{png}");
     }
     // Reported again, the section is replaced, not repeated.
-    let again = report_into(&out, &results);
-    assert!(again.status.success());
+    report_into(&out, &results);
     let md2 = fs::read_to_string(&results).expect("results");
     assert_eq!(md2.matches("<!-- report:tiny -->").count(), 1);
     assert_eq!(md, md2, "the same runs give the same report");
@@ -194,29 +206,14 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
     // A sweep still under way: refused as it is, reported with --partial, which
     // says what is missing and reports the rest.
     fs::remove_dir_all(twin.join(RUNS[3])).expect("remove a run");
-    let e = Command::new(LEARNER)
-        .arg("report")
-        .arg(&twin)
-        .output()
-        .expect("report");
+    let e = report(&twin, &[]);
     let text = String::from_utf8_lossy(&e.stderr);
     assert!(!e.status.success());
     assert!(
         text.contains(&format!("run {} has not started", RUNS[3])) && text.contains("--partial"),
         "{text}"
     );
-    let part = Command::new(LEARNER)
-        .arg("report")
-        .arg(&twin)
-        .args(["--partial", "--baseline", "method=vanilla,delay=2"])
-        .output()
-        .expect("report");
-    assert!(
-        part.status.success(),
-        "{}",
-        String::from_utf8_lossy(&part.stderr)
-    );
-    let md = fs::read_to_string(twin.join("report.md")).expect("report.md");
+    let md = reported(&twin, &["--partial"]);
     assert!(md.contains("3 of 4 runs finished"), "{md}");
     assert!(md.contains(&format!("- {}: not started", RUNS[3])), "{md}");
     assert!(
@@ -252,11 +249,7 @@ fn a_grid_that_changed_under_its_runs_is_refused() {
     // A report of an unfinished sweep says which run is missing.
     let missing = dir.join("missing");
     fs::create_dir_all(&missing).expect("dir");
-    let e = Command::new(LEARNER)
-        .arg("report")
-        .arg(&missing)
-        .output()
-        .expect("report");
+    let e = report(&missing, &[]);
     assert!(!e.status.success());
     assert!(
         String::from_utf8_lossy(&e.stderr).contains("is")
@@ -307,18 +300,7 @@ fn a_distributed_sweep_runs_learner_and_actor_processes_and_reports() {
         let config = fs::read_to_string(run_dir.join("config.toml")).expect("config");
         assert!(config.contains("in_process = false"), "{config}");
     }
-    let report = Command::new(LEARNER)
-        .arg("report")
-        .arg(&out)
-        .args(["--baseline", "method=vanilla,delay=2"])
-        .output()
-        .expect("report");
-    assert!(
-        report.status.success(),
-        "{}",
-        String::from_utf8_lossy(&report.stderr)
-    );
-    let md = fs::read_to_string(out.join("report.md")).expect("report.md");
+    let md = reported(&out, &[]);
     assert!(
         md.contains("| InvertedPendulum-v4 | fixed 2 | augmented-mlp | 1 |"),
         "{md}"
