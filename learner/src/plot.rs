@@ -144,6 +144,13 @@ pub fn curves(
         return Ok(());
     }
     let x_max = all().map(|r| r.0).fold(1.0, f64::max);
+    // A short axis (delay steps) is labelled at every whole number, a long one (env
+    // steps) at ten places.
+    let x_labels = if x_max <= 20.0 {
+        x_max as usize + 1
+    } else {
+        10
+    };
     let lo = all().map(|r| r.1 - r.2).fold(f64::INFINITY, f64::min);
     let hi = all().map(|r| r.1 + r.2).fold(f64::NEG_INFINITY, f64::max);
     let pad = ((hi - lo) * 0.05).max(1.0);
@@ -155,10 +162,11 @@ pub fn curves(
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(70)
-        .build_cartesian_2d(0.0..x_max, (lo - pad)..(hi + pad))
+        .build_cartesian_2d(0.0..x_max * 1.02, (lo - pad)..(hi + pad))
         .map_err(|e| draw(e.to_string()))?;
     chart
         .configure_mesh()
+        .x_labels(x_labels)
         // Whole env steps, not 2000.0.
         .x_label_formatter(&|x| format!("{}", x.round() as i64))
         .x_desc(x_desc)
@@ -175,6 +183,20 @@ pub fn curves(
             .collect();
         chart
             .draw_series(std::iter::once(Polygon::new(band, color.mix(0.15))))
+            .map_err(|e| draw(e.to_string()))?;
+        // Every point marked, with its ± as a bar: a series of one point shows too.
+        chart
+            .draw_series(
+                rows.iter()
+                    .filter(|r| r.2 > 0.0)
+                    .map(|r| PathElement::new(vec![(r.0, r.1 - r.2), (r.0, r.1 + r.2)], color)),
+            )
+            .map_err(|e| draw(e.to_string()))?;
+        chart
+            .draw_series(
+                rows.iter()
+                    .map(|r| Circle::new((r.0, r.1), 3, color.filled())),
+            )
             .map_err(|e| draw(e.to_string()))?;
         let line = chart
             .draw_series(LineSeries::new(

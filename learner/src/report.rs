@@ -461,26 +461,39 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
             methods.push(g.label());
         }
     }
+    // The percent of the groups `pick` chooses (one per env), averaged over the envs,
+    // its S.E.M. from the per-env ones, and how many envs it averages.
+    let env_mean = |pick: &dyn Fn(&Group) -> bool| -> Option<(f64, f64, usize)> {
+        let per_env: Vec<(f64, f64)> = groups
+            .iter()
+            .filter(|g| pick(g))
+            .filter_map(percent)
+            .collect();
+        let n = per_env.len() as f64;
+        (!per_env.is_empty()).then(|| {
+            let mean = per_env.iter().map(|p| p.0).sum::<f64>() / n;
+            let sem = per_env.iter().map(|p| p.1 * p.1).sum::<f64>().sqrt() / n;
+            (mean, sem, per_env.len())
+        })
+    };
     let mut cells: BTreeMap<(String, String, u32), (f64, f64, usize)> = BTreeMap::new();
     for label in &methods {
         for (kind, max) in &settings {
-            let per_env: Vec<(f64, f64)> = groups
-                .iter()
-                .filter(|g| g.label() == *label && g.kind == *kind && g.max == *max)
-                .filter_map(percent)
-                .collect();
-            if per_env.is_empty() {
-                continue;
+            let pick = |g: &Group| g.label() == *label && g.kind == *kind && g.max == *max;
+            if let Some(cell) = env_mean(&pick) {
+                cells.insert((label.clone(), kind.clone(), *max), cell);
             }
-            let n = per_env.len() as f64;
-            let mean = per_env.iter().map(|p| p.0).sum::<f64>() / n;
-            let sem = per_env.iter().map(|p| p.1 * p.1).sum::<f64>().sqrt() / n;
-            cells.insert(
-                (label.clone(), kind.clone(), *max),
-                (mean, sem, per_env.len()),
-            );
         }
     }
+    // Without delay the kinds are one setting: each method's point at T = 0 in the
+    // percent-vs-delay figures.
+    let undelayed: BTreeMap<String, (f64, f64, usize)> = methods
+        .iter()
+        .filter_map(|label| {
+            let pick = |g: &Group| g.label() == *label && g.max == 0;
+            env_mean(&pick).map(|c| (label.clone(), c))
+        })
+        .collect();
     if !settings.is_empty() && !cells.is_empty() {
         let _ = writeln!(
             md,
@@ -562,21 +575,25 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
     kinds.dedup();
     let mut figure_md = String::new();
     for kind in &kinds {
-        let series: Vec<crate::plot::Series> = methods
-            .iter()
-            .filter_map(|label| {
-                let pts: Vec<(f64, f64, f64)> = settings
-                    .iter()
-                    .filter(|(k, _)| k == kind)
-                    .filter_map(|(k, t)| {
-                        cells
-                            .get(&(label.clone(), k.clone(), *t))
-                            .map(|(m, s, _)| (f64::from(*t), *m, *s))
-                    })
-                    .collect();
-                (!pts.is_empty()).then(|| (label.clone(), pts))
-            })
-            .collect();
+        let series: Vec<crate::plot::Series> =
+            methods
+                .iter()
+                .filter_map(|label| {
+                    let start = undelayed.get(label).map(|(m, s, _)| (0.0, *m, *s));
+                    let pts: Vec<(f64, f64, f64)> =
+                        start
+                            .into_iter()
+                            .chain(settings.iter().filter(|(k, _)| k == kind).filter_map(
+                                |(k, t)| {
+                                    cells
+                                        .get(&(label.clone(), k.clone(), *t))
+                                        .map(|(m, s, _)| (f64::from(*t), *m, *s))
+                                },
+                            ))
+                            .collect();
+                    (!pts.is_empty()).then(|| (label.clone(), pts))
+                })
+                .collect();
         if series.is_empty() {
             continue;
         }
