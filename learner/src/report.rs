@@ -552,12 +552,13 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                 .filter_map(|g| percent(g).map(|p| (g, p)))
                 .max_by(|a, b| a.1.0.total_cmp(&b.1.0));
             if let Some((g, (p, e))) = best {
+                let (m, s) = g.score();
                 let _ = writeln!(
                     best_rows,
                     "| {env} | {kind} {max} | {} | {} | {} | {} |",
                     g.label(),
                     g.runs.len(),
-                    fmt_pm(g.score().0, g.score().1),
+                    fmt_pm(m, s),
                     fmt_pm(p, e)
                 );
             }
@@ -575,25 +576,27 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
     kinds.dedup();
     let mut figure_md = String::new();
     for kind in &kinds {
-        let series: Vec<crate::plot::Series> =
-            methods
-                .iter()
-                .filter_map(|label| {
-                    let start = undelayed.get(label).map(|(m, s, _)| (0.0, *m, *s));
-                    let pts: Vec<(f64, f64, f64)> =
-                        start
-                            .into_iter()
-                            .chain(settings.iter().filter(|(k, _)| k == kind).filter_map(
-                                |(k, t)| {
-                                    cells
-                                        .get(&(label.clone(), k.clone(), *t))
-                                        .map(|(m, s, _)| (f64::from(*t), *m, *s))
-                                },
-                            ))
-                            .collect();
-                    (!pts.is_empty()).then(|| (label.clone(), pts))
-                })
-                .collect();
+        let series: Vec<crate::plot::Series> = methods
+            .iter()
+            .filter_map(|label| {
+                let mut pts: Vec<(f64, f64, f64)> = undelayed
+                    .get(label)
+                    .map(|(m, s, _)| (0.0, *m, *s))
+                    .into_iter()
+                    .collect();
+                pts.extend(
+                    settings
+                        .iter()
+                        .filter(|(k, _)| k == kind)
+                        .filter_map(|(k, t)| {
+                            cells
+                                .get(&(label.clone(), k.clone(), *t))
+                                .map(|(m, s, _)| (f64::from(*t), *m, *s))
+                        }),
+                );
+                (!pts.is_empty()).then(|| (label.clone(), pts))
+            })
+            .collect();
         if series.is_empty() {
             continue;
         }
