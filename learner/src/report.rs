@@ -104,15 +104,16 @@ struct Group {
     runs: Vec<Run>,
 }
 
-/// Mean and S.E.M. (sample std / √n; 0 for one value).
-fn mean_sem(xs: &[f64]) -> (f64, f64) {
+/// Mean and S.E.M. (sample std / √n). One value has no S.E.M.: `None`, not 0, so a
+/// single seed never reads as a certain score.
+fn mean_sem(xs: &[f64]) -> (f64, Option<f64>) {
     let n = xs.len() as f64;
     let mean = xs.iter().sum::<f64>() / n;
     if xs.len() < 2 {
-        return (mean, 0.0);
+        return (mean, None);
     }
     let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
-    (mean, (var / n).sqrt())
+    (mean, Some((var / n).sqrt()))
 }
 
 impl Group {
@@ -124,7 +125,7 @@ impl Group {
         }
     }
 
-    fn score(&self) -> (f64, f64) {
+    fn score(&self) -> (f64, Option<f64>) {
         mean_sem(&self.runs.iter().map(|r| r.score).collect::<Vec<_>>())
     }
 
@@ -288,14 +289,15 @@ fn groups(
 /// `m ± s` in percent of a baseline `b ± sb` (independent runs): the S.E.M. by the
 /// delta method, `100 · √(s² + (m/b)² · sb²) / |b|`, so the baseline's own spread is
 /// in every percent's error bar; the baseline itself is exactly 100 % of itself, its
-/// bar its own `100 · s / |b|`.
-fn percent_of(m: f64, s: f64, b: f64, sb: f64, itself: bool) -> (f64, f64) {
+/// bar its own `100 · s / |b|`. Without either S.E.M. (one seed) the percent has none.
+fn percent_of(m: f64, s: Option<f64>, b: f64, sb: Option<f64>, itself: bool) -> (f64, Option<f64>) {
     let sem = if itself {
         s
     } else {
-        (s * s + (m / b).powi(2) * sb * sb).sqrt()
+        s.zip(sb)
+            .map(|(s, sb)| (s * s + (m / b).powi(2) * sb * sb).sqrt())
     };
-    (100.0 * m / b.abs(), 100.0 * sem / b.abs())
+    (100.0 * m / b.abs(), sem.map(|e| 100.0 * e / b.abs()))
 }
 
 /// `path` relative to the folder `from` (both made absolute).
@@ -320,8 +322,21 @@ fn relative(path: &Path, from: &Path) -> PathBuf {
     out
 }
 
-fn fmt_pm(mean: f64, sem: f64) -> String {
-    format!("{mean:.1} ± {sem:.1}")
+/// A percent averaged over envs: the mean, its S.E.M. (where every env has one) and
+/// how many envs it averages.
+type EnvMean = (f64, Option<f64>, usize);
+
+/// `mean ± sem`, or `mean ± n/a` where there is no S.E.M. (one seed).
+fn fmt_pm(mean: f64, sem: Option<f64>) -> String {
+    match sem {
+        Some(sem) => format!("{mean:.1} ± {sem:.1}"),
+        None => format!("{mean:.1} ± n/a"),
+    }
+}
+
+/// A CSV field: the value, or empty where there is none.
+fn csv_field(v: Option<f64>, decimals: usize) -> String {
+    v.map_or(String::new(), |v| format!("{v:.decimals$}"))
 }
 
 /// What a report produced.
@@ -350,7 +365,7 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         g.method == b_method && g.max == b_max && b_kind.as_ref().is_none_or(|k| *k == g.kind)
     };
     // Per env: the baseline's score, mean and S.E.M.
-    let mut baseline: BTreeMap<String, (f64, f64)> = BTreeMap::new();
+    let mut baseline: BTreeMap<String, (f64, Option<f64>)> = BTreeMap::new();
     for g in groups.iter().filter(|g| is_baseline(g)) {
         if baseline.insert(g.env.clone(), g.score()).is_some() {
             return Err(ReportError::Input(format!(
@@ -359,7 +374,7 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
             )));
         }
     }
-    let percent = |g: &Group| -> Option<(f64, f64)> {
+    let percent = |g: &Group| -> Option<(f64, Option<f64>)> {
         let (b, sb) = *baseline.get(&g.env)?;
         let (m, s) = g.score();
         Some(percent_of(m, s, b, sb, is_baseline(g)))
@@ -387,7 +402,7 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
     let mut md = String::new();
     let _ = writeln!(
         md,
-        "Budget: {} env steps per run; up to {seeds} seeds per setting; a run's score is the mean of its last {} evaluation returns; ± is the S.E.M. over seeds. Percent: of `{}` on the same env at the same budget (its ± includes the baseline's S.E.M.).\n",
+        "Budget: {} env steps per run; up to {seeds} seeds per setting; a run's score is the mean of its last {} evaluation returns; ± is the S.E.M. over seeds (n/a for a single seed). Percent: of `{}` on the same env at the same budget (its ± includes the baseline's S.E.M., so it is n/a where either has a single seed).\n",
         budgets
             .iter()
             .map(u64::to_string)
@@ -430,15 +445,16 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         );
         let _ = writeln!(
             csv,
-            "{},{},{},{},\"{}\",{},{m:.3},{s:.3},{},{},{}",
+            "{},{},{},{},\"{}\",{},{m:.3},{},{},{},{}",
             g.env,
             g.kind,
             g.max,
             g.method,
             g.extra,
             g.runs.len(),
-            pct.map_or(String::new(), |(p, _)| format!("{p:.2}")),
-            pct.map_or(String::new(), |(_, e)| format!("{e:.2}")),
+            csv_field(s, 3),
+            csv_field(pct.map(|(p, _)| p), 2),
+            csv_field(pct.and_then(|(_, e)| e), 2),
             g.runs
                 .iter()
                 .map(|r| r.name.as_str())
@@ -462,9 +478,10 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         }
     }
     // The percent of the groups `pick` chooses (one per env), averaged over the envs,
-    // its S.E.M. from the per-env ones, and how many envs it averages.
-    let env_mean = |pick: &dyn Fn(&Group) -> bool| -> Option<(f64, f64, usize)> {
-        let per_env: Vec<(f64, f64)> = groups
+    // its S.E.M. from the per-env ones (none if any env has none), and how many envs it
+    // averages.
+    let env_mean = |pick: &dyn Fn(&Group) -> bool| -> Option<EnvMean> {
+        let per_env: Vec<(f64, Option<f64>)> = groups
             .iter()
             .filter(|g| pick(g))
             .filter_map(percent)
@@ -472,11 +489,15 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         let n = per_env.len() as f64;
         (!per_env.is_empty()).then(|| {
             let mean = per_env.iter().map(|p| p.0).sum::<f64>() / n;
-            let sem = per_env.iter().map(|p| p.1 * p.1).sum::<f64>().sqrt() / n;
+            let sem = per_env
+                .iter()
+                .map(|p| p.1.map(|e| e * e))
+                .sum::<Option<f64>>()
+                .map(|v| v.sqrt() / n);
             (mean, sem, per_env.len())
         })
     };
-    let mut cells: BTreeMap<(String, String, u32), (f64, f64, usize)> = BTreeMap::new();
+    let mut cells: BTreeMap<(String, String, u32), EnvMean> = BTreeMap::new();
     for label in &methods {
         for (kind, max) in &settings {
             let pick = |g: &Group| g.label() == *label && g.kind == *kind && g.max == *max;
@@ -487,7 +508,7 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
     }
     // Without delay the kinds are one setting: each method's point at T = 0 in the
     // percent-vs-delay figures.
-    let undelayed: BTreeMap<String, (f64, f64, usize)> = methods
+    let undelayed: BTreeMap<String, EnvMean> = methods
         .iter()
         .filter_map(|label| {
             let pick = |g: &Group| g.label() == *label && g.max == 0;
@@ -503,8 +524,8 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         let header: Vec<String> = settings.iter().map(|(k, t)| format!("{k} {t}")).collect();
         let _ = writeln!(md, "| method | {} |", header.join(" | "));
         let _ = writeln!(md, "|---|{}", "---|".repeat(settings.len()));
-        // Per column: the best, and those within its S.E.M.
-        let best: BTreeMap<(String, u32), (f64, f64)> = settings
+        // Per column: the best, and those within its S.E.M. (ties only, where it has none).
+        let best: BTreeMap<(String, u32), (f64, Option<f64>)> = settings
             .iter()
             .filter_map(|(k, t)| {
                 cells
@@ -528,7 +549,7 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                             fmt_pm(*m, *s)
                         };
                         let (bm, bs) = best[&(k.clone(), *t)];
-                        if bm - m <= bs {
+                        if *m >= bm || bs.is_some_and(|bs| bm - m <= bs) {
                             format!("**{text}**")
                         } else {
                             text
@@ -581,7 +602,7 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
             .filter_map(|label| {
                 let mut pts: Vec<(f64, f64, f64)> = undelayed
                     .get(label)
-                    .map(|(m, s, _)| (0.0, *m, *s))
+                    .map(|(m, s, _)| (0.0, *m, s.unwrap_or(0.0)))
                     .into_iter()
                     .collect();
                 pts.extend(
@@ -591,7 +612,7 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                         .filter_map(|(k, t)| {
                             cells
                                 .get(&(label.clone(), k.clone(), *t))
-                                .map(|(m, s, _)| (f64::from(*t), *m, *s))
+                                .map(|(m, s, _)| (f64::from(*t), *m, s.unwrap_or(0.0)))
                         }),
                 );
                 (!pts.is_empty()).then(|| (label.clone(), pts))
@@ -640,8 +661,9 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                             .filter_map(|r| r.curve.iter().find(|(rs, _)| rs == s).map(|p| p.1))
                             .collect();
                         (vals.len() == g.runs.len()).then(|| {
+                            // One seed: no band.
                             let (m, e) = mean_sem(&vals);
-                            (*s, m, e)
+                            (*s, m, e.unwrap_or(0.0))
                         })
                     })
                     .collect();
@@ -812,20 +834,34 @@ mod tests {
 
     #[test]
     fn mean_and_sem_of_seeds() {
-        assert_eq!(mean_sem(&[2.0]), (2.0, 0.0));
+        assert_eq!(mean_sem(&[2.0]), (2.0, None), "one seed has no S.E.M.");
         let (m, s) = mean_sem(&[1.0, 2.0, 3.0]);
+        let s = s.expect("three seeds");
         assert!((m - 2.0).abs() < 1e-12 && (s - (1.0f64 / 3.0).sqrt()).abs() < 1e-12);
+        assert_eq!(fmt_pm(2.0, None), "2.0 ± n/a");
+        assert_eq!(fmt_pm(2.0, Some(0.25)), "2.0 ± 0.2");
     }
 
     #[test]
     fn a_percent_carries_the_baselines_spread() {
         // The baseline itself: 100 %, its own spread only.
-        assert_eq!(percent_of(50.0, 5.0, 50.0, 5.0, true), (100.0, 10.0));
+        assert_eq!(
+            percent_of(50.0, Some(5.0), 50.0, Some(5.0), true),
+            (100.0, Some(10.0))
+        );
         // Another group at half the baseline: √(2² + 0.5² · 4²) = √8 of 50.
-        let (p, e) = percent_of(25.0, 2.0, 50.0, 4.0, false);
+        let (p, e) = percent_of(25.0, Some(2.0), 50.0, Some(4.0), false);
+        let e = e.expect("both have an S.E.M.");
         assert!((p - 50.0).abs() < 1e-12 && (e - 200.0 * 8f64.sqrt() / 100.0).abs() < 1e-12);
         // A negative baseline is scaled by its size: the sign of the score stays.
-        assert_eq!(percent_of(-10.0, 0.0, -20.0, 0.0, false), (-50.0, 0.0));
+        assert_eq!(
+            percent_of(-10.0, Some(0.0), -20.0, Some(0.0), false),
+            (-50.0, Some(0.0))
+        );
+        // One seed on either side: the percent is known, its S.E.M. is not.
+        assert_eq!(percent_of(25.0, None, 50.0, Some(4.0), false), (50.0, None));
+        assert_eq!(percent_of(25.0, Some(2.0), 50.0, None, false), (50.0, None));
+        assert_eq!(percent_of(50.0, None, 50.0, None, true), (100.0, None));
     }
 
     #[test]

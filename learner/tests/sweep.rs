@@ -220,6 +220,15 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
         md.contains("| InvertedPendulum-v4 | fixed 2 | augmented-mlp | 1 |"),
         "the group has one seed left: {md}"
     );
+    let row = md
+        .lines()
+        .find(|l| l.starts_with("| InvertedPendulum-v4 | fixed 2 | augmented-mlp | 1 |"))
+        .expect("row");
+    assert_eq!(
+        row.matches("± n/a").count(),
+        2,
+        "one seed: neither its score nor its percent has an S.E.M.: {row}"
+    );
     let _ = fs::remove_dir_all(&dir);
 }
 
