@@ -161,6 +161,28 @@ pub fn cpu_has_bf16() -> bool {
     })
 }
 
+/// This CPU as a run's record names it: its model and the vector units that decide
+/// which kernels libtorch takes (so which bits an f32 run gives), e.g.
+/// `Intel(R) Xeon(R) Processor @ 2.00GHz [avx2 avx512f]`; `unknown` off Linux.
+pub fn cpu_kind() -> String {
+    let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") else {
+        return "unknown".into();
+    };
+    let field = |name: &str| {
+        info.lines()
+            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == name))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_owned())
+    };
+    let model = field("model name").unwrap_or_else(|| "unknown".into());
+    let flags = field("flags").unwrap_or_default();
+    let units: Vec<&str> = ["avx2", "avx512f", "avx512_bf16", "amx_bf16"]
+        .into_iter()
+        .filter(|u| flags.split_whitespace().any(|f| f == *u))
+        .collect();
+    format!("{model} [{}]", units.join(" "))
+}
+
 /// Cores this process may run on.
 pub fn available_cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())

@@ -301,7 +301,7 @@ fn percent_of(m: f64, s: Option<f64>, b: f64, sb: Option<f64>, itself: bool) -> 
 }
 
 /// `path` relative to the folder `from` (both made absolute).
-fn relative(path: &Path, from: &Path) -> PathBuf {
+pub(crate) fn relative(path: &Path, from: &Path) -> PathBuf {
     let abs = |p: &Path| -> Vec<std::ffi::OsString> {
         std::path::absolute(p)
             .unwrap_or_else(|_| p.to_owned())
@@ -325,6 +325,24 @@ fn relative(path: &Path, from: &Path) -> PathBuf {
 /// A percent averaged over envs: the mean, its S.E.M. (where every env has one) and
 /// how many envs it averages.
 type EnvMean = (f64, Option<f64>, usize);
+
+/// Which cells of one Table-1-form column are bold: the best of those that average
+/// all `n_envs` envs, and those within its S.E.M. (ties only, where it has none). A
+/// cell over fewer envs is bold never: its average is over another set of envs.
+fn bold_in_column(cells: &[EnvMean], n_envs: usize) -> Vec<bool> {
+    let best = cells
+        .iter()
+        .filter(|c| c.2 == n_envs)
+        .max_by(|a, b| a.0.total_cmp(&b.0));
+    cells
+        .iter()
+        .map(|&(m, _, n)| {
+            best.is_some_and(|&(bm, bs, _)| {
+                n == n_envs && (m >= bm || bs.is_some_and(|bs| bm - m <= bs))
+            })
+        })
+        .collect()
+}
 
 /// `mean ± sem`, or `mean ± n/a` where there is no S.E.M. (one seed).
 fn fmt_pm(mean: f64, sem: Option<f64>) -> String {
@@ -524,16 +542,21 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         let header: Vec<String> = settings.iter().map(|(k, t)| format!("{k} {t}")).collect();
         let _ = writeln!(md, "| method | {} |", header.join(" | "));
         let _ = writeln!(md, "|---|{}", "---|".repeat(settings.len()));
-        // Per column: the best, and those within its S.E.M. (ties only, where it has none).
-        let best: BTreeMap<(String, u32), (f64, Option<f64>)> = settings
+        // Per column: which cells are bold (see `bold_in_column`).
+        let bold: BTreeMap<(String, String, u32), bool> = settings
             .iter()
-            .filter_map(|(k, t)| {
-                cells
+            .flat_map(|(k, t)| {
+                let column: Vec<(&(String, String, u32), &EnvMean)> = cells
                     .iter()
                     .filter(|((_, ck, ct), _)| ck == k && ct == t)
-                    .map(|(_, v)| (v.0, v.1))
-                    .max_by(|a, b| a.0.total_cmp(&b.0))
-                    .map(|b| ((k.clone(), *t), b))
+                    .collect();
+                let values: Vec<EnvMean> = column.iter().map(|(_, v)| **v).collect();
+                let flags = bold_in_column(&values, envs.len());
+                column
+                    .into_iter()
+                    .zip(flags)
+                    .map(|((key, _), b)| (key.clone(), b))
+                    .collect::<Vec<_>>()
             })
             .collect();
         for label in &methods {
@@ -548,8 +571,7 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                         } else {
                             fmt_pm(*m, *s)
                         };
-                        let (bm, bs) = best[&(k.clone(), *t)];
-                        if *m >= bm || bs.is_some_and(|bs| bm - m <= bs) {
+                        if bold[&(label.clone(), k.clone(), *t)] {
                             format!("**{text}**")
                         } else {
                             text
@@ -561,6 +583,11 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                 let _ = writeln!(md, "| {label} | {} |", row.join(" | "));
             }
         }
+        let _ = writeln!(
+            md,
+            "\nBold: per column, the best average over all {} envs and those within its S.E.M.; an average over fewer envs (the sweep has not run them all yet) is compared with none.",
+            envs.len()
+        );
     }
 
     // Per env and delay setting: the best method, and how it stands to the baseline.
@@ -862,6 +889,26 @@ mod tests {
         assert_eq!(percent_of(25.0, None, 50.0, Some(4.0), false), (50.0, None));
         assert_eq!(percent_of(25.0, Some(2.0), 50.0, None, false), (50.0, None));
         assert_eq!(percent_of(50.0, None, 50.0, None, true), (100.0, None));
+    }
+
+    #[test]
+    fn bold_goes_to_the_best_over_every_env_and_those_within_its_sem() {
+        // An average over one env, however high, is not compared with four-env ones.
+        let cells = [(194.0, None, 4), (234.0, None, 3), (150.0, None, 4)];
+        assert_eq!(bold_in_column(&cells, 4), [true, false, false]);
+        // Within the best's S.E.M. is bold too; just outside it is not.
+        let cells = [
+            (90.0, Some(5.0), 4),
+            (86.0, Some(1.0), 4),
+            (84.0, Some(1.0), 4),
+        ];
+        assert_eq!(bold_in_column(&cells, 4), [true, true, false]);
+        // Without an S.E.M., only ties with the best.
+        let cells = [(90.0, None, 4), (90.0, None, 4), (89.9, None, 4)];
+        assert_eq!(bold_in_column(&cells, 4), [true, true, false]);
+        // No cell covers every env yet: none is bold.
+        let cells = [(300.0, Some(1.0), 1), (100.0, Some(1.0), 2)];
+        assert_eq!(bold_in_column(&cells, 4), [false, false]);
     }
 
     #[test]

@@ -21,14 +21,20 @@
 //! "env.delay.max" = 4
 //! ```
 //!
+//! (`order = "cell"` at the top runs each cell on every seed before the next cell;
+//! the default, `order = "seed"`, runs every cell's first seed before any second.)
+//!
 //! Every key is a config key as `--set` takes it. Each run is the base config with
 //! `set`, one value of every axis, one expansion of one cell and one seed on top, in
 //! `OUT/<name>`, where the name is readable and stable: env, delay, method, then any
 //! other key the grid varies, then the seed (`Hopper-v4-fixed4-augmented-mlp-seed0`).
 //! Every config is built and checked before anything runs. They run seed by seed
-//! (every run of the first seed before any of the second), cell by cell in the
-//! grid's order, each cell expansion on every axis value in turn, so a long sweep
-//! fills whole rows of its table first: list the cells that matter most first. Runs are
+//! (every run of the first seed before any of the second; with `order = "cell"`,
+//! each cell on every seed before the next cell), cell by cell in the grid's order,
+//! each cell expansion on every axis value in turn, so a long sweep fills whole rows
+//! of its table first (or, by cell, its first rows with error bars): list the cells
+//! that matter most first. The order does not change the runs, only when each runs,
+//! so a sweep under way may change it and resume. Runs are
 //! `delayrl-learner train` child processes (`--in-process` unless `--distributed`),
 //! at most `--parallel` at once, each with `run.torch_threads = 1` unless the grid
 //! says otherwise, its output in `OUT/<name>.log`. A run whose `metrics.csv` reaches
@@ -152,6 +158,19 @@ struct GridFile {
     axes: toml::Table,
     #[serde(default)]
     cells: Vec<toml::Table>,
+    #[serde(default)]
+    order: Option<String>,
+}
+
+/// The order a sweep runs in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Order {
+    /// Seed by seed: every cell's first seed before any second seed (whole rows of
+    /// the table early, without error bars).
+    Seed,
+    /// Cell by cell: each cell on every seed before the next cell (the first cells'
+    /// error bars early).
+    Cell,
 }
 
 /// One run of a sweep.
@@ -170,7 +189,8 @@ pub struct SweepRun {
 /// A sweep: the base config and the runs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Sweep {
-    /// The base config file (absolute), if any.
+    /// The base config file, if any: absolute as read from a grid; in `sweep.json`,
+    /// relative to the sweep's folder (so a committed sweep names no machine's path).
     pub base: Option<PathBuf>,
     /// The runs, in grid order.
     pub runs: Vec<SweepRun>,
@@ -303,37 +323,52 @@ impl Sweep {
             source,
         })?;
         let mut runs = Vec::new();
-        // Seeds outermost, axes innermost: each cell (a row of the table) runs on every
-        // axis value (every env) before the next cell starts, and every cell's first
-        // seed before any second seed, so in a long sweep whole rows of the table
-        // (without error bars yet) come early, in the order the grid lists its cells.
-        for seed in &seeds {
-            for cell in &cells {
-                for expansion in product(cell) {
-                    for axis in product(&grid.axes) {
-                        let varied: Vec<(String, toml::Value)> =
-                            axis.iter().chain(&expansion).cloned().collect();
-                        let mut overrides = fixed.clone();
-                        if threads {
-                            overrides.push("run.torch_threads=1".into());
-                        }
-                        overrides
-                            .extend(varied.iter().map(|(k, v)| format!("{k}={}", set_value(v))));
-                        overrides.push(format!("run.seed={seed}"));
-                        let cfg =
-                            TrainConfig::load(base.as_deref(), &overrides).map_err(|source| {
-                                SweepError::Config {
-                                    path: path.to_owned(),
-                                    run: overrides.join(" "),
-                                    source,
-                                }
-                            })?;
-                        runs.push(SweepRun {
-                            name: run_name(&cfg, &varied),
-                            overrides,
-                            total_steps: cfg.run.total_steps,
-                        });
+        // Axes innermost: each cell expansion (a row of the table) runs on every axis
+        // value (every env) in turn. Outside that, seed by seed (every cell's first
+        // seed before any second seed: whole rows early, without error bars) or cell
+        // by cell (each cell on every seed before the next: its error bars early).
+        let order = match grid.order.as_deref() {
+            None | Some("seed") => Order::Seed,
+            Some("cell") => Order::Cell,
+            Some(other) => {
+                return Err(bad(format!(
+                    "order: \"{other}\" is not an order (\"seed\" or \"cell\")"
+                )));
+            }
+        };
+        let order: Vec<(u64, &toml::Table)> = match order {
+            Order::Seed => seeds
+                .iter()
+                .flat_map(|s| cells.iter().map(move |c| (*s, c)))
+                .collect(),
+            Order::Cell => cells
+                .iter()
+                .flat_map(|c| seeds.iter().map(move |s| (*s, c)))
+                .collect(),
+        };
+        for (seed, cell) in order {
+            for expansion in product(cell) {
+                for axis in product(&grid.axes) {
+                    let varied: Vec<(String, toml::Value)> =
+                        axis.iter().chain(&expansion).cloned().collect();
+                    let mut overrides = fixed.clone();
+                    if threads {
+                        overrides.push("run.torch_threads=1".into());
                     }
+                    overrides.extend(varied.iter().map(|(k, v)| format!("{k}={}", set_value(v))));
+                    overrides.push(format!("run.seed={seed}"));
+                    let cfg = TrainConfig::load(base.as_deref(), &overrides).map_err(|source| {
+                        SweepError::Config {
+                            path: path.to_owned(),
+                            run: overrides.join(" "),
+                            source,
+                        }
+                    })?;
+                    runs.push(SweepRun {
+                        name: run_name(&cfg, &varied),
+                        overrides,
+                        total_steps: cfg.run.total_steps,
+                    });
                 }
             }
         }
@@ -461,7 +496,14 @@ pub fn sweep(
         }
     }
     let listing = args.out.join("sweep.json");
-    let text = serde_json::to_string_pretty(&plan).expect("invariant: the plan serialises");
+    let listed = Sweep {
+        base: plan
+            .base
+            .as_deref()
+            .map(|b| crate::report::relative(b, &args.out)),
+        runs: plan.runs.clone(),
+    };
+    let text = serde_json::to_string_pretty(&listed).expect("invariant: the plan serialises");
     if args.dry_run {
         return Ok(());
     }
@@ -487,7 +529,11 @@ pub fn sweep(
             let dir = args.out.join(&run.name);
             fs::create_dir_all(&dir).map_err(io(&dir))?;
             let record = dir.join("sweep-run.json");
-            let json = serde_json::to_string_pretty(run).expect("invariant: a run serialises");
+            // The run and the CPU it runs on (an f32 run regenerates bit for bit on
+            // the same kind of CPU; `state` reads only the run back).
+            let mut held = serde_json::to_value(run).expect("invariant: a run serialises");
+            held["cpu"] = crate::hardware::cpu_kind().into();
+            let json = serde_json::to_string_pretty(&held).expect("invariant: a value serialises");
             fs::write(&record, json + "\n").map_err(io(&record))?;
             let log = args.out.join(format!("{}.log", run.name));
             let file = fs::File::create(&log).map_err(io(&log))?;
@@ -683,6 +729,50 @@ seeds = [0, 1]
                 "env.delay.max=4",
                 "run.seed=0"
             ]
+        );
+    }
+
+    #[test]
+    fn a_grid_in_cell_order_runs_each_cell_on_every_seed_first() {
+        let text = r#"
+seeds = [0, 1]
+[axes]
+"env.id" = ["InvertedPendulum-v4", "Hopper-v4"]
+[[cells]]
+"agent.method" = "vanilla"
+"env.delay.max" = 0
+[[cells]]
+"agent.method" = "augmented-mlp"
+"env.delay.max" = 4
+"#;
+        let by_seed = grid(text).expect("grid");
+        let by_cell = grid(&format!("order = \"cell\"\n{text}")).expect("grid");
+        let names = |s: &Sweep| s.runs.iter().map(|r| r.name.clone()).collect::<Vec<_>>();
+        assert_eq!(
+            names(&by_cell),
+            [
+                "InvertedPendulum-v4-d0-vanilla-seed0",
+                "Hopper-v4-d0-vanilla-seed0",
+                "InvertedPendulum-v4-d0-vanilla-seed1",
+                "Hopper-v4-d0-vanilla-seed1",
+                "InvertedPendulum-v4-fixed4-augmented-mlp-seed0",
+                "Hopper-v4-fixed4-augmented-mlp-seed0",
+                "InvertedPendulum-v4-fixed4-augmented-mlp-seed1",
+                "Hopper-v4-fixed4-augmented-mlp-seed1",
+            ]
+        );
+        // The same runs, with the same configs, as in seed order: only the order differs
+        // (so a sweep under way can change its order and resume).
+        let mut a = by_seed.runs.clone();
+        let mut b = by_cell.runs.clone();
+        a.sort_by(|x, y| x.name.cmp(&y.name));
+        b.sort_by(|x, y| x.name.cmp(&y.name));
+        assert_eq!(a, b);
+        assert_ne!(names(&by_seed), names(&by_cell));
+        let e = grid(&format!("order = \"env\"\n{text}")).expect_err("no such order");
+        assert!(
+            e.to_string().contains("order: \"env\" is not an order"),
+            "{e}"
         );
     }
 

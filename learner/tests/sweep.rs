@@ -97,7 +97,8 @@ const RUNS: [&str; 4] = [
 fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
     let dir = scratch("grid");
     let grid = dir.join("tiny.toml");
-    fs::write(&grid, GRID).expect("grid");
+    fs::write(dir.join("base.toml"), "[agent]\nhidden = [32, 32]\n").expect("base");
+    fs::write(&grid, format!("base = \"base.toml\"\n{GRID}")).expect("grid");
     let out = dir.join("out");
 
     // Interrupted once the first run has written a checkpoint.
@@ -137,6 +138,16 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
         .map(|r| r["name"].as_str().expect("name"))
         .collect();
     assert_eq!(names, RUNS);
+    // The listing names the base relative to the sweep's folder, not by this machine's path.
+    assert_eq!(listing["base"], "../base.toml", "{listing}");
+    // Each run's record holds its overrides and the CPU it ran on.
+    let record: serde_json::Value = serde_json::from_str(
+        &fs::read_to_string(first.join("sweep-run.json")).expect("sweep-run.json"),
+    )
+    .expect("json");
+    assert_eq!(record["name"], RUNS[0], "{record}");
+    let cpu = record["cpu"].as_str().expect("cpu");
+    assert!(cpu.contains(" [") && !cpu.starts_with("unknown"), "{cpu}");
 
     // Again: what finished is skipped, the interrupted run resumes, the rest run.
     let again = sweep(&grid, &out).output().expect("sweep");
