@@ -346,6 +346,17 @@ pub enum CliError {
     Report(#[from] crate::report::ReportError),
 }
 
+/// For a command that only lists (`sweep --dry-run`, `report`): a reader that goes
+/// away (`| head`) ends it as it ends `ls`, by SIGPIPE, instead of the panic Rust's
+/// `println!` gives on a closed stdout. Not for serving commands, whose sockets must
+/// see a closed peer as an error, not a signal.
+fn end_quietly_when_stdout_closes() {
+    // SAFETY: signal(2) with SIG_DFL, before this process starts any thread of its own.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 /// Runs the tool.
 pub fn run(cli: Cli) -> Result<(), CliError> {
     match cli.command {
@@ -488,8 +499,14 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         }
         Cmd::Actor(args) => Ok(delayrl_actor::cli::run_actor(args)?),
         Cmd::Client(args) => Ok(crate::client::run_client(&args)?),
-        Cmd::Sweep(args) => Ok(crate::sweep::sweep(&args, &shutdown_on_signals())?),
+        Cmd::Sweep(args) => {
+            if args.dry_run {
+                end_quietly_when_stdout_closes();
+            }
+            Ok(crate::sweep::sweep(&args, &shutdown_on_signals())?)
+        }
         Cmd::Report(args) => {
+            end_quietly_when_stdout_closes();
             let done = crate::report::report(&args)?;
             println!(
                 "report: {} and {} ({} figures)",

@@ -327,3 +327,26 @@ fn a_distributed_sweep_runs_learner_and_actor_processes_and_reports() {
     );
     let _ = fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_dry_run_whose_reader_goes_away_ends_without_a_panic() {
+    use std::os::unix::process::ExitStatusExt;
+    let dir = scratch("pipe");
+    let grid = dir.join("many.toml");
+    // More listing than a pipe holds (64 KiB), so a write after the reader left is sure.
+    let seeds: Vec<String> = (0..600).map(|s| s.to_string()).collect();
+    let many = GRID.replace("seeds = [0, 1]", &format!("seeds = [{}]", seeds.join(", ")));
+    fs::write(&grid, many).expect("grid");
+    let mut child = sweep(&grid, &dir.join("out"))
+        .arg("--dry-run")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("sweep");
+    drop(child.stdout.take());
+    let out = child.wait_with_output().expect("sweep");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(out.status.signal(), Some(libc::SIGPIPE), "{err}");
+    let _ = fs::remove_dir_all(&dir);
+}
