@@ -151,14 +151,20 @@ impl PrecisionChoice {
 /// libtorch's oneDNN uses for bf16 matmuls.
 pub fn cpu_has_bf16() -> bool {
     std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
-        info.lines()
-            .filter(|l| l.starts_with("flags"))
-            .take(1)
-            .any(|l| {
-                l.split_whitespace()
-                    .any(|f| f == "amx_bf16" || f == "avx512_bf16")
-            })
+        cpuinfo_field(&info, "flags").is_some_and(|flags| {
+            flags
+                .split_whitespace()
+                .any(|f| f == "amx_bf16" || f == "avx512_bf16")
+        })
     })
+}
+
+/// The value of the first `name : value` line of `/proc/cpuinfo`'s text.
+fn cpuinfo_field<'a>(info: &'a str, name: &str) -> Option<&'a str> {
+    info.lines()
+        .filter_map(|l| l.split_once(':'))
+        .find(|(k, _)| k.trim() == name)
+        .map(|(_, v)| v.trim())
 }
 
 /// This CPU as a run's record names it: its model and the vector units that decide
@@ -168,14 +174,8 @@ pub fn cpu_kind() -> String {
     let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") else {
         return "unknown".into();
     };
-    let field = |name: &str| {
-        info.lines()
-            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == name))
-            .and_then(|l| l.split_once(':'))
-            .map(|(_, v)| v.trim().to_owned())
-    };
-    let model = field("model name").unwrap_or_else(|| "unknown".into());
-    let flags = field("flags").unwrap_or_default();
+    let model = cpuinfo_field(&info, "model name").unwrap_or("unknown");
+    let flags = cpuinfo_field(&info, "flags").unwrap_or_default();
     let units: Vec<&str> = ["avx2", "avx512f", "avx512_bf16", "amx_bf16"]
         .into_iter()
         .filter(|u| flags.split_whitespace().any(|f| f == *u))

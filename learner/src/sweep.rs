@@ -162,17 +162,6 @@ struct GridFile {
     order: Option<String>,
 }
 
-/// The order a sweep runs in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Order {
-    /// Seed by seed: every cell's first seed before any second seed (whole rows of
-    /// the table early, without error bars).
-    Seed,
-    /// Cell by cell: each cell on every seed before the next cell (the first cells'
-    /// error bars early).
-    Cell,
-}
-
 /// One run of a sweep.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SweepRun {
@@ -327,24 +316,20 @@ impl Sweep {
         // value (every env) in turn. Outside that, seed by seed (every cell's first
         // seed before any second seed: whole rows early, without error bars) or cell
         // by cell (each cell on every seed before the next: its error bars early).
-        let order = match grid.order.as_deref() {
-            None | Some("seed") => Order::Seed,
-            Some("cell") => Order::Cell,
+        let order: Vec<(u64, &toml::Table)> = match grid.order.as_deref() {
+            None | Some("seed") => seeds
+                .iter()
+                .flat_map(|s| cells.iter().map(move |c| (*s, c)))
+                .collect(),
+            Some("cell") => cells
+                .iter()
+                .flat_map(|c| seeds.iter().map(move |s| (*s, c)))
+                .collect(),
             Some(other) => {
                 return Err(bad(format!(
                     "order: \"{other}\" is not an order (\"seed\" or \"cell\")"
                 )));
             }
-        };
-        let order: Vec<(u64, &toml::Table)> = match order {
-            Order::Seed => seeds
-                .iter()
-                .flat_map(|s| cells.iter().map(move |c| (*s, c)))
-                .collect(),
-            Order::Cell => cells
-                .iter()
-                .flat_map(|c| seeds.iter().map(move |s| (*s, c)))
-                .collect(),
         };
         for (seed, cell) in order {
             for expansion in product(cell) {
@@ -514,6 +499,7 @@ pub fn sweep(
         todo.len(),
         args.out.display()
     );
+    let cpu = crate::hardware::cpu_kind();
     let exe = std::env::current_exe().map_err(io(Path::new("the delayrl-learner binary")))?;
     let mut queue = todo.into_iter();
     let mut running: Vec<Running> = Vec::new();
@@ -532,7 +518,7 @@ pub fn sweep(
             // The run and the CPU it runs on (an f32 run regenerates bit for bit on
             // the same kind of CPU; `state` reads only the run back).
             let mut held = serde_json::to_value(run).expect("invariant: a run serialises");
-            held["cpu"] = crate::hardware::cpu_kind().into();
+            held["cpu"] = cpu.as_str().into();
             let json = serde_json::to_string_pretty(&held).expect("invariant: a value serialises");
             fs::write(&record, json + "\n").map_err(io(&record))?;
             let log = args.out.join(format!("{}.log", run.name));
