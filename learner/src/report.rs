@@ -9,7 +9,9 @@
 //! - `report.md` and `report.csv` in DIR: per env and delay setting, every method's
 //!   score and percent; the Table-1 form (methods × delay settings, the percent
 //!   averaged over envs, its S.E.M. from the per-env ones), the best per column and
-//!   those within its S.E.M. in bold; the runs, each linked to its `config.toml`;
+//!   those within its S.E.M. in bold; per group, the env step at which the baseline's
+//!   mean curve reached its score (how far a delayed learner lags); the runs, each
+//!   linked to its `config.toml`;
 //! - figures in `DIR/figures/`: percent against `T` (one line per method, S.E.M.
 //!   bands) per delay kind, and learning curves per env and delay setting (mean ±
 //!   S.E.M. over seeds at each evaluation);
@@ -114,6 +116,44 @@ fn mean_sem(xs: &[f64]) -> (f64, Option<f64>) {
     }
     let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
     (mean, Some((var / n).sqrt()))
+}
+
+/// `(step, mean, S.E.M.)` per evaluation step of a group's runs.
+type MeanCurve = Vec<(f64, f64, Option<f64>)>;
+
+/// The mean curve of `runs`: at each evaluation step of the first run that every run
+/// has, the mean ± S.E.M. of their returns (no S.E.M. for one run).
+fn mean_curve(runs: &[Run]) -> MeanCurve {
+    let Some(first) = runs.first() else {
+        return Vec::new();
+    };
+    first
+        .curve
+        .iter()
+        .filter_map(|(s, _)| {
+            let vals: Vec<f64> = runs
+                .iter()
+                .filter_map(|r| r.curve.iter().find(|(rs, _)| rs == s).map(|p| p.1))
+                .collect();
+            (vals.len() == runs.len()).then(|| {
+                let (m, e) = mean_sem(&vals);
+                (*s, m, e)
+            })
+        })
+        .collect()
+}
+
+/// The first env step at which `curve`, averaged over a trailing window of `last`
+/// evaluations (fewer at its start), as a run's score is, reaches `score`; `None` if
+/// it never does. Given the baseline's mean curve: the env steps the baseline needed
+/// for what a delayed setting scored at its budget, i.e. how far it lags.
+fn steps_to_reach(curve: &[(f64, f64, Option<f64>)], last: usize, score: f64) -> Option<f64> {
+    let last = last.max(1);
+    (0..curve.len()).find_map(|i| {
+        let window = &curve[(i + 1).saturating_sub(last)..=i];
+        let mean = window.iter().map(|p| p.1).sum::<f64>() / window.len() as f64;
+        (mean >= score).then_some(curve[i].0)
+    })
 }
 
 impl Group {
@@ -392,6 +432,25 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
             )));
         }
     }
+    // Per env: the baseline's mean curve over its seeds, and its budget.
+    let baseline_curve: BTreeMap<String, (MeanCurve, u64)> = groups
+        .iter()
+        .filter(|g| is_baseline(g))
+        .map(|g| {
+            let budget = g.runs.iter().map(|r| r.budget).min().unwrap_or(0);
+            (g.env.clone(), (mean_curve(&g.runs), budget))
+        })
+        .collect();
+    // The env steps the baseline's mean curve needed to reach a group's score: `Ok`
+    // the step, `Err` the baseline's budget where it never did; `None` for the
+    // baseline itself or an env without one.
+    let baseline_steps = |g: &Group| -> Option<Result<f64, u64>> {
+        if is_baseline(g) {
+            return None;
+        }
+        let (curve, budget) = baseline_curve.get(&g.env)?;
+        Some(steps_to_reach(curve, args.last, g.score().0).ok_or(*budget))
+    };
     let percent = |g: &Group| -> Option<(f64, Option<f64>)> {
         let (b, sb) = *baseline.get(&g.env)?;
         let (m, s) = g.score();
@@ -420,14 +479,15 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
     let mut md = String::new();
     let _ = writeln!(
         md,
-        "Budget: {} env steps per run; up to {seeds} seeds per setting; a run's score is the mean of its last {} evaluation returns; ± is the S.E.M. over seeds (n/a for a single seed). Percent: of `{}` on the same env at the same budget (its ± includes the baseline's S.E.M., so it is n/a where either has a single seed).\n",
+        "Budget: {} env steps per run; up to {seeds} seeds per setting; a run's score is the mean of its last {} evaluation returns; ± is the S.E.M. over seeds (n/a for a single seed). Percent: of `{}` on the same env at the same budget (its ± includes the baseline's S.E.M., so it is n/a where either has a single seed). Baseline reached it at: the first env step at which the baseline's mean curve over its seeds, averaged over a trailing window of the same {} evaluations, reached the setting's score (`> budget`: it never did): how many env steps the baseline needed for what the setting scored at its budget.\n",
         budgets
             .iter()
             .map(u64::to_string)
             .collect::<Vec<_>>()
             .join(", "),
         args.last,
-        args.baseline
+        args.baseline,
+        args.last
     );
     if !unfinished.is_empty() {
         let finished: usize = groups.iter().map(|g| g.runs.len()).sum();
@@ -440,30 +500,36 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
 
     // Per env: every setting's score and percent.
     let mut csv = String::from(
-        "env,delay_kind,delay_max,method,extra,seeds,score_mean,score_sem,percent,percent_sem,runs\n",
+        "env,delay_kind,delay_max,method,extra,seeds,score_mean,score_sem,percent,percent_sem,baseline_steps,runs\n",
     );
     let _ = writeln!(md, "#### Scores per env\n");
     let _ = writeln!(
         md,
-        "| env | delay | method | seeds | score | % of baseline |"
+        "| env | delay | method | seeds | score | % of baseline | baseline reached it at |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|---|");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|");
     for g in &groups {
         let (m, s) = g.score();
         let pct = percent(g);
+        let steps = baseline_steps(g);
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} |",
             g.env,
             g.delay(),
             g.label(),
             g.runs.len(),
             fmt_pm(m, s),
-            pct.map_or("—".into(), |(p, e)| fmt_pm(p, e))
+            pct.map_or("—".into(), |(p, e)| fmt_pm(p, e)),
+            match steps {
+                None => "—".into(),
+                Some(Ok(step)) => format!("{step:.0}"),
+                Some(Err(budget)) => format!("> {budget}"),
+            }
         );
         let _ = writeln!(
             csv,
-            "{},{},{},{},\"{}\",{},{m:.3},{},{},{},{}",
+            "{},{},{},{},\"{}\",{},{m:.3},{},{},{},{},{}",
             g.env,
             g.kind,
             g.max,
@@ -473,6 +539,7 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
             csv_field(s, 3),
             csv_field(pct.map(|(p, _)| p), 2),
             csv_field(pct.and_then(|(_, e)| e), 2),
+            csv_field(steps.and_then(Result::ok), 0),
             g.runs
                 .iter()
                 .map(|r| r.name.as_str())
@@ -677,22 +744,11 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
             .iter()
             .filter(|g| g.env == *env && g.kind == *kind && g.max == *max)
             .map(|g| {
-                // Mean ± S.E.M. over seeds at each evaluation step all runs have.
-                let steps: Vec<f64> = g.runs[0].curve.iter().map(|(s, _)| *s).collect();
-                let pts = steps
-                    .iter()
-                    .filter_map(|s| {
-                        let vals: Vec<f64> = g
-                            .runs
-                            .iter()
-                            .filter_map(|r| r.curve.iter().find(|(rs, _)| rs == s).map(|p| p.1))
-                            .collect();
-                        (vals.len() == g.runs.len()).then(|| {
-                            // One seed: no band.
-                            let (m, e) = mean_sem(&vals);
-                            (*s, m, e.unwrap_or(0.0))
-                        })
-                    })
+                // Mean ± S.E.M. over seeds at each evaluation step all runs have; one
+                // seed: no band.
+                let pts = mean_curve(&g.runs)
+                    .into_iter()
+                    .map(|(s, m, e)| (s, m, e.unwrap_or(0.0)))
                     .collect();
                 (g.label(), pts)
             })
@@ -889,6 +945,41 @@ mod tests {
         assert_eq!(percent_of(25.0, None, 50.0, Some(4.0), false), (50.0, None));
         assert_eq!(percent_of(25.0, Some(2.0), 50.0, None, false), (50.0, None));
         assert_eq!(percent_of(50.0, None, 50.0, None, true), (100.0, None));
+    }
+
+    #[test]
+    fn the_baselines_steps_to_a_score_follow_its_mean_curve_and_window() {
+        let run = |curve: &[(f64, f64)]| Run {
+            name: "r".into(),
+            seed: 0,
+            curve: curve.to_vec(),
+            score: 0.0,
+            budget: 40,
+        };
+        // Two seeds; the second lacks step 30, so the mean curve skips it.
+        let runs = [
+            run(&[(10.0, 0.0), (20.0, 10.0), (30.0, 20.0), (40.0, 40.0)]),
+            run(&[(10.0, 2.0), (20.0, 14.0), (40.0, 60.0)]),
+        ];
+        let mean = mean_curve(&runs);
+        assert_eq!(
+            mean.iter().map(|p| (p.0, p.1)).collect::<Vec<_>>(),
+            [(10.0, 1.0), (20.0, 12.0), (40.0, 50.0)]
+        );
+        assert!(mean.iter().all(|p| p.2.is_some()), "two seeds: an S.E.M.");
+        assert_eq!(mean_curve(&runs[..1])[0].2, None, "one seed: none");
+        assert!(mean_curve(&[]).is_empty());
+        // A window of one: the first step at or above the score.
+        assert_eq!(steps_to_reach(&mean, 1, 12.0), Some(20.0));
+        assert_eq!(steps_to_reach(&mean, 1, 12.5), Some(40.0));
+        assert_eq!(steps_to_reach(&mean, 1, -5.0), Some(10.0));
+        // A window of two: at 20 the mean of 1 and 12 (6.5), at 40 of 12 and 50 (31).
+        assert_eq!(steps_to_reach(&mean, 2, 6.5), Some(20.0));
+        assert_eq!(steps_to_reach(&mean, 2, 12.0), Some(40.0));
+        // Above everything the baseline reached: never; a window of 0 counts as 1.
+        assert_eq!(steps_to_reach(&mean, 2, 31.5), None);
+        assert_eq!(steps_to_reach(&mean, 0, 50.0), Some(40.0));
+        assert_eq!(steps_to_reach(&[], 3, 0.0), None);
     }
 
     #[test]

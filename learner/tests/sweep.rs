@@ -199,8 +199,28 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
         md.contains("(out/InvertedPendulum-v4-fixed2-augmented-mlp-seed1/config.toml)"),
         "links relative to the results file: {md}"
     );
+    // The other method's row says when the baseline's mean curve reached its score:
+    // a step within the budget, or `> budget`.
+    let row = md
+        .lines()
+        .find(|l| l.starts_with("| InvertedPendulum-v4 | fixed 2 | augmented-mlp |"))
+        .expect("the augmented-mlp row");
+    let reached = row
+        .trim_end_matches(" |")
+        .rsplit(" | ")
+        .next()
+        .expect("cells");
+    assert!(
+        reached.parse::<u64>().is_ok_and(|s| s > 0 && s <= 2000) || reached == "> 2000",
+        "{row}"
+    );
     let csv = fs::read_to_string(out.join("report.csv")).expect("csv");
     assert_eq!(csv.lines().count(), 3, "a header and two groups: {csv}");
+    let header = csv.lines().next().expect("a header");
+    assert!(
+        header.contains(",percent_sem,baseline_steps,runs"),
+        "{header}"
+    );
     for png in [
         "figures/percent-vs-delay-fixed.png",
         "figures/curves-InvertedPendulum-v4-fixed2.png",
