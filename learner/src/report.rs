@@ -118,6 +118,12 @@ fn mean_sem(xs: &[f64]) -> (f64, Option<f64>) {
     (mean, Some((var / n).sqrt()))
 }
 
+/// The last `last` (at least one) of the first `len` evaluations: the window a run's
+/// score averages, and the one `steps_to_reach` slides along the baseline's curve.
+fn trailing_window<T>(xs: &[T], len: usize, last: usize) -> &[T] {
+    &xs[len.saturating_sub(last.max(1))..len]
+}
+
 /// `(step, mean, S.E.M.)` per evaluation step of a group's runs.
 type MeanCurve = Vec<(f64, f64, Option<f64>)>;
 
@@ -148,9 +154,8 @@ fn mean_curve(runs: &[Run]) -> MeanCurve {
 /// it never does. Given the baseline's mean curve: the env steps the baseline needed
 /// for what a delayed setting scored at its budget, i.e. how far it lags.
 fn steps_to_reach(curve: &[(f64, f64, Option<f64>)], last: usize, score: f64) -> Option<f64> {
-    let last = last.max(1);
     (0..curve.len()).find_map(|i| {
-        let window = &curve[(i + 1).saturating_sub(last)..=i];
+        let window = trailing_window(curve, i + 1, last);
         let mean = window.iter().map(|p| p.1).sum::<f64>() / window.len() as f64;
         (mean >= score).then_some(curve[i].0)
     })
@@ -272,11 +277,8 @@ fn groups(
                 r.name
             )));
         }
-        let tail: Vec<f64> = rows[rows.len().saturating_sub(last.max(1))..]
-            .iter()
-            .map(|(_, v)| *v)
-            .collect();
-        let score = tail.iter().sum::<f64>() / tail.len() as f64;
+        let tail = trailing_window(&rows, rows.len(), last);
+        let score = tail.iter().map(|(_, v)| *v).sum::<f64>() / tail.len() as f64;
         let key: Vec<String> = r
             .overrides
             .iter()
