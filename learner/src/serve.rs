@@ -722,6 +722,7 @@ pub fn serve(
     let mut warm = t.warming_up();
     let actor_timeout = Duration::from_secs(cfg.distributed.actor_timeout_s);
     let mut last_silence_check = Instant::now();
+    let mut last_batch = Instant::now();
     // A finished run started again (a restarted container with --auto-resume) has
     // nothing left to do: no second evaluation of the same policy, no new rows.
     let finished_before = t.all_in();
@@ -764,13 +765,17 @@ pub fn serve(
         let batch = match t.limiter().admit(owed, updated, all_in) {
             Admit::Nothing => None,
             Admit::One => svc.rx.try_recv().ok(),
-            Admit::Wait => match svc.rx.recv_timeout(Duration::from_millis(5)) {
+            // A batch ends the wait at once; the timeout is the cadence of the loop's
+            // housekeeping (transports, status, stop), slower after a second of
+            // silence so that an idle `serve` does not wake 200 times a second.
+            Admit::Wait => match svc.rx.recv_timeout(idle_wait(last_batch.elapsed())) {
                 Ok(b) => Some(b),
                 Err(crossbeam_channel::RecvTimeoutError::Timeout) => None,
                 Err(crossbeam_channel::RecvTimeoutError::Disconnected) => break,
             },
         };
         if let Some(b) = batch {
+            last_batch = Instant::now();
             intake.take(b, &mut t, version)?;
         }
         t.progress();
@@ -930,6 +935,17 @@ fn open(
     Ok((t, svc))
 }
 
+/// How long the training loop waits for a batch when it has nothing else to do, given
+/// how long ago the last one came: 5 ms while actors stream, 50 ms after a second of
+/// silence (no actor yet, or all of them gone; docs/benchmarks.md, "Idle `serve`").
+fn idle_wait(silent_for: Duration) -> Duration {
+    if silent_for < Duration::from_secs(1) {
+        Duration::from_millis(5)
+    } else {
+        Duration::from_millis(50)
+    }
+}
+
 /// The file of an external env's run that describes the env and its scoring.
 pub const EXTERNAL_NOTE: &str = "external_env.json";
 
@@ -940,6 +956,21 @@ pub fn num_cores() -> usize {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_training_loop_waits_longer_only_after_a_second_of_silence() {
+        use super::*;
+        assert_eq!(idle_wait(Duration::ZERO), Duration::from_millis(5));
+        assert_eq!(
+            idle_wait(Duration::from_millis(999)),
+            Duration::from_millis(5)
+        );
+        assert_eq!(idle_wait(Duration::from_secs(1)), Duration::from_millis(50));
+        assert_eq!(
+            idle_wait(Duration::from_secs(3600)),
+            Duration::from_millis(50)
+        );
+    }
+
     #[test]
     fn the_maps_keyed_by_sender_ids_stay_bounded() {
         use super::*;

@@ -235,12 +235,10 @@ fn ingest_loop(
                 held.clear();
             }
             Ok(None) => {
-                // Spin briefly, then back off to short sleeps.
                 idle = idle.saturating_add(1);
-                if idle < 64 {
-                    std::hint::spin_loop();
-                } else {
-                    std::thread::sleep(Duration::from_micros(if idle < 1024 { 20 } else { 200 }));
+                match idle_pause(idle) {
+                    None => std::hint::spin_loop(),
+                    Some(pause) => std::thread::sleep(pause),
                 }
             }
             Err(e) => {
@@ -249,6 +247,22 @@ fn ingest_loop(
                 std::thread::sleep(Duration::from_millis(1));
             }
         }
+    }
+}
+
+/// How long the ingest thread waits after its `idle`-th empty `receive` in a row:
+/// `None` is a spin. A stream's next batch is usually microseconds away, so it spins,
+/// then sleeps 20 µs, then 200 µs; a learner that has heard nothing for about a second
+/// (no actor yet, or all of them gone) sleeps 2 ms, so that an idle `serve` costs a
+/// fraction of a percent of a core instead of ≈ 4 % (docs/benchmarks.md), for at most
+/// 2 ms more latency on the first batch after the silence.
+fn idle_pause(idle: u32) -> Option<Duration> {
+    match idle {
+        0..64 => None,
+        64..1024 => Some(Duration::from_micros(20)),
+        // ≈ 5000 sleeps of 200 µs (plus their wake-up overhead): about a second.
+        1024..6144 => Some(Duration::from_micros(200)),
+        _ => Some(Duration::from_millis(2)),
     }
 }
 
@@ -447,6 +461,32 @@ impl ActorLink for ShmActor {
 mod tests {
     use super::*;
     use crate::transport::{Inbound, IngestSpec};
+
+    #[test]
+    fn the_idle_back_off_spins_then_sleeps_longer_and_is_capped() {
+        assert_eq!(idle_pause(1), None);
+        assert_eq!(idle_pause(63), None);
+        assert_eq!(idle_pause(64), Some(Duration::from_micros(20)));
+        assert_eq!(idle_pause(1024), Some(Duration::from_micros(200)));
+        assert_eq!(idle_pause(6144), Some(Duration::from_millis(2)));
+        assert_eq!(idle_pause(u32::MAX), Some(Duration::from_millis(2)));
+        // Never shorter after more silence, and about a second of short sleeps before
+        // the long ones (so a stream that pauses briefly keeps its low latency).
+        let mut slept = Duration::ZERO;
+        let mut last = Duration::ZERO;
+        for idle in 1..7000u32 {
+            let p = idle_pause(idle).unwrap_or_default();
+            assert!(p >= last, "idle {idle}: {p:?} after {last:?}");
+            if p < Duration::from_millis(2) {
+                slept += p;
+            }
+            last = p;
+        }
+        assert!(
+            slept > Duration::from_millis(900) && slept < Duration::from_millis(1100),
+            "{slept:?}"
+        );
+    }
 
     /// A hub for run `run_id` of 1-wide observations and actions, feeding `tx`.
     fn hub(run_id: &str, tx: crossbeam_channel::Sender<Inbound>) -> Hub {
