@@ -844,15 +844,14 @@ fn a_resumed_service_numbers_its_policies_on_from_the_run() {
     );
 }
 
-/// The pids of `parent`'s children whose command line contains `needle`.
-fn children_running(parent: u32, needle: &str) -> Vec<u32> {
-    let Ok(entries) = std::fs::read_dir("/proc") else {
-        return Vec::new();
-    };
-    entries
+/// The pid of `parent`'s child that runs actor `id` (`… actor … --actor-id ID …`).
+fn actor_process(parent: u32, id: u32) -> Option<u32> {
+    let id = id.to_string();
+    std::fs::read_dir("/proc")
+        .ok()?
         .flatten()
         .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
-        .filter(|pid| {
+        .find(|pid| {
             let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
             // pid (comm) state ppid …: the comm may hold spaces, so split after ')'.
             let ppid = stat
@@ -860,9 +859,37 @@ fn children_running(parent: u32, needle: &str) -> Vec<u32> {
                 .and_then(|(_, rest)| rest.split_whitespace().nth(1))
                 .and_then(|p| p.parse::<u32>().ok());
             let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
-            ppid == Some(parent) && String::from_utf8_lossy(&cmd).contains(needle)
+            let args: Vec<&[u8]> = cmd.split(|&b| b == 0).collect();
+            ppid == Some(parent)
+                && args.contains(&b"actor".as_slice())
+                && args
+                    .windows(2)
+                    .any(|w| w[0] == b"--actor-id" && w[1] == id.as_bytes())
         })
-        .collect()
+}
+
+/// The log of `train`'s actor `id` (appended to by every life of it).
+fn train_actor_log(dir: &Path, id: u32) -> String {
+    std::fs::read_to_string(dir.join(format!("actors/actor-{id}.log"))).unwrap_or_default()
+}
+
+/// A process stopped with SIGSTOP, continued when this is dropped (a failed assertion
+/// included).
+struct Paused(u32);
+
+impl Paused {
+    fn new(pid: u32) -> Self {
+        // SAFETY: signalling a process this test's child started.
+        unsafe { libc::kill(pid as libc::pid_t, libc::SIGSTOP) };
+        Self(pid)
+    }
+}
+
+impl Drop for Paused {
+    fn drop(&mut self) {
+        // SAFETY: as in `new`.
+        unsafe { libc::kill(self.0 as libc::pid_t, libc::SIGCONT) };
+    }
 }
 
 #[test]
@@ -883,21 +910,44 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
             .expect("train"),
     );
     let pid = train.0.id();
-    // Once both actors run and records flow, SIGKILL one of them.
+    // The line of each connection that brought a policy (not "connected, but no
+    // policy came", nor an error that says "disconnected").
+    let connections = |id| {
+        train_actor_log(&dir, id)
+            .lines()
+            .filter(|l| l.contains(": connected learner="))
+            .count()
+    };
+    // Once both actor processes run and actor 1's records flow, SIGKILL actor 1.
     let deadline = Instant::now() + Duration::from_secs(120);
-    let victim = loop {
-        let actors = children_running(pid, "actor");
-        let flowing = std::fs::read_to_string(dir.join("actors/actor-1.log"))
-            .is_ok_and(|l| l.contains("connected"));
-        if actors.len() == 2 && flowing {
-            break actors[0];
+    let (victim, survivor) = loop {
+        if let (Some(victim), Some(survivor)) = (actor_process(pid, 1), actor_process(pid, 2))
+            && connections(1) >= 1
+        {
+            break (victim, survivor);
         }
         assert!(Instant::now() < deadline, "the actors did not start");
         std::thread::sleep(Duration::from_millis(100));
     };
     std::thread::sleep(Duration::from_millis(500));
+    // Actor 2 waits, stopped, until actor 1's restarted self is back: alone it could
+    // finish the run first (a loaded machine starts processes slowly), and the restart
+    // would then show nothing.
+    let paused = Paused::new(survivor);
     // SAFETY: signalling a process this test's child started.
     unsafe { libc::kill(victim as libc::pid_t, libc::SIGKILL) };
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while connections(1) < 2 {
+        assert!(
+            Instant::now() < deadline,
+            "actor 1 did not come back: {}",
+            train_actor_log(&dir, 1)
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // Connected means it has its policy; its first batches follow at once.
+    std::thread::sleep(Duration::from_millis(500));
+    drop(paused);
     let status = train.wait_for(Duration::from_secs(300));
     let mut stdout = String::new();
     train
@@ -930,7 +980,11 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
             .and_then(|n| n.parse().ok())
             .unwrap_or_else(|| panic!("no {name} in {finished}"))
     };
-    assert!(field("incomplete_episodes") >= 1, "{finished}");
+    assert!(
+        field("incomplete_episodes") >= 1,
+        "{finished}\n{}",
+        train_actor_log(&dir, 1)
+    );
     assert!(field("dropped_steps") <= 8, "{finished}");
 }
 
