@@ -124,7 +124,9 @@ pub fn learning_curves(series: &[Series], png: &Path, title: &str) -> Result<(),
 }
 
 /// Draws labelled curves `(x, mean, band)` into one PNG with these axis labels
-/// `(x, y)`; the band is ± the third value (a std or an S.E.M.).
+/// `(x, y)`; the band is ± the third value (a std or an S.E.M.). A band that is not a
+/// number (NaN: unknown, e.g. the S.E.M. of one seed) is no band, and its point is
+/// drawn hollow, unlike a known band of 0 (filled).
 pub fn curves(
     series: &[Series],
     png: &Path,
@@ -132,8 +134,22 @@ pub fn curves(
     (x_desc, y_desc): (&str, &str),
 ) -> Result<(), String> {
     font()?;
-    // Points that are not numbers (NaN: no evaluation) are not drawn.
-    let drawable = |r: &CurvePoint| r.0.is_finite() && r.1.is_finite() && r.2.is_finite();
+    let root = BitMapBackend::new(png, (800, 500)).into_drawing_area();
+    draw_curves(&root, series, title, (x_desc, y_desc))
+        .map_err(|e| format!("drawing {}: {e}", png.display()))
+}
+
+/// [`curves`] onto any drawing area.
+fn draw_curves<DB: DrawingBackend>(
+    root: &DrawingArea<DB, plotters::coord::Shift>,
+    series: &[Series],
+    title: &str,
+    (x_desc, y_desc): (&str, &str),
+) -> Result<(), String> {
+    // Points whose step or mean is not a number (NaN: no evaluation) are not drawn.
+    let drawable = |r: &CurvePoint| r.0.is_finite() && r.1.is_finite();
+    // The half-width of a point's band: none where it is unknown.
+    let half = |r: &CurvePoint| if r.2.is_finite() { r.2 } else { 0.0 };
     let all = || {
         series
             .iter()
@@ -151,19 +167,19 @@ pub fn curves(
     } else {
         10
     };
-    let lo = all().map(|r| r.1 - r.2).fold(f64::INFINITY, f64::min);
-    let hi = all().map(|r| r.1 + r.2).fold(f64::NEG_INFINITY, f64::max);
+    let lo = all().map(|r| r.1 - half(r)).fold(f64::INFINITY, f64::min);
+    let hi = all()
+        .map(|r| r.1 + half(r))
+        .fold(f64::NEG_INFINITY, f64::max);
     let pad = ((hi - lo) * 0.05).max(1.0);
-    let root = BitMapBackend::new(png, (800, 500)).into_drawing_area();
-    let draw = |e: String| format!("drawing {}: {e}", png.display());
-    root.fill(&WHITE).map_err(|e| draw(e.to_string()))?;
-    let mut chart = ChartBuilder::on(&root)
+    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    let mut chart = ChartBuilder::on(root)
         .caption(title, ("sans-serif", 24))
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(70)
         .build_cartesian_2d(0.0..x_max * 1.02, (lo - pad)..(hi + pad))
-        .map_err(|e| draw(e.to_string()))?;
+        .map_err(|e| e.to_string())?;
     chart
         .configure_mesh()
         .x_labels(x_labels)
@@ -172,43 +188,55 @@ pub fn curves(
         .x_desc(x_desc)
         .y_desc(y_desc)
         .draw()
-        .map_err(|e| draw(e.to_string()))?;
+        .map_err(|e| e.to_string())?;
     for (i, (label, rows)) in series.iter().enumerate() {
         let rows: Vec<CurvePoint> = rows.iter().copied().filter(drawable).collect();
         let color = Palette99::pick(i).to_rgba();
         let band: Vec<(f64, f64)> = rows
             .iter()
-            .map(|r| (r.0, r.1 + r.2))
-            .chain(rows.iter().rev().map(|r| (r.0, r.1 - r.2)))
+            .map(|r| (r.0, r.1 + half(r)))
+            .chain(rows.iter().rev().map(|r| (r.0, r.1 - half(r))))
             .collect();
         chart
             .draw_series(std::iter::once(Polygon::new(band, color.mix(0.15))))
-            .map_err(|e| draw(e.to_string()))?;
+            .map_err(|e| e.to_string())?;
         // Every point marked, with its ± as a bar: a series of one point shows too.
         chart
             .draw_series(
                 rows.iter()
-                    .filter(|r| r.2 > 0.0)
+                    .filter(|r| half(r) > 0.0)
                     .map(|r| PathElement::new(vec![(r.0, r.1 - r.2), (r.0, r.1 + r.2)], color)),
             )
-            .map_err(|e| draw(e.to_string()))?;
-        chart
-            .draw_series(
-                rows.iter()
-                    .map(|r| Circle::new((r.0, r.1), 3, color.filled())),
-            )
-            .map_err(|e| draw(e.to_string()))?;
+            .map_err(|e| e.to_string())?;
         let line = chart
             .draw_series(LineSeries::new(
                 rows.iter().map(|r| (r.0, r.1)),
                 color.stroke_width(2),
             ))
-            .map_err(|e| draw(e.to_string()))?;
+            .map_err(|e| e.to_string())?;
         if !label.is_empty() {
             line.label(label.as_str()).legend(move |(x, y)| {
                 PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
             });
         }
+        chart
+            .draw_series(rows.iter().map(|r| {
+                let style = if r.2.is_finite() {
+                    color.filled()
+                } else {
+                    WHITE.filled()
+                };
+                Circle::new((r.0, r.1), if r.2.is_finite() { 3 } else { 4 }, style)
+            }))
+            .map_err(|e| e.to_string())?;
+        // The ring of a hollow point (its band unknown).
+        chart
+            .draw_series(
+                rows.iter()
+                    .filter(|r| !r.2.is_finite())
+                    .map(|r| Circle::new((r.0, r.1), 4, color.stroke_width(2))),
+            )
+            .map_err(|e| e.to_string())?;
     }
     if series.iter().any(|(l, _)| !l.is_empty()) {
         chart
@@ -217,9 +245,9 @@ pub fn curves(
             .border_style(BLACK)
             .position(SeriesLabelPosition::UpperLeft)
             .draw()
-            .map_err(|e| draw(e.to_string()))?;
+            .map_err(|e| e.to_string())?;
     }
-    root.present().map_err(|e| draw(e.to_string()))
+    root.present().map_err(|e| e.to_string())
 }
 
 #[cfg(test)]
@@ -294,5 +322,35 @@ mod tests {
         )];
         learning_curves(&series, &png, "t").expect("drawn");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// `series` drawn into an RGB buffer.
+    fn pixels(series: &[Series]) -> Vec<u8> {
+        font().expect("a font");
+        let (w, h) = (400, 300);
+        let mut buf = vec![0u8; (w * h * 3) as usize];
+        {
+            let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+            draw_curves(&root, series, "t", ("x", "y")).expect("drawn");
+        }
+        buf
+    }
+
+    #[test]
+    fn a_point_whose_band_is_unknown_is_drawn_hollow_not_dropped() {
+        let with = |band: f64| [("m".to_owned(), vec![(0.0, 10.0, band), (4.0, 20.0, band)])];
+        let color = Palette99::pick(0).to_rgba();
+        let has_color = |buf: &[u8]| {
+            buf.chunks(3)
+                .any(|p| p == [color.0, color.1, color.2].as_slice())
+        };
+        let unknown = pixels(&with(f64::NAN));
+        assert!(has_color(&unknown), "the series is drawn");
+        let zero = pixels(&with(0.0));
+        assert!(has_color(&zero));
+        // Hollow rings (unknown) and filled dots (a band of 0) differ.
+        assert_ne!(unknown, zero);
+        // A known band widens the axis and draws bars; an unknown one is no band.
+        assert_ne!(pixels(&with(5.0)), zero);
     }
 }

@@ -698,7 +698,7 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
             .filter_map(|label| {
                 let mut pts: Vec<(f64, f64, f64)> = undelayed
                     .get(label)
-                    .map(|(m, s, _)| (0.0, *m, s.unwrap_or(0.0)))
+                    .map(|(m, s, _)| (0.0, *m, s.unwrap_or(f64::NAN)))
                     .into_iter()
                     .collect();
                 pts.extend(
@@ -708,10 +708,21 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                         .filter_map(|(k, t)| {
                             cells
                                 .get(&(label.clone(), k.clone(), *t))
-                                .map(|(m, s, _)| (f64::from(*t), *m, s.unwrap_or(0.0)))
+                                .map(|(m, s, _)| (f64::from(*t), *m, s.unwrap_or(f64::NAN)))
                         }),
                 );
-                (!pts.is_empty()).then(|| (label.clone(), pts))
+                // The seeds behind the points: fewest to most over their groups.
+                let seeds = groups
+                    .iter()
+                    .filter(|g| g.label() == *label && (g.kind == *kind || g.max == 0))
+                    .map(|g| g.runs.len());
+                let (few, many) = (seeds.clone().min()?, seeds.max()?);
+                let seeds = match (few, many) {
+                    (1, 1) => "1 seed".to_owned(),
+                    (a, b) if a == b => format!("{a} seeds"),
+                    (a, b) => format!("{a}–{b} seeds"),
+                };
+                (!pts.is_empty()).then(|| (format!("{label} ({seeds})"), pts))
             })
             .collect();
         if series.is_empty() {
@@ -747,12 +758,14 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
             .filter(|g| g.env == *env && g.kind == *kind && g.max == *max)
             .map(|g| {
                 // Mean ± S.E.M. over seeds at each evaluation step all runs have; one
-                // seed: no band.
+                // seed: no band, hollow points.
                 let pts = mean_curve(&g.runs)
                     .into_iter()
-                    .map(|(s, m, e)| (s, m, e.unwrap_or(0.0)))
+                    .map(|(s, m, e)| (s, m, e.unwrap_or(f64::NAN)))
                     .collect();
-                (g.label(), pts)
+                let n = g.runs.len();
+                let seeds = if n == 1 { "seed" } else { "seeds" };
+                (format!("{} ({n} {seeds})", g.label()), pts)
             })
             .collect();
         let delay = if *max == 0 {
@@ -782,7 +795,12 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         );
         figures.push(png);
     }
-    let _ = writeln!(md, "\n#### Figures\n\n{figure_md}");
+    let _ = writeln!(
+        md,
+        "\n#### Figures\n\nMean ± S.E.M. over seeds (in the percent figures, over envs \
+         from the per-env S.E.M.s); a hollow point has none: one seed (in the percent \
+         figures, an env with one seed).\n\n{figure_md}"
+    );
 
     // The runs and their configs.
     let _ = writeln!(md, "#### Runs\n");
