@@ -172,12 +172,15 @@ pub enum ActorError {
 }
 
 fn episode_base() -> u64 {
-    // Wall-clock seconds × 2^20: a restarted process numbers its episodes above all of
-    // its previous life's (up to 2^20 episodes per second of that life).
-    let secs = std::time::SystemTime::now()
+    // Wall-clock milliseconds × 2^20: a restarted process numbers its episodes above
+    // all of its previous life's (up to 2^20 episodes per millisecond of that life),
+    // even when it restarts within the same second (seconds did not: the supervisor's
+    // first restart comes after ≈ 0.5 s, and the learner takes an older id for a
+    // duplicate). 2^20 ms × 2^44 fits 64 bits until the year 2527.
+    let millis = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs());
-    secs << 20
+        .map_or(0, |d| d.as_millis() as u64);
+    millis << 20
 }
 
 /// `d` scaled by a factor in [0.75, 1.25), from `u` ∈ [0, 1).

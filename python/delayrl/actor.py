@@ -9,13 +9,18 @@ agent acted under and the policy version; per episode a final record with the pa
 still in flight. Its first batch describes the env (``RecordBatch.env``: widths,
 action bounds, delay model), which a learner serving an external env
 (``env.id = "external"``) trains on; a learner serving a built-in task refuses it.
+A lost connection (the learner killed, restarted or out of reach) is retried, as a
+Rust actor retries it (:meth:`Actor.run`).
 """
 
 from __future__ import annotations
 
 import os
 import queue
+import random
 import socket
+import time
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -55,8 +60,39 @@ class ActorStats:
     batches: int = 0
     #: The newest policy version acted with.
     policy_version: int = 0
+    #: Records the learner acknowledged.
+    records: int = 0
+    #: Connections that brought a policy (more than one: the actor reconnected).
+    connections: int = 0
+    #: Records lost with a connection: sent and not acknowledged, or not yet sent.
+    lost_records: int = 0
     #: True when the run stopped because the learner finished its run.
     run_finished: bool = False
+
+
+#: The status codes of a call that failed because the connection did: the learner was
+#: killed, restarted, or is out of reach (answered with a reconnection). Every other
+#: code is a refusal (a malformed record, a wrong token, another env) and is raised.
+LOST_CODES = frozenset({"UNAVAILABLE", "CANCELLED", "DEADLINE_EXCEEDED", "ABORTED"})
+
+#: The first and the longest wait between reconnection attempts (each ±25 % jitter,
+#: so actors that lost the learner together do not come back together).
+RECONNECT_BACKOFF_S = (0.1, 5.0)
+
+
+class _Lost(DelayrlError):
+    """The learner ended a stream this actor needs: the connection is lost."""
+
+
+def _is_lost(e: BaseException) -> bool:
+    return isinstance(e, _Lost) or (isinstance(e, RpcError) and e.code in LOST_CODES)
+
+
+def episode_base() -> int:
+    """The first episode id of an actor started now: wall-clock milliseconds × 2^20, so
+    a restarted actor (same ``actor_id``) numbers its episodes above all of its previous
+    life's, as the learner needs (it takes an older id for a duplicate)."""
+    return (time.time_ns() // 1_000_000) << 20
 
 
 def _delayed(env: gymnasium.Env[Any, Any]) -> DelayedObservation:
@@ -137,37 +173,103 @@ class Actor:
             start=_START[self._delayed.start_policy],
         )
         self._rng = np.random.default_rng(seed)
+        self._episode = episode_base()
+        self._first_reset = True
 
-    def run(self, steps: int | None = None, episodes: int | None = None) -> ActorStats:
+    def run(
+        self, steps: int | None = None, episodes: int | None = None, *, give_up_after: float = 60.0
+    ) -> ActorStats:
         """Acts until ``steps`` env steps are taken or ``episodes`` episodes end (the
         episode under way is finished first, so the learner gets whole episodes), or
         until the learner's run is over. Returns what happened; a refused batch
-        raises :class:`delayrl.RpcError` with the learner's status."""
+        raises :class:`delayrl.RpcError` with the learner's status.
+
+        A lost connection (a status in :data:`LOST_CODES`, or the learner ending the
+        stream) is not an error: the actor reconnects, waiting 0.1 s, then twice as
+        long each time up to 5 s (±25 % jitter), abandons the episode under way (the
+        learner counts it as incomplete; its records are ``lost_records``) and starts
+        a new one with the newest policy, the same run or a resumed one. After
+        ``give_up_after`` seconds without a connection (0: at once) it raises the last
+        error."""
         for arg, value in (("steps", steps), ("episodes", episodes)):
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
                 raise ValueError(f"{arg}: expected a positive integer, got {value!r}")
         if steps is None and episodes is None:
             raise ValueError("steps, episodes: give at least one bound")
-        run_id = self.client.status().run_id
-        stream = _Stream(self.client, run_id, self.actor_id)
-        try:
-            # The description first: a learner serving an external env takes it (the
-            # first one makes the run's env), then publishes its first policy.
-            stream.send([], env=self.description)
-            stream.wait_all()
-            snapshot = self._first_snapshot()
-            return self._loop(stream, snapshot, steps, episodes)
-        finally:
-            stream.close()
+        if isinstance(give_up_after, bool) or not isinstance(give_up_after, (int, float)) or not (
+            0 <= give_up_after < float("inf")
+        ):
+            raise ValueError(f"give_up_after: expected seconds >= 0, got {give_up_after!r}")
+        stats = ActorStats()
+        # Jitter only: nothing depends on it, so it does not touch the seeded streams.
+        jitter = random.Random(time.time_ns() ^ os.getpid() ^ self.actor_id)
+        backoff = RECONNECT_BACKOFF_S[0]
+        away_since = time.monotonic()
+        while True:
+            stream: _Stream | None = None
+            connected = False
+            try:
+                run_id = self.client.status().run_id
+                stream = _Stream(self.client, run_id, self.actor_id)
+                # The description first: a learner serving an external env takes it
+                # (the first one makes the run's env), then publishes its first policy.
+                stream.send([], env=self.description)
+                stream.wait_all()
+                snapshot = self._first_snapshot()
+                stats.connections += 1
+                connected = True
+                backoff = RECONNECT_BACKOFF_S[0]
+                return self._loop(stream, snapshot, steps, episodes, stats)
+            except (RpcError, DelayrlError) as e:
+                if not _is_lost(e):
+                    raise
+                if connected:
+                    # Connected until now: the time away starts here.
+                    away_since = time.monotonic()
+                if time.monotonic() - away_since >= give_up_after:
+                    raise
+                time.sleep(backoff * (0.75 + 0.5 * jitter.random()))
+                backoff = min(backoff * 2, RECONNECT_BACKOFF_S[1])
+            finally:
+                if stream is not None:
+                    stream.close()
 
     def _first_snapshot(self) -> PolicySnapshot:
         with self.client.watch_policy(timeout=self._policy_timeout) as watch:
             for snapshot in watch:
                 return snapshot
-        raise DelayrlError(f"{self.client.address}: the learner ended WatchPolicy before a snapshot")
+        raise _Lost(f"{self.client.address}: the learner ended WatchPolicy before a snapshot")
 
     def _loop(
-        self, stream: _Stream, snapshot: PolicySnapshot, steps: int | None, episodes: int | None
+        self,
+        stream: _Stream,
+        snapshot: PolicySnapshot,
+        steps: int | None,
+        episodes: int | None,
+        stats: ActorStats,
+    ) -> ActorStats:
+        """Acts over one connection; a lost one raises (with the records it lost
+        counted in ``stats``), the caller reconnects."""
+        records: list[Any] = []
+        acked_before = (stats.batches, stats.records)
+        try:
+            return self._act(stream, snapshot, steps, episodes, stats, records, acked_before)
+        except (RpcError, DelayrlError) as e:
+            if _is_lost(e):
+                stats.lost_records += len(records) + stream.unacked_records
+                stats.batches = acked_before[0] + stream.acked
+                stats.records = acked_before[1] + stream.acked_records
+            raise
+
+    def _act(
+        self,
+        stream: _Stream,
+        snapshot: PolicySnapshot,
+        steps: int | None,
+        episodes: int | None,
+        stats: ActorStats,
+        records: list[Any],
+        acked_before: tuple[int, int],
     ) -> ActorStats:
         spec = snapshot.spec
         if spec.obs_dim != self.description.obs_dim or spec.action_dim != len(self.description.action_low):
@@ -181,14 +283,14 @@ class Actor:
             settings.max_in_flight if settings is not None and settings.max_in_flight else 8
         )
         policy = Policy.from_snapshot(snapshot)
-        stats = ActorStats(policy_version=snapshot.version)
-        records: list[Any] = []
+        stats.policy_version = snapshot.version
         decisions = 0
-        episode = 0
-        first_reset = True
         while True:
-            obs, info = self.env.reset(seed=self.seed if first_reset else None)
-            first_reset = False
+            # A new episode, also after a reconnection (the one under way was lost).
+            episode = self._episode
+            self._episode += 1
+            obs, info = self.env.reset(seed=self.seed if self._first_reset else None)
+            self._first_reset = False
             memory = _Memory(self._delayed.max_delay)
             packets = info["packets"]
             memory.receive(packets, 0)
@@ -224,8 +326,10 @@ class Actor:
                 memory.receive(packets, t)
                 if decisions >= batch:
                     newest = stream.send(records)
-                    stats.batches = stream.acked
-                    records, decisions = [], 0
+                    stats.batches = acked_before[0] + stream.acked
+                    stats.records = acked_before[1] + stream.acked_records
+                    records.clear()
+                    decisions = 0
                     if newest > snapshot.version:
                         snapshot = self.client.get_policy()
                         policy = self._swap(policy, snapshot)
@@ -236,7 +340,6 @@ class Actor:
             if stats.run_finished:
                 break
             stats.returns.append(ret)
-            episode += 1
             done = (steps is not None and stats.steps >= steps) or (
                 episodes is not None and len(stats.returns) >= episodes
             )
@@ -244,8 +347,10 @@ class Actor:
                 break
         if records and not stats.run_finished:
             stream.send(records)
+            records.clear()
         stream.wait_all()
-        stats.batches = stream.acked
+        stats.batches = acked_before[0] + stream.acked
+        stats.records = acked_before[1] + stream.acked_records
         return stats
 
     def _swap(self, policy: Policy, snapshot: PolicySnapshot) -> Policy:
@@ -317,9 +422,11 @@ class _Stream:
         call = client._stub.PushTransitions(self._outbound(), metadata=client._metadata)
         self._responses = _Responses(call)
         self._seq = 0
-        self._in_flight = 0
+        # The records of each batch sent and not yet acknowledged, oldest first.
+        self._sizes: deque[int] = deque()
         self.max_in_flight = 1
         self.acked = 0
+        self.acked_records = 0
         self.newest_version = 0
 
     def _outbound(self) -> Iterator[Any]:
@@ -329,7 +436,7 @@ class _Stream:
     def send(self, records: list[Any], env: Any = None) -> int:
         """Sends a batch (waiting while too many are unacknowledged); returns the
         newest policy version the learner announced."""
-        while self._in_flight >= self.max_in_flight:
+        while len(self._sizes) >= self.max_in_flight:
             self._ack()
         batch = pb.RecordBatch(
             run_id=self._run_id, actor_id=self._actor_id, batch_seq=self._seq, records=records
@@ -338,12 +445,17 @@ class _Stream:
             batch.env.CopyFrom(env)
         self._requests.put(batch)
         self._seq += 1
-        self._in_flight += 1
+        self._sizes.append(len(records))
         return self.newest_version
+
+    @property
+    def unacked_records(self) -> int:
+        """Records sent and not yet acknowledged."""
+        return sum(self._sizes)
 
     def wait_all(self) -> None:
         """Waits for every batch sent to be acknowledged."""
-        while self._in_flight:
+        while self._sizes:
             self._ack()
 
     def _ack(self) -> None:
@@ -356,10 +468,10 @@ class _Stream:
                 self._client.address,
             )
         if item is _Responses.END:
-            raise DelayrlError(f"PushTransitions at {self._client.address}: the learner ended the stream")
+            raise _Lost(f"PushTransitions at {self._client.address}: the learner ended the stream")
         if isinstance(item, grpc.RpcError):
             raise _rpc_error("PushTransitions", item, self._client.address)
-        self._in_flight -= 1
+        self.acked_records += self._sizes.popleft()
         self.acked += 1
         self.newest_version = max(self.newest_version, item.policy_version)
 

@@ -33,13 +33,17 @@ from .types import Packet
 MAX_MESSAGE_BYTES = 256 << 20
 _F32_MAX = float(np.finfo(np.float32).max)
 # HTTP/2 pings while a call is open, so a stream to a learner that vanished fails
-# instead of waiting forever (the Rust side pings every 10 s too).
+# instead of waiting forever (the Rust side pings every 10 s too). A lost connection is
+# tried again after 0.1 s, then up to every 5 s (gRPC's own default grows to 120 s), so
+# a learner that comes back is found as soon as a Rust actor finds it.
 _CHANNEL_OPTIONS = [
     ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
     ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
     ("grpc.keepalive_time_ms", 10_000),
     ("grpc.keepalive_timeout_ms", 20_000),
     ("grpc.http2.max_pings_without_data", 0),
+    ("grpc.initial_reconnect_backoff_ms", 100),
+    ("grpc.max_reconnect_backoff_ms", 5_000),
 ]
 
 

@@ -7,8 +7,11 @@ from __future__ import annotations
 import csv
 import json
 import re
+import signal
+import socket
 import subprocess
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -48,7 +51,14 @@ class Learner:
     """A ``delayrl-learner serve`` process on a free loopback port (``extra``: more
     arguments, e.g. ``--resume``)."""
 
-    def __init__(self, binary: Path, run_dir: Path, total: int, extra: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self,
+        binary: Path,
+        run_dir: Path,
+        total: int,
+        extra: tuple[str, ...] = (),
+        listen: str = "127.0.0.1:0",
+    ) -> None:
         run_dir.mkdir(parents=True, exist_ok=True)
         config = run_dir.parent / f"{run_dir.name}.toml"
         config.write_text(CONFIG.format(total=total))
@@ -58,7 +68,7 @@ class Learner:
                 str(binary),
                 "serve",
                 "--listen",
-                "127.0.0.1:0",
+                listen,
                 "--no-shm",
                 "--no-progress",
                 "--config",
@@ -171,6 +181,109 @@ def test_a_python_actor_trains_pendulum_under_a_fixed_delay(bin_path: Any, tmp_p
         total += float(reward)
         ended = terminated or truncated
     assert total > random + 400, (total, random)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_a_python_actor_outlives_a_killed_learner_that_resumes(bin_path: Any, tmp_path: Path) -> None:
+    binary, run_dir = bin_path("delayrl-learner"), tmp_path / "run"
+    listen = f"127.0.0.1:{free_port()}"
+    every = ("--set", "run.checkpoint_every=400")
+    first = Learner(binary, run_dir, total=2400, extra=every, listen=listen)
+    result: dict[str, Any] = {}
+
+    def act() -> None:
+        try:
+            with delayrl.Client(first.address) as client:
+                result["stats"] = delayrl.Actor(client, pendulum(), seed=0).run(
+                    steps=50_000, give_up_after=60.0
+                )
+        except BaseException as e:  # reported by the test below
+            result["error"] = e
+
+    actor = threading.Thread(target=act, daemon=True)
+    actor.start()
+    second = None
+    try:
+        deadline = time.monotonic() + 120
+        while not (run_dir / "checkpoints" / "latest").exists():
+            assert time.monotonic() < deadline, "no checkpoint: " + "".join(first.stderr)
+            time.sleep(0.05)
+        first.proc.send_signal(signal.SIGKILL)
+        first.proc.wait(timeout=10)
+        # Down a moment: the actor's calls fail (UNAVAILABLE) and it retries.
+        time.sleep(1.0)
+        # The same run resumed on the same address: the actor finds it by itself.
+        second = Learner(binary, run_dir, total=2400, extra=("--resume", *every), listen=listen)
+        actor.join(timeout=240)
+        assert not actor.is_alive(), "the actor did not finish: " + "".join(second.stderr)
+        assert "error" not in result, (result, "".join(second.stderr))
+        assert second.proc.wait(timeout=60) == 0, "".join(second.stderr)
+    finally:
+        first.stop()
+        if second is not None:
+            second.stop()
+    stats = result["stats"]
+    assert stats.run_finished, stats
+    assert stats.connections >= 2, stats
+    assert stats.steps >= 2400 - 400, stats
+    # Everything the actor sent the resumed learner was taken: none refused, no gap.
+    log = "".join(second.stderr)
+    end = next((line for line in log.splitlines() if "run finished" in line), None)
+    assert end is not None, log
+    assert "rejected_batches=0" in end and "gaps=0" in end, end
+
+
+class CrashAt(gymnasium.Wrapper[Any, Any, Any, Any]):
+    """An env whose step ``at`` raises, as if the actor's process died there."""
+
+    def __init__(self, env: gymnasium.Env[Any, Any], at: int) -> None:
+        super().__init__(env)
+        self.at, self.t = at, 0
+
+    def step(self, action: Any) -> Any:
+        self.t += 1
+        if self.t == self.at:
+            raise RuntimeError("the actor died")
+        return super().step(action)
+
+
+def test_a_restarted_actor_of_the_same_id_starts_above_its_old_episodes(learner: Learner) -> None:
+    """An actor that died mid-episode leaves it open at the learner; a new ``Actor``
+    with its id (the restarted process) numbers its episodes above the old one's, so
+    the learner takes none of their steps for duplicates of the open episode's."""
+    with delayrl.Client(learner.address) as client:
+        crash = CrashAt(gymnasium.make("Pendulum-v1"), at=150)
+        crashing = DelayedObservation(crash, kind="fixed", max=2, seed=0)
+        with pytest.raises(RuntimeError, match="died"):
+            delayrl.Actor(client, crashing, actor_id=31, seed=0, batch=8).run(steps=300)
+        two = delayrl.Actor(client, pendulum(), actor_id=31, seed=1, batch=8).run(steps=300)
+        assert two.connections == 1 and two.lost_records == 0, two
+        # Every step of the new life reaches the replay (duplicates would not).
+        deadline = time.monotonic() + 60
+        status = client.status()
+        while status.env_steps < two.steps:
+            assert time.monotonic() < deadline, (status, two, "".join(learner.stderr))
+            time.sleep(0.05)
+            status = client.status()
+        assert status.counters["duplicates"] == 0, status
+        assert status.counters["rejected_batches"] == 0, status
+
+
+def test_an_actor_gives_up_on_a_learner_that_is_not_there() -> None:
+    with delayrl.Client(f"grpc://127.0.0.1:{free_port()}", timeout=2.0) as client:
+        start = time.monotonic()
+        with pytest.raises(delayrl.RpcError) as e:
+            delayrl.Actor(client, pendulum()).run(steps=10, give_up_after=1.0)
+        assert e.value.code == "UNAVAILABLE", e.value
+        # It retried until give_up_after had passed, not just once.
+        assert time.monotonic() - start >= 1.0
+        with pytest.raises(ValueError, match="give_up_after"):
+            delayrl.Actor(client, pendulum()).run(steps=10, give_up_after=-1)
 
 
 class WidensAt(gymnasium.ObservationWrapper[Any, Any, Any]):
