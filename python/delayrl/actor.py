@@ -219,6 +219,11 @@ class Actor:
                 stats.connections += 1
                 connected = True
                 backoff = RECONNECT_BACKOFF_S[0]
+                if snapshot.run_finished:
+                    # A run that is over (e.g. finished while this actor was away).
+                    stats.run_finished = True
+                    stats.policy_version = snapshot.version
+                    return stats
                 return self._loop(stream, snapshot, steps, episodes, stats)
             except (RpcError, DelayrlError) as e:
                 if not _is_lost(e):

@@ -156,6 +156,10 @@ def test_a_python_actor_trains_pendulum_under_a_fixed_delay(bin_path: Any, tmp_p
         with delayrl.Client(resumed.address) as client:
             snapshot = client.get_policy()
             assert snapshot.spec.obs_dim == 3 and snapshot.spec.max_delay == 2
+            # An actor that comes to the finished run learns that it is over, and
+            # steps nothing.
+            late = delayrl.Actor(client, pendulum(), seed=3).run(steps=100)
+            assert late.run_finished and late.steps == 0, late
     finally:
         resumed.stop()
 
