@@ -175,6 +175,7 @@ class Actor:
         self._rng = np.random.default_rng(seed)
         self._episode = episode_base()
         self._first_reset = True
+        self._unsent: list[Any] = []
 
     def run(
         self, steps: int | None = None, episodes: int | None = None, *, give_up_after: float = 60.0
@@ -210,7 +211,7 @@ class Actor:
             connected = False
             try:
                 run_id = self.client.status().run_id
-                stream = _Stream(self.client, run_id, self.actor_id)
+                stream = _Stream(self.client, run_id, self.actor_id, stats)
                 # The description first: a learner serving an external env takes it
                 # (the first one makes the run's env), then publishes its first policy.
                 stream.send([], env=self.description)
@@ -228,6 +229,9 @@ class Actor:
             except (RpcError, DelayrlError) as e:
                 if not _is_lost(e):
                     raise
+                if stream is not None:
+                    stats.lost_records += stream.unacked_records + len(self._unsent)
+                self._unsent = []
                 if connected:
                     # Connected until now: the time away starts here.
                     away_since = time.monotonic()
@@ -253,29 +257,10 @@ class Actor:
         episodes: int | None,
         stats: ActorStats,
     ) -> ActorStats:
-        """Acts over one connection; a lost one raises (with the records it lost
-        counted in ``stats``), the caller reconnects."""
+        """Acts over one connection; a lost one raises, and the caller reconnects."""
+        # Decision records not yet sent (lost with the connection if it breaks).
         records: list[Any] = []
-        acked_before = (stats.batches, stats.records)
-        try:
-            return self._act(stream, snapshot, steps, episodes, stats, records, acked_before)
-        except (RpcError, DelayrlError) as e:
-            if _is_lost(e):
-                stats.lost_records += len(records) + stream.unacked_records
-                stats.batches = acked_before[0] + stream.acked
-                stats.records = acked_before[1] + stream.acked_records
-            raise
-
-    def _act(
-        self,
-        stream: _Stream,
-        snapshot: PolicySnapshot,
-        steps: int | None,
-        episodes: int | None,
-        stats: ActorStats,
-        records: list[Any],
-        acked_before: tuple[int, int],
-    ) -> ActorStats:
+        self._unsent = records
         spec = snapshot.spec
         if spec.obs_dim != self.description.obs_dim or spec.action_dim != len(self.description.action_low):
             raise DelayrlError(
@@ -331,8 +316,6 @@ class Actor:
                 memory.receive(packets, t)
                 if decisions >= batch:
                     newest = stream.send(records)
-                    stats.batches = acked_before[0] + stream.acked
-                    stats.records = acked_before[1] + stream.acked_records
                     records.clear()
                     decisions = 0
                     if newest > snapshot.version:
@@ -354,8 +337,6 @@ class Actor:
             stream.send(records)
             records.clear()
         stream.wait_all()
-        stats.batches = acked_before[0] + stream.acked
-        stats.records = acked_before[1] + stream.acked_records
         return stats
 
     def _swap(self, policy: Policy, snapshot: PolicySnapshot) -> Policy:
@@ -419,8 +400,12 @@ class _Stream:
     """One ``PushTransitions`` stream: batches out, acknowledgements in, at most
     ``max_in_flight`` batches unacknowledged."""
 
-    def __init__(self, client: Client, run_id: str, actor_id: int) -> None:
+    def __init__(
+        self, client: Client, run_id: str, actor_id: int, stats: ActorStats | None = None
+    ) -> None:
         self._client = client
+        # Acknowledged batches and records are counted there too.
+        self._stats = stats
         self._run_id = run_id
         self._actor_id = actor_id
         self._requests: queue.Queue[Any] = queue.Queue()
@@ -431,7 +416,6 @@ class _Stream:
         self._sizes: deque[int] = deque()
         self.max_in_flight = 1
         self.acked = 0
-        self.acked_records = 0
         self.newest_version = 0
 
     def _outbound(self) -> Iterator[Any]:
@@ -476,8 +460,11 @@ class _Stream:
             raise _Lost(f"PushTransitions at {self._client.address}: the learner ended the stream")
         if isinstance(item, grpc.RpcError):
             raise _rpc_error("PushTransitions", item, self._client.address)
-        self.acked_records += self._sizes.popleft()
+        size = self._sizes.popleft()
         self.acked += 1
+        if self._stats is not None:
+            self._stats.batches += 1
+            self._stats.records += size
         self.newest_version = max(self.newest_version, item.policy_version)
 
     def close(self) -> None:
