@@ -226,7 +226,7 @@ class Actor:
                     stats.policy_version = snapshot.version
                     return stats
                 return self._loop(stream, snapshot, steps, episodes, stats)
-            except (RpcError, DelayrlError) as e:
+            except DelayrlError as e:  # RpcError and _Lost among them
                 if not _is_lost(e):
                     raise
                 if stream is not None:
