@@ -354,6 +354,7 @@ pub fn run(opts: &ActorOptions) -> Result<ActorReport, ActorError> {
                 });
                 match link.send(&batch) {
                     Ok(()) => {
+                        tracing::trace!(batch_seq, records = n, "sent");
                         batch_seq += 1;
                         report.batches += 1;
                         report.records += n;

@@ -201,6 +201,15 @@ impl Reconciler {
         self.open.len()
     }
 
+    /// Open episodes of `actor_id` that a newer episode of the same env would count as
+    /// incomplete: not ended, or ended with steps still waiting.
+    pub fn unfinished_of(&self, actor_id: u32) -> usize {
+        self.open
+            .iter()
+            .filter(|((actor, _), e)| *actor == actor_id && !(e.ended && e.records.is_empty()))
+            .count()
+    }
+
     /// Records and packets waiting, over all open episodes (the memory bound's measure).
     pub fn buffered(&self) -> usize {
         self.open
@@ -540,6 +549,30 @@ mod tests {
             1,
             "records of an abandoned episode are refused"
         );
+    }
+
+    #[test]
+    fn unfinished_counts_the_open_episodes_of_one_actor_until_they_end() {
+        let mut r = Reconciler::new(1, 1, 1);
+        let mut out = Vec::new();
+        assert_eq!(r.unfinished_of(0), 0);
+        r.push(record(0, 0..0, false), &mut out);
+        r.push(record(1, 0..1, false), &mut out);
+        let mut other = record(0, 0..0, false);
+        other.key.actor_id = 5;
+        r.push(other, &mut out);
+        assert_eq!((r.unfinished_of(0), r.unfinished_of(5)), (1, 1));
+        assert_eq!(r.unfinished_of(9), 0, "an actor never seen holds nothing");
+        // The final record flushes the episode: nothing of actor 0 is left to cut short.
+        r.push(record(2, 1..3, true), &mut out);
+        assert_eq!(out.len(), 3);
+        assert_eq!((r.unfinished_of(0), r.unfinished_of(5)), (0, 1));
+        // A newer episode that opens counts again.
+        let mut next = record(0, 0..0, false);
+        next.key = key(1);
+        r.push(next, &mut out);
+        assert_eq!(r.unfinished_of(0), 1);
+        assert_eq!(r.stats().incomplete, 0, "the ended one was not cut short");
     }
 
     fn record_of(env_id: u32, step: u64) -> StepRecord {

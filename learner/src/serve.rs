@@ -354,13 +354,8 @@ impl Intake {
     }
 
     fn take(&mut self, b: Inbound, trainer: &mut Trainer, version: u64) -> Result<(), TrainError> {
-        tracing::trace!(
-            actor_id = b.actor_id,
-            batch_seq = b.batch_seq,
-            records = b.records.len(),
-            via = b.via,
-            "batch"
-        );
+        let (actor_id, batch_seq, batch_records, via) =
+            (b.actor_id, b.batch_seq, b.records.len(), b.via);
         self.last_seen.insert(b.actor_id, Instant::now());
         let mut b = b;
         let records = std::mem::take(&mut b.records);
@@ -401,6 +396,16 @@ impl Intake {
         for ret in self.finished.drain(..) {
             trainer.episode_finished(ret);
         }
+        // After the batch is in: `unfinished` says whether the sender holds an episode
+        // here that its next new one would cut short (read by the kill tests).
+        tracing::trace!(
+            actor_id,
+            batch_seq,
+            records = batch_records,
+            via,
+            unfinished = trainer.unfinished_of(actor_id),
+            "batch"
+        );
         // An actor dropped from the contact map is forgotten as a silent one would be:
         // nothing would free its open episodes later.
         for id in cap_maps(&mut self.episode_returns, &mut self.last_seen) {

@@ -581,6 +581,11 @@ impl Trainer {
         self.reconciler.forget_actor(actor_id)
     }
 
+    /// Open episodes of `actor_id` that its next new episode would cut short.
+    pub fn unfinished_of(&self, actor_id: u32) -> usize {
+        self.reconciler.unfinished_of(actor_id)
+    }
+
     /// Forgets what the reconciler holds of an episode (its records will not come).
     pub fn abandon(&mut self, key: &EpisodeKey) {
         self.reconciler.abandon(key);

@@ -883,6 +883,13 @@ impl Paused {
         unsafe { libc::kill(pid as libc::pid_t, libc::SIGSTOP) };
         Self(pid)
     }
+
+    /// SIGKILLs the stopped process (nothing to continue then).
+    fn kill(self) {
+        // SAFETY: as in `new`.
+        unsafe { libc::kill(self.0 as libc::pid_t, libc::SIGKILL) };
+        std::mem::forget(self);
+    }
 }
 
 impl Drop for Paused {
@@ -890,6 +897,26 @@ impl Drop for Paused {
         // SAFETY: as in `new`.
         unsafe { libc::kill(self.0 as libc::pid_t, libc::SIGCONT) };
     }
+}
+
+/// The value of `name=` in a log line.
+fn log_field(line: &str, name: &str) -> Option<u64> {
+    line.split(&format!(" {name}="))
+        .nth(1)?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
+/// `(batch_seq, unfinished)` of every batch of `actor` the learner took, in order (its
+/// trace line "batch", written after the batch is in).
+fn batches_taken(learner_log: &str, actor: u64) -> Vec<(u64, u64)> {
+    learner_log
+        .lines()
+        .filter(|l| l.contains(": batch ") && log_field(l, "actor_id") == Some(actor))
+        .filter_map(|l| Some((log_field(l, "batch_seq")?, log_field(l, "unfinished")?)))
+        .collect()
 }
 
 #[test]
@@ -901,7 +928,12 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
             .args(["train", "--actors", "2", "--run-dir"])
             .arg(&dir)
             .args(run_args(4000))
-            .env("RUST_LOG", "info")
+            // The learner's line per batch taken and the actors' per batch sent say
+            // when a kill will cut an episode short.
+            .env(
+                "RUST_LOG",
+                "info,delayrl_learner::serve=trace,delayrl_actor::run=trace",
+            )
             // Plain text to search (tracing colours its fields otherwise).
             .env("NO_COLOR", "1")
             .stdout(Stdio::piped())
@@ -910,6 +942,7 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
             .expect("train"),
     );
     let pid = train.0.id();
+    let learner_log = || std::fs::read_to_string(&log).unwrap_or_default();
     // The line of each connection that brought a policy (not "connected, but no
     // policy came", nor an error that says "disconnected").
     let connections = |id| {
@@ -918,7 +951,6 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
             .filter(|l| l.contains(": connected learner="))
             .count()
     };
-    // Once both actor processes run and actor 1's records flow, SIGKILL actor 1.
     let deadline = Instant::now() + Duration::from_secs(120);
     let (victim, survivor) = loop {
         if let (Some(victim), Some(survivor)) = (actor_process(pid, 1), actor_process(pid, 2))
@@ -929,13 +961,47 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
         assert!(Instant::now() < deadline, "the actors did not start");
         std::thread::sleep(Duration::from_millis(100));
     };
-    std::thread::sleep(Duration::from_millis(500));
-    // Actor 2 waits, stopped, until actor 1's restarted self is back: alone it could
+    // Actor 2 waits, stopped, until actor 1's restarted self is heard: alone it could
     // finish the run first (a loaded machine starts processes slowly), and the restart
     // would then show nothing.
     let paused = Paused::new(survivor);
-    // SAFETY: signalling a process this test's child started.
-    unsafe { libc::kill(victim as libc::pid_t, libc::SIGKILL) };
+    // SIGKILL actor 1 only while the learner holds an episode of it that its restarted
+    // self will cut short: stop it, wait until the learner took the last batch it
+    // sent, and read that batch's line; if its episodes there are all whole (nothing
+    // sent yet, or a batch that ended at an episode's end), let it run a little longer.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        assert!(
+            Instant::now() < deadline,
+            "actor 1 never had an open episode at the learner: {}",
+            learner_log()
+        );
+        let stopped = Paused::new(victim);
+        let sent = train_actor_log(&dir, 1)
+            .lines()
+            .filter(|l| l.contains(": sent "))
+            .filter_map(|l| log_field(l, "batch_seq"))
+            .next_back();
+        if let Some(sent) = sent {
+            let taken = loop {
+                let taken = batches_taken(&learner_log(), 1);
+                if taken.last().is_some_and(|&(seq, _)| seq >= sent) {
+                    break taken;
+                }
+                assert!(
+                    Instant::now() < deadline,
+                    "the learner never took batch {sent} of actor 1"
+                );
+                std::thread::sleep(Duration::from_millis(20));
+            };
+            if taken.last().is_some_and(|&(_, unfinished)| unfinished >= 1) {
+                stopped.kill();
+                break;
+            }
+        }
+        drop(stopped);
+        std::thread::sleep(Duration::from_millis(30));
+    }
     let deadline = Instant::now() + Duration::from_secs(120);
     while connections(1) < 2 {
         assert!(
@@ -945,8 +1011,21 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
-    // Connected means it has its policy; its first batches follow at once.
-    std::thread::sleep(Duration::from_millis(500));
+    // The restarted process numbers its batches from 0 again: once the learner took
+    // that batch, the cut episode is counted.
+    while batches_taken(&learner_log(), 1)
+        .iter()
+        .filter(|&&(seq, _)| seq == 0)
+        .count()
+        < 2
+    {
+        assert!(
+            Instant::now() < deadline,
+            "the learner took nothing of actor 1's restarted self: {}",
+            train_actor_log(&dir, 1)
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
     drop(paused);
     let status = train.wait_for(Duration::from_secs(300));
     let mut stdout = String::new();
@@ -957,8 +1036,14 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
         .expect("stdout")
         .read_to_string(&mut stdout)
         .expect("read");
-    let learner_log = std::fs::read_to_string(&log).unwrap_or_default();
-    assert!(status.success(), "{stdout}\n{learner_log}");
+    let learner_log = learner_log();
+    let tail = |s: &str| {
+        s.lines()
+            .filter(|l| !l.contains(": batch "))
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+    assert!(status.success(), "{stdout}\n{}", tail(&learner_log));
     assert!(
         stdout.contains("actors: 3 started, 1 restarted"),
         "{stdout}"
@@ -967,24 +1052,14 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
     let finished = learner_log
         .lines()
         .find(|l| l.contains("run finished"))
-        .unwrap_or_else(|| panic!("no end line: {learner_log}"));
+        .unwrap_or_else(|| panic!("no end line: {}", tail(&learner_log)));
     assert!(finished.contains("rejected_batches=0"), "{finished}");
     // What the kill cost the learner is counted: the victim's open episode (cut short
     // when its restarted self began a new one), and the steps of it that waited for
     // the rest — at most one batch (quickstart: 8 records).
-    let field = |name: &str| -> u64 {
-        finished
-            .split(&format!("{name}="))
-            .nth(1)
-            .and_then(|t| t.split_whitespace().next())
-            .and_then(|n| n.parse().ok())
-            .unwrap_or_else(|| panic!("no {name} in {finished}"))
-    };
-    assert!(
-        field("incomplete_episodes") >= 1,
-        "{finished}\n{}",
-        train_actor_log(&dir, 1)
-    );
+    let field =
+        |name: &str| log_field(finished, name).unwrap_or_else(|| panic!("no {name} in {finished}"));
+    assert!(field("incomplete_episodes") >= 1, "{finished}");
     assert!(field("dropped_steps") <= 8, "{finished}");
 }
 
