@@ -427,6 +427,11 @@ impl Agent {
         self.fast.is_some()
     }
 
+    /// Whether acting takes the fast path (MLP actors on raw buffers, else libtorch).
+    pub fn fast_act(&self) -> bool {
+        self.act_work.fast()
+    }
+
     /// Switches the fast CPU path off (updates and actions go through autograd;
     /// tests compare).
     pub fn use_autograd(&mut self) {

@@ -178,6 +178,10 @@ mod tests {
             );
             let store = Arc::new(PolicyStore::default());
             let policy = SnapshotPolicy::from_snapshot(&snap, 0).expect("policy");
+            // The fast path (MLP actors: products on row-major buffers, both sides the
+            // same calls) agrees bit for bit; the libtorch path to float rounding.
+            let fast = policy.fast();
+            assert_eq!(fast, agent.fast_act(), "{method}: both sides take one path");
             let mut session = Session::new(policy, store, false, true);
             let mut actor =
                 Actor::new(0, &cfg.env, 1, 3, cfg.history_len(), cfg.window_len()).expect("actor");
@@ -210,7 +214,18 @@ mod tests {
                     })
                     .expect("act");
                 let at = format!("{method} {delay} at step {}", r.step);
-                assert_eq!(Some(got.action), r.action.clone(), "{at}");
+                let want = r.action.clone().expect("a decision record has its action");
+                if fast {
+                    assert_eq!(got.action, want, "{at}");
+                } else {
+                    // Through libtorch both sides call Intel MKL, whose default mode
+                    // may pick kernels by the buffers' alignment: on some CPUs (AMD
+                    // EPYC, 2026-12-20) the two forwards part in the last bit.
+                    assert_eq!(got.action.len(), want.len(), "{at}");
+                    for (g, w) in got.action.iter().zip(&want) {
+                        assert!((g - w).abs() <= 1e-5 * w.abs().max(1.0), "{at}: {g} vs {w}");
+                    }
+                }
                 assert_eq!(got.delay, r.delay, "{at}");
             }
             assert_eq!(records.len(), 150);
