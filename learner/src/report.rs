@@ -386,6 +386,21 @@ fn bold_in_column(cells: &[EnvMean], n_envs: usize) -> Vec<bool> {
         .collect()
 }
 
+/// The legend under the Table-1-form table. The rule for averages over fewer envs is
+/// stated only where the table has one (a sweep under way, or a method not run on
+/// every env): a complete grid's report does not speak of missing runs.
+fn bold_legend(cells: &[EnvMean], n_envs: usize) -> String {
+    let mut legend = format!(
+        "Bold: per column, the best average over all {n_envs} envs and those within its S.E.M."
+    );
+    if cells.iter().any(|c| c.2 < n_envs) {
+        legend.push_str(
+            "; an average over fewer envs (marked \"(k envs)\": the sweep has not run them all yet, or the method was not run on every env) is compared with none.",
+        );
+    }
+    legend
+}
+
 /// `mean ± sem`, or `mean ± n/a` where there is no S.E.M. (one seed).
 fn fmt_pm(mean: f64, sem: Option<f64>) -> String {
     match sem {
@@ -652,11 +667,8 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                 let _ = writeln!(md, "| {label} | {} |", row.join(" | "));
             }
         }
-        let _ = writeln!(
-            md,
-            "\nBold: per column, the best average over all {} envs and those within its S.E.M.; an average over fewer envs (the sweep has not run them all yet) is compared with none.",
-            envs.len()
-        );
+        let all: Vec<EnvMean> = cells.values().copied().collect();
+        let _ = writeln!(md, "\n{}", bold_legend(&all, envs.len()));
     }
 
     // Per env and delay setting: the best method, and how it stands to the baseline.
@@ -1020,6 +1032,19 @@ mod tests {
         // No cell covers every env yet: none is bold.
         let cells = [(300.0, Some(1.0), 1), (100.0, Some(1.0), 2)];
         assert_eq!(bold_in_column(&cells, 4), [false, false]);
+    }
+
+    #[test]
+    fn the_legend_names_the_fewer_envs_rule_only_where_a_cell_has_fewer() {
+        let complete = [(90.0, Some(5.0), 4), (60.0, None, 4)];
+        let legend = bold_legend(&complete, 4);
+        assert!(legend.starts_with("Bold: per column, the best average over all 4 envs"));
+        assert!(!legend.contains("fewer envs"), "{legend}");
+        assert!(legend.ends_with("S.E.M."), "{legend}");
+        let partial = [(90.0, Some(5.0), 4), (60.0, None, 2)];
+        let legend = bold_legend(&partial, 4);
+        assert!(legend.contains("an average over fewer envs"), "{legend}");
+        assert!(legend.ends_with("is compared with none."), "{legend}");
     }
 
     #[test]
