@@ -389,11 +389,11 @@ fn bold_in_column(cells: &[EnvMean], n_envs: usize) -> Vec<bool> {
 /// The legend under the Table-1-form table. The rule for averages over fewer envs is
 /// stated only where the table has one (a sweep under way, or a method not run on
 /// every env): a complete grid's report does not speak of missing runs.
-fn bold_legend(cells: &[EnvMean], n_envs: usize) -> String {
+fn bold_legend<'a>(cells: impl IntoIterator<Item = &'a EnvMean>, n_envs: usize) -> String {
     let mut legend = format!(
         "Bold: per column, the best average over all {n_envs} envs and those within its S.E.M."
     );
-    if cells.iter().any(|c| c.2 < n_envs) {
+    if cells.into_iter().any(|c| c.2 < n_envs) {
         legend.push_str(
             "; an average over fewer envs (marked \"(k envs)\": the sweep has not run them all yet, or the method was not run on every env) is compared with none.",
         );
@@ -667,8 +667,7 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                 let _ = writeln!(md, "| {label} | {} |", row.join(" | "));
             }
         }
-        let all: Vec<EnvMean> = cells.values().copied().collect();
-        let _ = writeln!(md, "\n{}", bold_legend(&all, envs.len()));
+        let _ = writeln!(md, "\n{}", bold_legend(cells.values(), envs.len()));
     }
 
     // Per env and delay setting: the best method, and how it stands to the baseline.
