@@ -83,10 +83,13 @@ pub fn bundled(rel: &str) -> Option<std::path::PathBuf> {
 }
 
 /// A token cancelled by SIGINT or SIGTERM; a second signal exits the process at once
-/// with status 130.
+/// with status 130. The handlers are in place when this returns (a signal that comes
+/// right after is never met by the default action, which would exit with no
+/// checkpoint).
 pub fn shutdown_on_signals() -> CancellationToken {
     let token = CancellationToken::new();
     let t = token.clone();
+    let (ready, installed) = std::sync::mpsc::channel::<bool>();
     let spawned = std::thread::Builder::new()
         .name("signals".into())
         .spawn(move || {
@@ -94,6 +97,7 @@ pub fn shutdown_on_signals() -> CancellationToken {
                 .enable_all()
                 .build()
             else {
+                let _ = ready.send(false);
                 return;
             };
             rt.block_on(async {
@@ -102,8 +106,10 @@ pub fn shutdown_on_signals() -> CancellationToken {
                     signal(SignalKind::terminate()),
                     signal(SignalKind::interrupt()),
                 ) else {
+                    let _ = ready.send(false);
                     return;
                 };
+                let _ = ready.send(true);
                 tokio::select! {
                     _ = term.recv() => {},
                     _ = int.recv() => {},
@@ -119,8 +125,13 @@ pub fn shutdown_on_signals() -> CancellationToken {
                 std::process::exit(130);
             });
         });
-    if let Err(e) = spawned {
-        tracing::warn!("no signal handling: {e}");
+    match spawned {
+        Err(e) => tracing::warn!("no signal handling: {e}"),
+        Ok(_) => {
+            if !installed.recv().unwrap_or(false) {
+                tracing::warn!("no signal handling: the handlers could not be installed");
+            }
+        }
     }
     token
 }

@@ -493,10 +493,23 @@ struct Service {
     /// The update and broadcast histograms `/metrics` shows.
     timings: Arc<metrics::Timings>,
     ready: Ready,
+    /// The policy store's subscribers that are no client's: the gRPC endpoint's own
+    /// (it clones it for each `WatchPolicy` call), one while it serves.
+    own_subscribers: usize,
     last_maintain: Instant,
     /// When the status was last refreshed, and the env steps and updates then.
     rate: (Instant, u64, u64),
 }
+
+/// How long a closing learner serves the end of its run at most, for its actors to
+/// get the last snapshot ([`Service::close`]): a client that keeps a `WatchPolicy`
+/// stream open does not hold it longer.
+const CLOSE_LINGER_MAX: Duration = Duration::from_secs(10);
+
+/// A closing learner serves until no batch has come for this long (so at least this
+/// long): what it takes an actor blocked in `send` to get through, read the last
+/// snapshot and send its last records.
+const CLOSE_QUIET: Duration = Duration::from_millis(300);
 
 impl Service {
     /// Starts shared memory and gRPC (as `opts` asks) and the metrics listener, for
@@ -597,6 +610,7 @@ impl Service {
                 health,
                 shm: opts.shm,
             },
+            own_subscribers: usize::from(grpc.is_some()),
             last_maintain: now,
             rate: (now, 0, 0),
         })
@@ -671,16 +685,62 @@ impl Service {
         self.rate = (Instant::now(), env_steps, updates);
     }
 
-    /// Gives actors a moment to read the last snapshot, then closes every transport.
-    fn close(mut self) {
-        let linger = Instant::now();
-        while linger.elapsed() < Duration::from_millis(300) {
+    /// Open gRPC `WatchPolicy` streams: clients that may still be waiting for a
+    /// snapshot.
+    fn policy_watchers(&self) -> usize {
+        self.store
+            .subscribers()
+            .saturating_sub(self.own_subscribers)
+    }
+
+    /// Serves the end of the run until its actors have the last snapshot (published
+    /// before, `run_finished` set; `last_published`), at most [`CLOSE_LINGER_MAX`],
+    /// then closes every transport.
+    ///
+    /// Nothing tells the learner that a snapshot arrived, but it sees who still
+    /// listens and who still sends. A gRPC actor ends its `WatchPolicy` stream once it
+    /// has read `run_finished` (its link is dropped as its run returns) or once it is
+    /// gone, so the learner waits until no such stream is open. Shared memory puts the
+    /// snapshot into the buffer of every connected actor at publication, where it
+    /// stays readable after the learner is gone (iceoryx2 keeps what a departed
+    /// publisher delivered): such an actor needs only that a `send` it is blocked in
+    /// gets through. So all the while every transport is maintained
+    /// (an actor that connects now still gets the snapshot) and the queue is drained
+    /// (blocked sends complete; what comes is not for this run any more), until no
+    /// batch has come for [`CLOSE_QUIET`].
+    fn close(mut self, last_published: bool) {
+        let started = Instant::now();
+        let mut last_batch = started;
+        loop {
             for e in self.endpoints.iter_mut() {
                 let _ = e.maintain();
             }
-            while self.rx.try_recv().is_ok() {}
+            while self.rx.try_recv().is_ok() {
+                last_batch = Instant::now();
+            }
+            let watchers = if last_published {
+                self.policy_watchers()
+            } else {
+                0
+            };
+            if watchers == 0 && last_batch.elapsed() >= CLOSE_QUIET {
+                break;
+            }
+            if started.elapsed() >= CLOSE_LINGER_MAX {
+                if watchers > 0 {
+                    tracing::warn!(
+                        "closing with {watchers} WatchPolicy streams still open after {CLOSE_LINGER_MAX:?}: their clients may not have the end of the run"
+                    );
+                } else {
+                    tracing::warn!(
+                        "closing while records still come after {CLOSE_LINGER_MAX:?}: an actor may not have the end of the run"
+                    );
+                }
+                break;
+            }
             std::thread::sleep(Duration::from_millis(5));
         }
+        tracing::debug!(lingered = ?started.elapsed(), "closing the transports");
         self.closing.cancel();
     }
 }
@@ -830,7 +890,7 @@ pub fn serve(
         }
     }
     let rejected = svc.counters.rejected_batches.load(Ordering::Relaxed);
-    svc.close();
+    svc.close(true);
     let rs = t.reconciler_stats();
     tracing::info!(
         env_steps = t.state().env_steps,
@@ -897,7 +957,7 @@ fn open(
                     break d.clone();
                 }
                 if opts.stop.is_cancelled() {
-                    svc.close();
+                    svc.close(false);
                     return Err(TrainError::Missing(
                         "stopped before any external actor described the env: nothing was trained"
                             .into(),
@@ -1014,6 +1074,60 @@ mod tests {
     use super::*;
     use crate::snapshot::{SnapshotMeta, snapshot};
     use crate::train::build_agent;
+
+    /// What a closing learner waits for: every open `WatchPolicy` stream counts, the
+    /// gRPC endpoint's own subscription does not, and a client that hangs up is no
+    /// longer counted.
+    #[test]
+    fn a_closing_learner_counts_the_open_policy_watches() {
+        use delayrl_proto::v1::learner_client::LearnerClient;
+        let cfg = TrainConfig::from_toml(
+            "[agent]\nhidden = [8, 8]\n[env]\nid = \"InvertedPendulum-v4\"\n",
+        )
+        .expect("config");
+        let opts = ServeOptions {
+            listen: Some("127.0.0.1:0".parse().expect("an address")),
+            shm: false,
+            run_id: "watchers".into(),
+            train: TrainOptions::default(),
+            stop: CancellationToken::new(),
+            on_ready: None,
+            dump: false,
+            token: None,
+            tls: None,
+            metrics: None,
+            health_listen: None,
+            keep_serving: false,
+            local_actors: 0,
+        };
+        let svc = Service::start(&cfg, (4, 1), None, &opts).expect("service");
+        assert_eq!(svc.policy_watchers(), 0);
+        let addr = svc.ready.grpc.expect("gRPC");
+        let rt = tokio::runtime::Runtime::new().expect("runtime");
+        // The server takes its subscription before it answers the call.
+        let watch = rt.block_on(async {
+            let mut client = LearnerClient::connect(format!("http://{addr}"))
+                .await
+                .expect("connect");
+            client
+                .watch_policy(v1::WatchPolicyRequest::default())
+                .await
+                .expect("watch")
+                .into_inner()
+        });
+        assert_eq!(svc.policy_watchers(), 1);
+        drop(watch);
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while svc.policy_watchers() > 0 {
+            assert!(
+                Instant::now() < deadline,
+                "the closed stream is still counted"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        drop(rt);
+        svc.close(true);
+    }
 
     #[test]
     fn act_sessions_are_capped_and_an_ended_one_frees_its_place() {

@@ -41,11 +41,14 @@
 //! its `run.total_steps` is skipped; one with a checkpoint resumes from it; anything
 //! else starts afresh. A failed run is reported and the sweep goes on; SIGINT/SIGTERM
 //! stops the runs (each writes a checkpoint) and the sweep, which a second invocation
-//! resumes. `OUT/sweep.json` lists every run with its overrides.
+//! resumes. Each run is a process group of its own, so a terminal's Ctrl-C reaches
+//! the sweep alone and each run gets one SIGTERM from it; runs also get SIGTERM when
+//! the sweep dies. `OUT/sweep.json` lists every run with its overrides.
 
 use std::collections::BTreeMap;
 use std::fs;
 use std::io::Write;
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -507,7 +510,7 @@ pub fn sweep(
     let mut last_report = Instant::now();
     let mut stopping = false;
     loop {
-        while !stopping && running.len() < parallel {
+        while !stopping && !stop.is_cancelled() && running.len() < parallel {
             let Some((index, st)) = queue.next() else {
                 break;
             };
@@ -546,12 +549,22 @@ pub fn sweep(
             for o in &run.overrides {
                 cmd.arg("--set").arg(o);
             }
-            let child = cmd
-                .stdin(Stdio::null())
+            cmd.stdin(Stdio::null())
                 .stdout(Stdio::from(file))
                 .stderr(Stdio::from(err))
-                .spawn()
-                .map_err(io(&exe))?;
+                // Its own process group: a terminal's Ctrl-C reaches the sweep alone,
+                // which stops each run with exactly one SIGTERM (a second signal would
+                // make the run exit at once, without its last checkpoint).
+                .process_group(0);
+            // SAFETY: prctl is async-signal-safe; the closure allocates nothing. A
+            // sweep that dies (even by SIGKILL) stops its runs, which checkpoint.
+            unsafe {
+                cmd.pre_exec(|| {
+                    libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                    Ok(())
+                });
+            }
+            let child = cmd.spawn().map_err(io(&exe))?;
             println!(
                 "[{}/{total}] {} {}",
                 done + failed.len() + running.len() + 1,
@@ -638,7 +651,11 @@ pub fn sweep(
             );
         }
         let _ = std::io::stdout().flush();
-        std::thread::sleep(Duration::from_millis(200));
+        // Look again in 200 ms, or as soon as a stop is asked for.
+        let until = Instant::now() + Duration::from_millis(200);
+        while (stopping || !stop.is_cancelled()) && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(5));
+        }
     }
     if stopping {
         return Err(SweepError::Stopped { done, total });

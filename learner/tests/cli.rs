@@ -339,10 +339,19 @@ fn a_second_interrupt_exits_at_once_with_130() {
     let pid = child.id() as libc::pid_t;
     // SAFETY: signalling our own child.
     unsafe { libc::kill(pid, libc::SIGINT) };
-    std::thread::sleep(std::time::Duration::from_millis(30));
+    // The second one once the first has been taken (two that come together may be seen
+    // as one).
+    let mut rest: Vec<String> = Vec::new();
+    for line in lines.by_ref().map_while(Result::ok) {
+        let taken = line.contains("stopping (signal; a second one exits at once)");
+        rest.push(line);
+        if taken {
+            break;
+        }
+    }
     // SAFETY: as above.
     unsafe { libc::kill(pid, libc::SIGINT) };
-    let rest: Vec<String> = lines.map_while(Result::ok).collect();
+    rest.extend(lines.map_while(Result::ok));
     let status = child.wait().expect("wait");
     assert_eq!(status.code(), Some(130), "{rest:?}");
     assert!(
@@ -374,25 +383,39 @@ fn an_interrupted_one_process_run_keeps_a_checkpoint_to_resume_from() {
             "run.warmup_steps=100",
         ])
         .args(["--set", "agent.batch_size=16"])
+        .args([
+            "--set",
+            "run.eval_every=200",
+            "--set",
+            "run.eval_episodes=1",
+            "--set",
+            "run.checkpoint_every=10000000",
+        ])
         .env("RUST_LOG", "info")
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("train starts");
     let mut lines = BufReader::new(child.stderr.take().expect("stderr")).lines();
+    // Interrupted once it has passed the warm-up: its first evaluation (step 200) is
+    // logged.
     assert!(
         lines
             .by_ref()
             .map_while(Result::ok)
-            .any(|l| l.contains("training")),
-        "the run started"
+            .any(|l| l.contains("evaluation") && l.contains("step=200")),
+        "the run reached its first evaluation"
     );
-    std::thread::sleep(std::time::Duration::from_millis(1500));
     // SAFETY: signalling our own child.
     unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
     let rest: Vec<String> = lines.map_while(Result::ok).collect();
     let status = child.wait().expect("wait");
     assert!(status.success(), "{rest:?}");
+    assert!(
+        rest.iter()
+            .any(|l| l.contains("stopped; checkpoint written")),
+        "the checkpoint is the one the SIGINT wrote: {rest:?}"
+    );
     let state = std::fs::read_to_string(dir.join("checkpoints/latest"))
         .map(|n| dir.join("checkpoints").join(n.trim()).join("state.json"))
         .and_then(std::fs::read_to_string)

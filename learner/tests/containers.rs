@@ -457,7 +457,7 @@ fn three_actor_containers_train_over_tls_through_a_kill_and_a_partition_and_a_cl
     let run_mount = format!("{vol}:/var/lib/delayrl");
     let cmd = learner_cmd(
         FLEET_STEPS,
-        &["distributed.actor_timeout_s=3"],
+        &["distributed.actor_timeout_s=3", "replay.capacity=100000"],
         &["--keep-serving"],
     );
     let cmd: Vec<&str> = cmd.iter().map(String::as_str).collect();
@@ -488,23 +488,24 @@ fn three_actor_containers_train_over_tls_through_a_kill_and_a_partition_and_a_cl
     // unanswered, so it drops the connection and retries with backoff (at most 5 s),
     // still cut off; after 10 s without its records the learner no longer counts it.
     docker_ok(&["kill", &actors[2]]);
-    docker_ok(&["network", "disconnect", &lab.net, &actors[1]]);
+    // Before the disconnect: the partition starts no earlier, however long Docker
+    // takes, so the elapsed time below is never shorter than the actor's.
     let cut = Instant::now();
+    docker_ok(&["network", "disconnect", &lab.net, &actors[1]]);
     let retrying = |a: &str| logs(a).1.matches("learner not reachable, retrying").count();
+    // Pings (10 s, then 10 s for the answer), two failed attempts (3 s each, with
+    // backoff): about 40 s seen on two cores; the deadline leaves room for a slower box.
     wait_until(
-        Duration::from_secs(60),
+        Duration::from_secs(120),
         "the cut-off actor notices and retries, and the learner sees only one actor",
         || retrying(&actors[1]) >= 2 && connected() == 1.0,
         || format!("{}\n--- actor-2:\n{}", learner_log(), logs(&actors[1]).1),
     );
+    // Noticed through the unanswered pings (10 s), not at once.
     assert!(
         cut.elapsed() >= Duration::from_secs(5),
         "{:?}",
         cut.elapsed()
-    );
-    assert!(
-        metric(&ip, "env_steps_total").unwrap_or(f64::MAX) < FLEET_STEPS as f64,
-        "the run ended before the partition was healed: make FLEET_STEPS larger"
     );
     docker_ok(&[
         "network", "connect", "--alias", "actor-2", &lab.net, &actors[1],
@@ -521,13 +522,24 @@ fn three_actor_containers_train_over_tls_through_a_kill_and_a_partition_and_a_cl
         "{}",
         learner_log()
     );
-    // The run's length depends on this machine's speed (40k updates: about 100 s
-    // where the learner has AMX, 300 s and more on a CPU without it): wait while
-    // the learner makes progress, fail if it stalls for a minute.
-    let mut progress = (Instant::now(), -1.0);
+    // Both survivors train on: the run goes on by AFTER_HEAL env steps more (however
+    // fast this machine is: the run's budget is out of reach, and the test ends it).
+    // Fail if the learner stalls for a minute.
+    let mut healed = None;
+    wait_until(
+        Duration::from_secs(60),
+        "the learner's metrics answer",
+        || {
+            healed = metric(&ip, "env_steps_total");
+            healed.is_some()
+        },
+        learner_log,
+    );
+    let healed = healed.expect("read above");
+    let mut progress = (Instant::now(), healed);
     wait_until(
         Duration::from_secs(1800),
-        "the run finishes",
+        "the run goes on after the partition is healed",
         || {
             let steps = metric(&ip, "env_steps_total").unwrap_or(progress.1);
             if steps > progress.1 {
@@ -539,45 +551,12 @@ fn three_actor_containers_train_over_tls_through_a_kill_and_a_partition_and_a_cl
                 progress.1,
                 learner_log()
             );
-            learner_log().contains("run finished")
+            steps >= healed + AFTER_HEAL as f64
         },
         learner_log,
     );
-    let finished = learner_log();
-    let line = finished
-        .lines()
-        .find(|l| l.contains("run finished"))
-        .expect("run finished line");
-    assert!(
-        !line.contains("incomplete_episodes=0"),
-        "the killed actor's episodes are counted: {line}"
-    );
-    let survivors: Vec<serde_json::Value> = actors[..2].iter().map(|a| actor_report(a)).collect();
-    for (a, r) in actors.iter().zip(&survivors) {
-        assert_eq!(r["run_finished"], true, "{a}: {r}");
-        assert!(r["records"].as_u64().unwrap_or(0) > 0, "{a}: {r}");
-    }
-    assert!(
-        survivors[1]["connections"].as_u64().unwrap_or(0) >= 2,
-        "the cut-off actor connected again: {}",
-        survivors[1]
-    );
-    let ids: std::collections::HashSet<u64> = survivors
-        .iter()
-        .filter_map(|r| r["actor_id"].as_u64())
-        .collect();
-    assert_eq!(
-        ids.len(),
-        2,
-        "actors in containers got distinct default ids: {ids:?}"
-    );
-    assert_eq!(
-        docker_ok(&["inspect", "--format", "{{.State.ExitCode}}", &actors[2]]),
-        "137",
-        "the killed actor was killed"
-    );
-    // The learner goes on serving its final policy (--keep-serving): an outside client
-    // container fetches it and drives an episode with actions from Act.
+    // An outside client container fetches the learner's policy and drives an episode
+    // with actions from Act while the run goes on.
     let client = |name: &str, token: bool| {
         let mut cmd = vec![
             "delayrl-learner",
@@ -616,7 +595,8 @@ fn three_actor_containers_train_over_tls_through_a_kill_and_a_partition_and_a_cl
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    // SIGTERM ends the serving learner cleanly.
+    // SIGTERM ends the run cleanly: a checkpoint, then the last snapshot, which tells
+    // the actors the run is over, and the run's summary.
     docker_ok(&["stop", "--time", "20", &learner]);
     assert_eq!(
         wait_exit(&learner, Duration::from_secs(30)),
@@ -624,10 +604,52 @@ fn three_actor_containers_train_over_tls_through_a_kill_and_a_partition_and_a_cl
         "{}",
         learner_log()
     );
+    let finished = learner_log();
+    assert!(
+        finished.contains("stopped; checkpoint written"),
+        "the test stopped the run, not its budget:\n{finished}"
+    );
+    let line = finished
+        .lines()
+        .find(|l| l.contains("run finished"))
+        .expect("run finished line");
+    assert!(
+        !line.contains("incomplete_episodes=0"),
+        "the killed actor's episodes are counted: {line}"
+    );
+    let survivors: Vec<serde_json::Value> = actors[..2].iter().map(|a| actor_report(a)).collect();
+    for (a, r) in actors.iter().zip(&survivors) {
+        assert_eq!(r["run_finished"], true, "{a}: {r}");
+        assert!(r["records"].as_u64().unwrap_or(0) > 0, "{a}: {r}");
+    }
+    assert!(
+        survivors[1]["connections"].as_u64().unwrap_or(0) >= 2,
+        "the cut-off actor connected again: {}",
+        survivors[1]
+    );
+    let ids: std::collections::HashSet<u64> = survivors
+        .iter()
+        .filter_map(|r| r["actor_id"].as_u64())
+        .collect();
+    assert_eq!(
+        ids.len(),
+        2,
+        "actors in containers got distinct default ids: {ids:?}"
+    );
+    assert_eq!(
+        docker_ok(&["inspect", "--format", "{{.State.ExitCode}}", &actors[2]]),
+        "137",
+        "the killed actor was killed"
+    );
 }
 
-/// Long enough a run that the kill and the partition happen inside it.
-const FLEET_STEPS: u64 = 40_000;
+/// A budget the fleet run never reaches, on any machine: the test ends the run
+/// itself (`docker stop`) once it has seen all it checks, so nothing it checks depends
+/// on how fast the learner trains.
+const FLEET_STEPS: u64 = 100_000_000;
+
+/// Env steps the fleet run goes on for once its partition is healed.
+const AFTER_HEAL: u64 = 2_000;
 
 #[test]
 fn a_killed_learner_container_resumes_on_its_volume_and_the_actors_follow() {
@@ -667,10 +689,41 @@ fn a_killed_learner_container_resumes_on_its_volume_and_the_actors_follow() {
         },
         || logs(&first).1,
     );
+    // Stop what makes the run's steps before the kill, so that the run is cut off
+    // mid-way on any machine: with its actors paused, the learner has only the few
+    // batches still on their way (the ingest queue, each actor's unacknowledged ones:
+    // a few hundred records) to take.
+    for a in &actors {
+        docker_ok(&["pause", a]);
+    }
+    let mut steps = None;
+    wait_until(
+        Duration::from_secs(60),
+        "the learner's metrics answer",
+        || {
+            steps = metric(&ip, "env_steps_total");
+            steps.is_some()
+        },
+        || logs(&first).1,
+    );
+    let steps = steps.expect("read above");
+    assert!(
+        steps + 1000.0 < RESUME_STEPS as f64,
+        "the run was at {steps} of its {RESUME_STEPS} env steps when its actors were \
+         paused: make RESUME_STEPS larger"
+    );
     let before = metric(&ip, "policy_version").unwrap_or(0.0);
     assert!(before > 1.0, "policies were published: {before}");
     docker_ok(&["kill", &first]);
     wait_exit(&first, Duration::from_secs(20));
+    let (_, killed_log) = logs(&first);
+    assert!(
+        !killed_log.contains("run finished"),
+        "the run finished before the kill: make RESUME_STEPS larger\n{killed_log}"
+    );
+    for a in &actors {
+        docker_ok(&["unpause", a]);
+    }
     // The same volume, the same name on the network: the actors find it again.
     docker_ok(&["rm", &first]);
     lab.containers.retain(|c| c != &first);

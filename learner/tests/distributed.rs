@@ -94,8 +94,9 @@ fn run_args(total_steps: u64) -> Vec<String> {
         "run.eval_episodes=1".into(),
         // The default [256, 256] networks and batch: a learner-bound run long enough
         // (≈ 2.5 ms per update) that both actor processes, which take a moment to
-        // start, are there for most of it; with tiny networks the fast learner can
-        // finish before the second actor has connected.
+        // start, are there for most of it (`train --actors 2`; `two_actors` also holds
+        // its first actor back until the second has connected); with tiny networks
+        // the fast learner can finish before the second actor has connected.
         "agent.batch_size=256".into(),
         "distributed.publish_every=40".into(),
         "run.num_envs=2".into(),
@@ -121,6 +122,17 @@ fn serve_metrics(
     total_steps: u64,
     extra: &[&str],
 ) -> (Proc, String, Option<String>) {
+    serve_with(dir, run_id, total_steps, extra, &[])
+}
+
+/// As [`serve_metrics`], with these environment variables (`RUST_LOG`, …).
+fn serve_with(
+    dir: &Path,
+    run_id: &str,
+    total_steps: u64,
+    extra: &[&str],
+    envs: &[(&str, &str)],
+) -> (Proc, String, Option<String>) {
     let mut cmd = Command::new(LEARNER);
     cmd.args([
         "serve",
@@ -133,6 +145,7 @@ fn serve_metrics(
     .arg(dir)
     .args(run_args(total_steps))
     .args(extra)
+    .envs(envs.iter().copied())
     .stdout(Stdio::piped())
     .stderr(std::fs::File::create(dir.with_extension("learner.log")).expect("log"));
     let mut child = cmd.spawn().expect("spawn serve");
@@ -194,6 +207,29 @@ fn actor_log(dir: &Path, id: usize) -> String {
     std::fs::read_to_string(dir.join(format!("actor-{id}.log"))).unwrap_or_default()
 }
 
+/// The line an actor logs for each connection that brought a policy.
+const CONNECTED: &str = ": connected learner=";
+
+/// Waits (up to `limit`) until `p`'s log at `log` has a line containing `needle`;
+/// fails with the log if `p` exits first.
+fn wait_for_line(p: &mut Proc, log: &Path, needle: &str, limit: Duration) {
+    let deadline = Instant::now() + limit;
+    loop {
+        let text = std::fs::read_to_string(log).unwrap_or_default();
+        if text.lines().any(|l| l.contains(needle)) {
+            return;
+        }
+        if let Some(status) = p.0.try_wait().expect("try_wait") {
+            panic!("exited ({status}) before logging {needle:?}:\n{text}");
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no {needle:?} in {limit:?}:\n{text}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 fn actor_report(p: &mut Proc) -> serde_json::Value {
     let status = p.wait_for(Duration::from_secs(60));
     let mut out = String::new();
@@ -225,7 +261,26 @@ fn two_actors(transport: &str) {
         "shm" => format!("shm://{run_id}"),
         _ => format!("grpc://{addr}"),
     };
-    let mut actors: Vec<Proc> = (1..=2).map(|id| actor(&url, id, &dir)).collect();
+    // Actor 1 waits, stopped, from its connection until actor 2's: both then feed
+    // nearly the whole run, however fast the learner trains and however slowly a
+    // process starts on a loaded machine.
+    let mut first = actor(&url, 1, &dir);
+    wait_for_line(
+        &mut first,
+        &dir.join("actor-1.log"),
+        CONNECTED,
+        Duration::from_secs(120),
+    );
+    let paused = Paused::new(first.0.id());
+    let mut second = actor(&url, 2, &dir);
+    wait_for_line(
+        &mut second,
+        &dir.join("actor-2.log"),
+        CONNECTED,
+        Duration::from_secs(120),
+    );
+    drop(paused);
+    let mut actors = [first, second];
     let status = learner.wait_for(Duration::from_secs(300));
     assert!(status.success(), "learner: {status}");
 
@@ -252,9 +307,9 @@ fn two_actors(transport: &str) {
     // Records from every actor arrived; reconciling them anew gives exactly the
     // transitions the learner trained on.
     let batches = ingest(&dir);
-    // Both actors are served: neither is starved by the other while both run. The
-    // actor processes start at slightly different times (the first seconds can be
-    // one actor alone), so shares count from the moment both have been heard from.
+    // Both actors are served: neither is starved by the other while both run. Actor 1
+    // sends alone until it is stopped (and actor 2 for the moment until actor 1 is
+    // continued), so shares count from the moment both have been heard from.
     let both_from = (1..=2u32)
         .map(|id| {
             batches
@@ -1063,16 +1118,29 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
     assert!(field("dropped_steps") <= 8, "{finished}");
 }
 
-/// Waits for the run's first checkpoint, then SIGKILLs the learner.
-fn kill_after_a_checkpoint(learner: &mut Proc, dir: &Path) {
+/// Waits for the run's first checkpoint, then SIGKILLs the learner mid-run: the
+/// actor, which makes the run's steps, is stopped first, and continued once the
+/// learner is gone. A run that ended before the kill all the same (a learner faster
+/// than the budget allows for) fails here, not in what the resumed learner does.
+fn kill_after_a_checkpoint(learner: &mut Proc, dir: &Path, actor: &Proc) {
     let deadline = Instant::now() + Duration::from_secs(120);
     while !dir.join("checkpoints/latest").exists() {
         assert!(Instant::now() < deadline, "no checkpoint was written");
         std::thread::sleep(Duration::from_millis(50));
     }
+    let paused = Paused::new(actor.0.id());
     // SAFETY: signalling our own child.
     unsafe { libc::kill(learner.0.id() as libc::pid_t, libc::SIGKILL) };
-    let _ = learner.wait_for(Duration::from_secs(10));
+    let _ = learner.wait_for(Duration::from_secs(60));
+    // The learner's whole log now: the end of a run evaluates (only there: eval_every
+    // is the budget) and says "run finished".
+    let log = std::fs::read_to_string(dir.with_extension("learner.log")).expect("learner log");
+    assert!(
+        !log.lines()
+            .any(|l| l.contains("run finished") || l.contains(": evaluation ")),
+        "the run ended before the learner was killed (make total_steps larger):\n{log}"
+    );
+    drop(paused);
 }
 
 /// Actor 1 reconnected to the resumed learner by itself and saw its run finish.
@@ -1094,7 +1162,7 @@ fn grpc_actors_outlive_a_killed_learner_that_resumes() {
     );
     let url = format!("grpc://{addr}");
     let mut a = actor(&url, 1, &dir);
-    kill_after_a_checkpoint(&mut first, &dir);
+    kill_after_a_checkpoint(&mut first, &dir, &a);
     // The same run resumed on the same address: the actor finds it by itself.
     let mut cmd = Command::new(LEARNER);
     cmd.args([
@@ -1120,7 +1188,7 @@ fn shm_actors_outlive_a_killed_learner_that_resumes() {
     let run_id = format!("dist-kill-shm-{}", std::process::id());
     let (mut first, _) = serve(&dir, &run_id, 6000, &["--set", "run.checkpoint_every=400"]);
     let mut a = actor(&format!("shm://{run_id}"), 1, &dir);
-    kill_after_a_checkpoint(&mut first, &dir);
+    kill_after_a_checkpoint(&mut first, &dir, &a);
     // The same run (and shared-memory names) resumed: the actor finds it by itself.
     let (mut second, _) = serve(
         &dir,
@@ -1139,12 +1207,20 @@ fn shm_actors_outlive_a_killed_learner_that_resumes() {
 fn a_stopped_actors_open_episodes_are_freed_within_its_timeout() {
     let dir = scratch("silent");
     let run_id = format!("dist-silent-{}", std::process::id());
-    let (_learner, addr) = serve(
+    // The learner's line per batch taken and its line per actor forgotten, both timed
+    // by its own clock, say how long the actor had been silent when it was forgotten.
+    // A live actor is never silent that long, even on a loaded machine.
+    let (_learner, addr, _) = serve_with(
         &dir,
         &run_id,
         100_000_000,
-        &["--no-shm", "--set", "distributed.actor_timeout_s=2"],
+        &["--no-shm", "--set", "distributed.actor_timeout_s=5"],
+        &[
+            ("RUST_LOG", "info,delayrl_learner::serve=trace"),
+            ("NO_COLOR", "1"),
+        ],
     );
+    let learner_log = || std::fs::read_to_string(dir.with_extension("learner.log")).expect("log");
     let rt = tokio::runtime::Runtime::new().expect("runtime");
     let mut client = rt
         .block_on(LearnerClient::connect(format!("http://{addr}")))
@@ -1178,22 +1254,72 @@ fn a_stopped_actors_open_episodes_are_freed_within_its_timeout() {
         "nothing freed while it runs"
     );
     a.0.kill().expect("SIGKILL");
-    let killed = Instant::now();
     let _ = a.0.wait();
+    let deadline = Instant::now() + Duration::from_secs(60);
     while counters().evicted_episodes == 0 {
         assert!(
-            killed.elapsed() < Duration::from_secs(20),
-            "a killed actor's open episodes are still held after 20 s"
+            Instant::now() < deadline,
+            "a killed actor's open episodes are still held 60 s on: {}",
+            learner_log()
         );
         std::thread::sleep(Duration::from_millis(100));
     }
-    let freed_after = killed.elapsed();
-    assert!(
-        freed_after >= Duration::from_secs(1),
-        "freed before its timeout: {freed_after:?}"
-    );
     let freed = counters().evicted_episodes;
     assert!((1..=4).contains(&freed), "{freed} episodes freed");
+    // Freed no sooner than its timeout after the learner last heard from it. The line
+    // of its last batch comes a moment after the contact the timeout counts from
+    // (once the batch is in): one second is allowed for that.
+    let log = learner_log();
+    let lines: Vec<&str> = log.lines().collect();
+    let of_actor_1 = |l: &str| log_field(l, "actor_id") == Some(1);
+    let forgotten = lines
+        .iter()
+        .position(|l| {
+            l.contains("actor silent for 5s: its open episodes were freed") && of_actor_1(l)
+        })
+        .unwrap_or_else(|| panic!("no line says actor 1 was forgotten:\n{log}"));
+    let last_batch = lines[..forgotten]
+        .iter()
+        .rev()
+        .find(|l| l.contains(": batch ") && of_actor_1(l))
+        .unwrap_or_else(|| panic!("no batch of actor 1 was taken:\n{log}"));
+    let at = |l: &str| log_time(l).unwrap_or_else(|| panic!("no time in {l:?}"));
+    let silent = at(lines[forgotten]) - at(last_batch);
+    assert!(
+        silent >= 4.0,
+        "forgotten {silent:.3} s after its last batch, before its 5 s timeout:\n{last_batch}\n{}",
+        lines[forgotten]
+    );
+}
+
+#[test]
+fn log_lines_are_timed_from_their_stamps() {
+    assert_eq!(
+        log_time("1970-01-02T00:00:01.5Z  INFO x: y"),
+        Some(86_401.5)
+    );
+    assert_eq!(log_time("2000-03-01T00:00:00Z"), Some(951_868_800.0));
+    assert_eq!(log_time("2024-12-31T23:59:59Z"), Some(1_735_689_599.0));
+    assert_eq!(log_time("INFO no stamp"), None);
+}
+
+/// The time of a log line (tracing's RFC 3339 UTC stamp that starts it,
+/// `2025-01-31T12:34:56.123456Z`), in seconds since the Unix epoch.
+fn log_time(line: &str) -> Option<f64> {
+    let stamp = line.split_whitespace().next()?.strip_suffix('Z')?;
+    let (date, time) = stamp.split_once('T')?;
+    let mut ymd = date.splitn(3, '-').map(str::parse::<i64>);
+    let (y, m, d) = (ymd.next()?.ok()?, ymd.next()?.ok()?, ymd.next()?.ok()?);
+    let mut hms = time.splitn(3, ':').map(str::parse::<f64>);
+    let (h, min, sec) = (hms.next()?.ok()?, hms.next()?.ok()?, hms.next()?.ok()?);
+    // Days since 1970-01-01 of a proleptic Gregorian date (H. Hinnant's days_from_civil).
+    let y = if m <= 2 { y - 1 } else { y };
+    let era = y.div_euclid(400);
+    let yoe = y - era * 400;
+    let doy = (153 * ((m + 9) % 12) + 2) / 5 + d - 1;
+    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+    let days = era * 146_097 + doe - 719_468;
+    Some(days as f64 * 86_400.0 + h * 3600.0 + min * 60.0 + sec)
 }
 
 #[test]
@@ -1306,7 +1432,13 @@ fn an_actor_told_to_wait_stays_after_the_run_until_it_is_stopped() {
     );
     assert!(learner.wait_for(Duration::from_secs(300)).success());
     // The run is over; the actor stays (a Deployment would restart one that exits).
-    std::thread::sleep(Duration::from_secs(2));
+    // Once it says so it only waits for its stop, so it is still there after.
+    wait_for_line(
+        &mut a,
+        &dir.join("actor-1.log"),
+        "the run is over; waiting for SIGINT/SIGTERM (--after-finish wait)",
+        Duration::from_secs(60),
+    );
     assert!(
         a.0.try_wait().expect("try_wait").is_none(),
         "the actor exited: {}",

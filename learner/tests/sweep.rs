@@ -85,6 +85,110 @@ fn eval_returns(run: &Path) -> Vec<String> {
         .collect()
 }
 
+/// Lines of `out` as they come (a channel), and all of it once it closes.
+fn read_lines(
+    out: impl std::io::Read + Send + 'static,
+) -> (
+    std::sync::mpsc::Receiver<String>,
+    std::thread::JoinHandle<String>,
+) {
+    use std::io::BufRead;
+    let (tx, rx) = std::sync::mpsc::channel();
+    let all = std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in std::io::BufReader::new(out).lines().map_while(Result::ok) {
+            all.push_str(&line);
+            all.push('\n');
+            let _ = tx.send(line);
+        }
+        all
+    });
+    (rx, all)
+}
+
+/// All of `out` once it closes.
+fn read_all(mut out: impl std::io::Read + Send + 'static) -> std::thread::JoinHandle<String> {
+    std::thread::spawn(move || {
+        let mut text = String::new();
+        let _ = out.read_to_string(&mut text);
+        text
+    })
+}
+
+/// Fields of `/proc/PID/stat` after the command name (which may hold spaces).
+fn stat_fields(pid: u32) -> Option<Vec<String>> {
+    let stat = fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let (_, rest) = stat.rsplit_once(')')?;
+    Some(rest.split_whitespace().map(str::to_owned).collect())
+}
+
+/// The one child process of `parent`.
+fn child_of(parent: u32) -> Option<u32> {
+    fs::read_dir("/proc")
+        .ok()?
+        .flatten()
+        .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
+        .find(|pid| {
+            stat_fields(*pid)
+                .and_then(|f| f.get(1)?.parse::<u32>().ok())
+                .is_some_and(|ppid| ppid == parent)
+        })
+}
+
+/// The state letter of a process (`R`, `S`, `T` for stopped, …).
+fn proc_state(pid: u32) -> Option<char> {
+    stat_fields(pid)?.first()?.chars().next()
+}
+
+/// Whether a SIGTERM waits on the process (bit 15 of its shared pending set).
+fn sigterm_pending(pid: u32) -> bool {
+    let status = fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("ShdPnd:"))
+        .and_then(|hex| u64::from_str_radix(hex.trim(), 16).ok())
+        .is_some_and(|set| set & (1 << (libc::SIGTERM - 1)) != 0)
+}
+
+/// Polls `done` until it holds (two minutes at most).
+fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !done() {
+        assert!(Instant::now() < deadline, "waited in vain for {what}");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// The last evaluated env step in a run's `metrics.csv` (0 before the first).
+fn metrics_step(run: &Path) -> u64 {
+    fs::read_to_string(run.join("metrics.csv"))
+        .unwrap_or_default()
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').next()?.parse().ok())
+        .last()
+        .unwrap_or(0)
+}
+
+/// A process stopped with SIGSTOP, continued when this is dropped (a failed assertion
+/// included).
+struct Paused(u32);
+
+impl Paused {
+    fn new(pid: u32) -> Self {
+        // SAFETY: signalling a process this test's child started.
+        unsafe { libc::kill(pid as libc::pid_t, libc::SIGSTOP) };
+        Self(pid)
+    }
+}
+
+impl Drop for Paused {
+    fn drop(&mut self) {
+        // SAFETY: as in `new`.
+        unsafe { libc::kill(self.0 as libc::pid_t, libc::SIGCONT) };
+    }
+}
+
 /// In the sweep's order: every run of seed 0 first.
 const RUNS: [&str; 4] = [
     "InvertedPendulum-v4-fixed2-vanilla-seed0",
@@ -101,12 +205,17 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
     fs::write(&grid, format!("base = \"base.toml\"\n{GRID}")).expect("grid");
     let out = dir.join("out");
 
-    // Interrupted once the first run has written a checkpoint.
-    let child = sweep(&grid, &out)
+    // Interrupted while its first run is provably mid-way: once the run has written its
+    // first checkpoint (step 250 of 2000) it is frozen, seen not to have finished, and
+    // only continued once the sweep has forwarded the SIGTERM, so it stops on its next
+    // step on any CPU, however fast.
+    let mut child = sweep(&grid, &out)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .expect("sweep");
+    let (lines, stdout) = read_lines(child.stdout.take().expect("stdout"));
+    let stderr = read_all(child.stderr.take().expect("stderr"));
     let first = out.join(RUNS[0]);
     let started = Instant::now();
     while !first.join("checkpoints/latest").exists() {
@@ -114,19 +223,50 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
             started.elapsed() < Duration::from_secs(120),
             "no checkpoint of the first run"
         );
-        std::thread::sleep(Duration::from_millis(20));
+        std::thread::sleep(Duration::from_millis(2));
     }
+    let run = child_of(child.id()).expect("the first run's process");
+    let frozen = Paused::new(run);
+    wait_until("the run to stop", || proc_state(run) == Some('T'));
+    let at = metrics_step(&first);
+    assert!(
+        at < 2000,
+        "the first run finished before it was frozen (at {at} steps)"
+    );
     // SAFETY: kill(2) on the child this test spawned.
     unsafe {
         libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
     }
-    let stopped = child.wait_with_output().expect("sweep output");
-    let text = String::from_utf8_lossy(&stopped.stdout).into_owned()
-        + &String::from_utf8_lossy(&stopped.stderr);
-    assert!(!stopped.status.success(), "{text}");
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        let line = lines
+            .recv_timeout(left)
+            .expect("the sweep says it stops its runs");
+        if line.starts_with("sweep: stopping 1 running runs") {
+            break;
+        }
+    }
+    // The sweep sent its SIGTERM (`kill` follows that line): wait until the frozen run
+    // holds it, then let it go on.
+    wait_until("the SIGTERM pending on the run", || sigterm_pending(run));
+    drop(frozen);
+    let status = child.wait().expect("sweep exits");
+    let text = stdout.join().expect("stdout") + &stderr.join().expect("stderr");
+    assert!(!status.success(), "{text}");
+    assert!(
+        text.contains(&format!("stopped {}", RUNS[0])),
+        "the first run was stopped, not finished: {text}"
+    );
     assert!(
         text.contains("run the same command again to go on"),
         "{text}"
+    );
+    assert!(
+        fs::read_to_string(out.join(format!("{}.log", RUNS[0])))
+            .expect("run log")
+            .contains("stopped; checkpoint written"),
+        "the first run checkpointed as it stopped"
     );
     let listing: serde_json::Value =
         serde_json::from_str(&fs::read_to_string(out.join("sweep.json")).expect("sweep.json"))

@@ -77,12 +77,23 @@ def test_get_policy_describes_the_configured_run(idle: Served, client: Client) -
     assert e.value.code == "NOT_FOUND" and e.value.call == "GetPolicy"
 
 
+#: How long :func:`settled_status` waits for the learner's status to catch up.
+SETTLE_TIMEOUT_S = 60.0
+
+
 def settled_status(client: Client, version: int) -> delayrl.Status:
     """The learner's status once it reports policy ``version``: it refreshes its status
     board every 250 ms (the first time 250 ms after it starts listening), so a status
-    read right after a publication may be one refresh behind (at most a few seconds)."""
-    deadline = time.monotonic() + 5
-    while (st := client.status()).policy_version != version and time.monotonic() < deadline:
+    read right after a publication may be one refresh behind. Fails, naming what the
+    status still says, if it does not catch up within ``SETTLE_TIMEOUT_S`` (a loaded
+    machine can delay a refresh, never this long)."""
+    deadline = time.monotonic() + SETTLE_TIMEOUT_S
+    while (st := client.status()).policy_version != version:
+        if time.monotonic() >= deadline:
+            raise AssertionError(
+                f"the learner's status still reports policy version {st.policy_version}, "
+                f"not {version}, {SETTLE_TIMEOUT_S:.0f} s on: {st}"
+            )
         time.sleep(0.05)
     return st
 

@@ -47,6 +47,10 @@ publish_every = 20
 """
 
 
+#: How long a ``serve`` may take to print ``listening on`` (it loads libtorch first).
+START_TIMEOUT_S = 60.0
+
+
 class Learner:
     """A ``delayrl-learner serve`` process on a free loopback port (``extra``: more
     arguments, e.g. ``--resume``)."""
@@ -81,23 +85,41 @@ class Learner:
             stderr=subprocess.PIPE,
             text=True,
         )
-        assert self.proc.stdout is not None
         self.stderr: list[str] = []
-        threading.Thread(target=self._drain, daemon=True).start()
+        self._drainer = threading.Thread(target=self._drain, daemon=True)
+        self._drainer.start()
+        # Its stdout is read on a thread, so a serve that hangs before it listens
+        # fails here after START_TIMEOUT_S instead of blocking the test.
+        self.address = ""
+        listening = threading.Event()
+        threading.Thread(target=self._read_stdout, args=(listening,), daemon=True).start()
+        if not listening.wait(timeout=START_TIMEOUT_S) or not self.address:
+            self.stop()
+            raise AssertionError(
+                f"serve did not start listening within {START_TIMEOUT_S:.0f} s "
+                f"(exit status {self.proc.poll()}): {''.join(self.stderr)}"
+            )
+
+    def _read_stdout(self, listening: threading.Event) -> None:
+        """Finds the ``listening on`` line, then reads the rest; ``listening`` is set
+        on that line, or at the end of stdout without it (serve exited)."""
+        assert self.proc.stdout is not None
         for line in self.proc.stdout:
             m = re.match(r"listening on (grpc://\S+)", line)
-            if m:
+            if m and not self.address:
                 self.address = m.group(1)
-                break
-        else:
-            self.proc.wait(timeout=10)
-            raise AssertionError(f"serve did not start: {''.join(self.stderr)}")
-        threading.Thread(target=self.proc.stdout.read, daemon=True).start()
+                listening.set()
+        listening.set()
 
     def _drain(self) -> None:
         assert self.proc.stderr is not None
         for line in self.proc.stderr:
             self.stderr.append(line)
+
+    def drained(self, timeout: float) -> None:
+        """Waits until the exited serve's stderr is all in ``stderr``."""
+        self._drainer.join(timeout)
+        assert not self._drainer.is_alive(), "serve's stderr did not end"
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -193,17 +215,67 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+class Gate(gymnasium.Wrapper[Any, Any, Any, Any]):
+    """Steps while open; closed, ``step`` waits for it to open again, so the test stops
+    the actor's steps (and so the run's) where it chooses. ``waiting`` is set while a
+    step waits; ``steps`` counts the steps taken."""
+
+    def __init__(self, env: gymnasium.Env[Any, Any]) -> None:
+        super().__init__(env)
+        self.is_open, self.waiting = threading.Event(), threading.Event()
+        self.is_open.set()
+        self.steps = 0
+
+    def step(self, action: Any) -> Any:
+        if not self.is_open.is_set():
+            self.waiting.set()
+            self.is_open.wait()
+            self.waiting.clear()
+        self.steps += 1
+        return super().step(action)
+
+
+class CountingClient(delayrl.Client):
+    """A client that counts its ``Status`` calls refused as ``UNAVAILABLE``: the actor
+    asks for the status first on every (re)connection attempt, so a refused one is an
+    attempt that found no learner and, if the actor goes on, a retry."""
+
+    def __init__(self, address: str) -> None:
+        super().__init__(address)
+        self.unavailable = 0
+
+    def status(self) -> delayrl.Status:
+        try:
+            return super().status()
+        except delayrl.RpcError as e:
+            if e.code == "UNAVAILABLE":
+                self.unavailable += 1
+            raise
+
+
+def wait_for(what: str, done: Any, limit: float, context: Any) -> None:
+    """Polls ``done()`` until true; fails naming ``what`` and ``context()`` after
+    ``limit`` seconds."""
+    deadline = time.monotonic() + limit
+    while not done():
+        assert time.monotonic() < deadline, f"{what}: not within {limit:.0f} s; {context()}"
+        time.sleep(0.05)
+
+
 def test_a_python_actor_outlives_a_killed_learner_that_resumes(bin_path: Any, tmp_path: Path) -> None:
     binary, run_dir = bin_path("delayrl-learner"), tmp_path / "run"
     listen = f"127.0.0.1:{free_port()}"
     every = ("--set", "run.checkpoint_every=400")
-    first = Learner(binary, run_dir, total=2400, extra=every, listen=listen)
+    total = 2400
+    first = Learner(binary, run_dir, total=total, extra=every, listen=listen)
     result: dict[str, Any] = {}
+    gate = Gate(pendulum())
+    client = CountingClient(first.address)
 
     def act() -> None:
         try:
-            with delayrl.Client(first.address) as client:
-                result["stats"] = delayrl.Actor(client, pendulum(), seed=0).run(
+            with client:
+                result["stats"] = delayrl.Actor(client, gate, seed=0).run(
                     steps=50_000, give_up_after=60.0
                 )
         except BaseException as e:  # reported by the test below
@@ -213,28 +285,54 @@ def test_a_python_actor_outlives_a_killed_learner_that_resumes(bin_path: Any, tm
     actor.start()
     second = None
     try:
-        deadline = time.monotonic() + 120
-        while not (run_dir / "checkpoints" / "latest").exists():
-            assert time.monotonic() < deadline, "no checkpoint: " + "".join(first.stderr)
-            time.sleep(0.05)
+        wait_for(
+            "a checkpoint",
+            lambda: (run_dir / "checkpoints" / "latest").exists(),
+            120,
+            lambda: (result, "".join(first.stderr)),
+        )
+        # The actor stopped mid-run before the kill, whatever this machine's speed: the
+        # learner has at most the steps the actor took, fewer than the run's.
+        gate.is_open.clear()
+        wait_for(
+            "the actor waits at its gate",
+            lambda: gate.waiting.is_set() or not actor.is_alive(),
+            60,
+            lambda: (result, "".join(first.stderr)),
+        )
+        assert actor.is_alive() and gate.steps < total, (
+            f"the run was over before the actor was stopped ({gate.steps} steps, {result}): "
+            f"make the run longer; {''.join(first.stderr)}"
+        )
         first.proc.send_signal(signal.SIGKILL)
         first.proc.wait(timeout=10)
-        # Down a moment: the actor's calls fail (UNAVAILABLE) and it retries.
-        time.sleep(1.0)
+        first.drained(timeout=10)
+        assert not any("run finished" in line for line in first.stderr), "".join(first.stderr)
+        # The actor steps on, its calls fail (UNAVAILABLE) and it retries: seen when a
+        # reconnection attempt finds no learner, and the actor is still there.
+        gate.is_open.set()
+        wait_for(
+            "the actor retries while the learner is down",
+            lambda: client.unavailable >= 1 or not actor.is_alive(),
+            60,
+            lambda: result,
+        )
+        assert actor.is_alive() and "error" not in result, result
         # The same run resumed on the same address: the actor finds it by itself.
-        second = Learner(binary, run_dir, total=2400, extra=("--resume", *every), listen=listen)
+        second = Learner(binary, run_dir, total=total, extra=("--resume", *every), listen=listen)
         actor.join(timeout=240)
         assert not actor.is_alive(), "the actor did not finish: " + "".join(second.stderr)
         assert "error" not in result, (result, "".join(second.stderr))
         assert second.proc.wait(timeout=60) == 0, "".join(second.stderr)
     finally:
+        gate.is_open.set()
         first.stop()
         if second is not None:
             second.stop()
     stats = result["stats"]
     assert stats.run_finished, stats
     assert stats.connections >= 2, stats
-    assert stats.steps >= 2400 - 400, stats
+    assert stats.steps >= total - 400, stats
     # Everything the actor sent the resumed learner was taken: none refused, no gap.
     log = "".join(second.stderr)
     end = next((line for line in log.splitlines() if "run finished" in line), None)

@@ -2,13 +2,14 @@
 //! shared-memory and the gRPC implementation, gRPC both plain and over mutual TLS.
 
 use crossbeam_channel::Receiver;
+use std::rc::Rc;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use delayrl_proto::v1;
 
-use super::grpc::{ActSession, GrpcActor, GrpcEndpoint, GrpcOptions, LearnerServices};
+use super::grpc::{ActSession, GrpcActor, GrpcEndpoint, GrpcOptions, LearnerServices, SendProbe};
 use super::inproc::InProcEndpoint;
 use super::shm::{ShmActor, ShmEndpoint, ShmLimits};
 use super::tls::test_pki::{TestPki, pki};
@@ -47,12 +48,31 @@ impl LearnerServices for NoServices {
 }
 
 type Connect = Box<dyn Fn(u32) -> Box<dyn ActorLink>>;
+type Open = Rc<dyn Fn(u32) -> (Box<dyn ActorLink>, Watch)>;
 
 struct Setup {
     endpoint: Box<dyn LearnerEndpoint>,
     rx: Receiver<Inbound>,
     hub: Hub,
     connect: Connect,
+    /// As `connect`, with what shows that the link's `send` waits for room.
+    open: Open,
+}
+
+/// Where a transport's `send` waits while the learner takes nothing, as a test sees
+/// it (see [`wait_until_senders_wait`]).
+#[derive(Clone)]
+enum Watch {
+    /// In-process: the sending thread itself waits inside the hub, with its batch
+    /// counted (`Counters::batches`) and not yet in the queue.
+    InHub,
+    /// Shared memory: the learner's ingest thread waits inside the hub; the actor's
+    /// publisher then retries against the full buffer, calling its backpressure
+    /// handler (these are its calls so far).
+    Shm(Arc<AtomicU64>),
+    /// gRPC: the learner's stream task waits inside the hub; the actor's `send` then
+    /// waits for one of its in-flight permits.
+    Grpc(Arc<SendProbe>),
 }
 
 fn run_id() -> String {
@@ -81,18 +101,29 @@ fn setup(kind: Kind, queue: usize) -> Setup {
         closed: Default::default(),
         turns: Default::default(),
     };
-    let (endpoint, connect): (Box<dyn LearnerEndpoint>, Connect) = match kind {
+    let grpc = |a: GrpcActor| -> (Box<dyn ActorLink>, Watch) {
+        let w = Watch::Grpc(a.probe());
+        (Box::new(a), w)
+    };
+    let (endpoint, open): (Box<dyn LearnerEndpoint>, Open) = match kind {
         Kind::InProc => {
             let e = InProcEndpoint::new(hub.clone());
             let links = InProcEndpoint::new(hub.clone());
-            (Box::new(e), Box::new(move |_| Box::new(links.connect())))
+            (
+                Box::new(e),
+                Rc::new(move |_| (Box::new(links.connect()), Watch::InHub)),
+            )
         }
         Kind::Shm => {
             let e = ShmEndpoint::start(hub.clone(), ShmLimits::default()).expect("shm endpoint");
             let run = hub.spec.run_id.clone();
             (
                 Box::new(e),
-                Box::new(move |id| Box::new(ShmActor::connect(&run, id).expect("shm actor"))),
+                Rc::new(move |id| {
+                    let a = ShmActor::connect(&run, id).expect("shm actor");
+                    let w = Watch::Shm(a.backpressure_calls());
+                    (Box::new(a), w)
+                }),
             )
         }
         Kind::Grpc => {
@@ -105,7 +136,7 @@ fn setup(kind: Kind, queue: usize) -> Setup {
             let addr = e.local_addr().to_string();
             (
                 Box::new(e),
-                Box::new(move |id| Box::new(GrpcActor::connect(&addr, id).expect("grpc actor"))),
+                Rc::new(move |id| grpc(GrpcActor::connect(&addr, id).expect("grpc actor"))),
             )
         }
         Kind::GrpcTls => {
@@ -130,8 +161,8 @@ fn setup(kind: Kind, queue: usize) -> Setup {
             };
             (
                 Box::new(e),
-                Box::new(move |id| {
-                    Box::new(
+                Rc::new(move |id| {
+                    grpc(
                         GrpcActor::connect_with(&addr, id, Some(&tls), None)
                             .expect("grpc tls actor"),
                     )
@@ -139,11 +170,104 @@ fn setup(kind: Kind, queue: usize) -> Setup {
             )
         }
     };
+    let links = open.clone();
     Setup {
         endpoint,
         rx,
         hub,
-        connect,
+        connect: Box::new(move |id| links(id).0),
+        open,
+    }
+}
+
+/// Waits until every link of `watches` (each sending without end in a thread of its
+/// own, all of one transport) waits in `send` and will until the learner takes a
+/// batch: the queue is full, the learner holds one batch more per waiting push (one
+/// in all over shared memory, where one thread takes every actor's batches), and each
+/// link shows its transport's sign of waiting for room (see [`Watch`]). Nobody may
+/// take from the queue meanwhile. False as soon as `ended` (a sender stopped instead);
+/// panics after 20 s.
+fn wait_until_senders_wait(s: &Setup, watches: &[Watch], ended: impl Fn() -> bool) -> bool {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let held = if watches.iter().any(|w| matches!(w, Watch::Shm(_))) {
+        1
+    } else {
+        watches.len() as u64
+    };
+    // The backpressure calls when the learner was first seen stuck: one after that
+    // is a retry that cannot succeed.
+    let mut stuck_at: Option<Vec<u64>> = None;
+    loop {
+        if ended() {
+            return false;
+        }
+        // Once full, nothing leaves the queue: `taken` and the learner's state are final.
+        let full = s.rx.is_full();
+        let taken = s.rx.len() as u64;
+        let counted = s.hub.counters.batches.load(Ordering::SeqCst);
+        let learner_stuck = full && counted == taken + held;
+        if learner_stuck && stuck_at.is_none() {
+            stuck_at = Some(
+                watches
+                    .iter()
+                    .map(|w| match w {
+                        Watch::Shm(calls) => calls.load(Ordering::SeqCst),
+                        _ => 0,
+                    })
+                    .collect(),
+            );
+        }
+        // gRPC: every acknowledgement the learner sends (one per batch taken) has
+        // arrived, and each link found no permit after its last one.
+        let acks: u64 = watches
+            .iter()
+            .map(|w| match w {
+                Watch::Grpc(p) => p.now().acks,
+                _ => 0,
+            })
+            .sum();
+        let links_wait = stuck_at.as_ref().is_some_and(|at| {
+            watches.iter().zip(at).all(|(w, at)| match w {
+                Watch::InHub => true,
+                Watch::Shm(calls) => calls.load(Ordering::SeqCst) > *at,
+                Watch::Grpc(p) => {
+                    let p = p.now();
+                    acks == taken && p.stalled_after == Some(p.acks)
+                }
+            })
+        });
+        if learner_stuck && links_wait {
+            return true;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the senders never all waited: queue {taken} (full: {full}), {counted} batches \
+             counted ({held} expected held), learner stuck: {}, links: {:?}",
+            stuck_at.is_some(),
+            watches
+                .iter()
+                .map(|w| match w {
+                    Watch::InHub => "in the hub".to_owned(),
+                    Watch::Shm(calls) => format!("{} retries", calls.load(Ordering::SeqCst)),
+                    Watch::Grpc(p) => format!("{:?}", p.now()),
+                })
+                .collect::<Vec<_>>()
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// The error a link reports once the server has ended its stream (over gRPC it
+/// reaches the sender on a later call): sends `next` every 10 ms until a send
+/// fails, for 20 s at most.
+fn stream_end(link: &mut dyn ActorLink, next: &v1::RecordBatch) -> TransportError {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        std::thread::sleep(Duration::from_millis(10));
+        if let Err(e) = link.send(next) {
+            return e;
+        }
+        assert!(Instant::now() < deadline, "the stream was not ended");
     }
 }
 
@@ -351,12 +475,7 @@ fn a_refused_batch_is_counted_and_the_learner_goes_on(kind: Kind) {
         }
         if kind.grpc() {
             // The refusal reaches the sender on its next call.
-            let e = (0..200)
-                .find_map(|_| {
-                    std::thread::sleep(Duration::from_millis(10));
-                    link.send(&batch(&run, 1, 0, 1)).err()
-                })
-                .expect("the stream was ended");
+            let e = stream_end(&mut *link, &batch(&run, 1, 0, 1));
             assert!(matches!(e, TransportError::Rejected(_)), "{e}");
         }
     }
@@ -392,21 +511,24 @@ fn a_learner_that_stops_taking_records_stops_its_actors_without_loss(kind: Kind)
     // 400 batches of ≈ 64 KB: 25 MB, far more than every buffer on the way (gRPC's
     // HTTP/2 windows are 4 MiB per stream) can hold.
     let total = 400u64;
-    let sent = Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let mut link = (s.connect)(1);
+    let sent = Arc::new(AtomicU64::new(0));
+    let (mut link, watch) = (s.open)(1);
     let counter = sent.clone();
     let sender = std::thread::spawn(move || {
         for seq in 0..total {
             // 256 HalfCheetah-sized records: ≈ 64 KB per batch.
             link.send(&batch(&run, 1, seq, 256)).expect("send");
-            counter.fetch_add(1, Ordering::Relaxed);
+            counter.fetch_add(1, Ordering::SeqCst);
         }
     });
-    std::thread::sleep(Duration::from_millis(500));
-    let before_draining = sent.load(Ordering::Relaxed);
+    // Not a time: until the sender waits for room (or has ended, sending everything).
+    let waits = wait_until_senders_wait(&s, &[watch], || sender.is_finished());
+    let before_draining = sent.load(Ordering::SeqCst);
     assert!(
-        before_draining < total,
-        "the sender should wait for the learner ({before_draining} of {total} sent)"
+        waits && before_draining < total,
+        "the sender should wait for the learner ({before_draining} of {total} sent, \
+         sender ended: {})",
+        !waits
     );
     let got = recv_n(&s.rx, total as usize);
     sender.join().expect("sender");
@@ -421,9 +543,11 @@ fn a_learner_that_stops_taking_records_stops_its_actors_without_loss(kind: Kind)
 fn busy_actors_share_the_learner(kind: Kind) {
     let s = setup(kind, 2);
     let run = s.hub.spec.run_id.clone();
+    let mut watches = Vec::new();
     let senders: Vec<_> = (1..=3u32)
         .map(|id| {
-            let mut link = (s.connect)(id);
+            let (mut link, watch) = (s.open)(id);
+            watches.push(watch);
             let run = run.clone();
             std::thread::spawn(move || {
                 for seq in 0..150 {
@@ -434,8 +558,12 @@ fn busy_actors_share_the_learner(kind: Kind) {
             })
         })
         .collect();
-    // Let every sender fill its buffers, then take the first 150 batches slowly.
-    std::thread::sleep(Duration::from_millis(300));
+    // Every sender fills its buffers and waits for room (an event, not a time), then
+    // the first 150 batches are taken slowly.
+    assert!(
+        wait_until_senders_wait(&s, &watches, || senders.iter().any(|t| t.is_finished())),
+        "a sender ended before the learner took anything"
+    );
     let mut per_actor = [0usize; 3];
     for b in recv_n(&s.rx, 150) {
         per_actor[b.actor_id as usize - 1] += 1;
@@ -536,14 +664,7 @@ fn a_grpc_stream_is_bound_to_one_actor_id() {
     // The error a link reports once the server has ended its stream.
     let refusal = |link: &mut Box<dyn ActorLink>, b: &v1::RecordBatch| {
         let first = link.send(b).err();
-        first
-            .or_else(|| {
-                (0..200).find_map(|_| {
-                    std::thread::sleep(Duration::from_millis(10));
-                    link.send(&batch(&run, 9, 99, 1)).err()
-                })
-            })
-            .expect("the stream was ended")
+        first.unwrap_or_else(|| stream_end(&mut **link, &batch(&run, 9, 99, 1)))
     };
     let mut one = (s.connect)(1);
     one.send(&batch(&run, 1, 0, 2)).expect("actor 1");
@@ -765,10 +886,17 @@ fn waiting_grpc_pushes_hold_no_threads_and_other_calls_are_answered() {
         assert!(Instant::now() < deadline, "the pushes did not all arrive");
         std::thread::sleep(Duration::from_millis(20));
     }
-    std::thread::sleep(Duration::from_millis(300));
+    assert!(s.rx.is_full(), "the first push fills the queue");
     // Eleven pushes wait for room: parked tasks, not threads (each used to hold a
-    // blocking thread): the runtime's two workers, and at most one more.
-    let during = threads_named(&name);
+    // blocking thread): the runtime's two workers, and at most one more. A push that
+    // held one took it before its batch was counted, so the threads would be there
+    // from the first look; the later looks (every 20 ms for a second, then after a
+    // call) only watch for one that comes late.
+    let mut during = 0;
+    for _ in 0..50 {
+        during = during.max(threads_named(&name));
+        std::thread::sleep(Duration::from_millis(20));
+    }
     assert!(
         during <= 3,
         "{during} threads while {} pushes wait",
@@ -786,6 +914,12 @@ fn waiting_grpc_pushes_hold_no_threads_and_other_calls_are_answered() {
         .await
     });
     assert!(matches!(status, Ok(Ok(_))), "{status:?}");
+    let during = threads_named(&name);
+    assert!(
+        during <= 3,
+        "{during} threads while {} pushes wait",
+        pushes - 1
+    );
     // Room again: every waiting batch arrives.
     recv_n(&s.rx, pushes as usize);
 }
@@ -848,12 +982,7 @@ fn a_panic_while_taking_a_pushed_batch_answers_internal_and_the_others_go_on() {
     poison.batch_seq = super::check::PANIC_IN_CHECK;
     let _ = victim.send(&poison);
     // The stream ends with INTERNAL (seen on a later send), counted once.
-    let e = (0..300)
-        .find_map(|_| {
-            std::thread::sleep(Duration::from_millis(10));
-            victim.send(&batch(&run, 1, 1, 1)).err()
-        })
-        .expect("the stream was ended");
+    let e = stream_end(&mut *victim, &batch(&run, 1, 1, 1));
     assert!(e.to_string().contains("Internal"), "{e}");
     assert_eq!(s.hub.counters.internal_errors.load(Ordering::Relaxed), 1);
     // Another actor's stream goes on, and the victim may reconnect.
@@ -872,7 +1001,7 @@ fn a_grpc_actor_keeps_at_most_its_bound_of_batches_unacknowledged() {
     let sent_with = |bound: usize| -> usize {
         let s = setup(Kind::Grpc, 1);
         let run = s.hub.spec.run_id.clone();
-        let mut link = (s.connect)(1);
+        let (mut link, watch) = (s.open)(1);
         link.set_in_flight(bound);
         let sent = Arc::new(AtomicU32::new(0));
         let counter = sent.clone();
@@ -881,11 +1010,14 @@ fn a_grpc_actor_keeps_at_most_its_bound_of_batches_unacknowledged() {
                 if link.send(&batch(&run, 1, seq, 2)).is_err() {
                     return;
                 }
-                counter.fetch_add(1, Ordering::Relaxed);
+                counter.fetch_add(1, Ordering::SeqCst);
             }
         });
-        std::thread::sleep(Duration::from_millis(1500));
-        let n = sent.load(Ordering::Relaxed) as usize;
+        // Until the send after the last one counted waits for a permit that cannot
+        // come back (the learner took its one batch and acknowledged it), not a time.
+        // A sender that ended (all 64 sent, or an error) is caught below.
+        wait_until_senders_wait(&s, &[watch], || sender.is_finished());
+        let n = sent.load(Ordering::SeqCst) as usize;
         drop(s);
         let _ = sender.join();
         n

@@ -824,8 +824,60 @@ pub struct GrpcActor {
     failure: Arc<Mutex<Option<TransportError>>>,
     policies: watch::Receiver<Option<Arc<v1::PolicySnapshot>>>,
     seen: u64,
+    #[cfg(test)]
+    probe: Arc<SendProbe>,
     // Last: dropping the runtime ends the streams.
     _runtime: tokio::runtime::Runtime,
+}
+
+/// Test-only: what a [`GrpcActor`]'s sends have seen of its in-flight bound, so that
+/// a test can tell a `send` that waits for good (the learner takes nothing more) from
+/// one that is just slow, without sleeping.
+#[cfg(test)]
+#[derive(Debug, Default)]
+pub(super) struct SendProbe(Mutex<Probed>);
+
+/// What a [`SendProbe`] holds. An acknowledgement is counted and its permit given back
+/// under the probe's lock, and a `send` looks at the permits under it too, so the two
+/// agree: a `send` that found no permit free once every acknowledgement the learner
+/// will send (one per batch it took) had arrived waits until the learner takes more,
+/// and a `send` that waits so has found exactly that.
+#[cfg(test)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub(super) struct Probed {
+    /// Acknowledgements received.
+    pub(super) acks: u64,
+    /// For the latest `send` that found no permit free: `acks` when it looked.
+    pub(super) stalled_after: Option<u64>,
+}
+
+#[cfg(test)]
+impl SendProbe {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Probed> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The probe as it is now.
+    // Read by the conformance suite, which is built with both transports.
+    #[cfg_attr(not(feature = "shm"), allow(dead_code))]
+    pub(super) fn now(&self) -> Probed {
+        *self.lock()
+    }
+
+    /// An acknowledgement: counted; its permit is given back while the guard is held.
+    fn acked(&self) -> std::sync::MutexGuard<'_, Probed> {
+        let mut p = self.lock();
+        p.acks += 1;
+        p
+    }
+
+    /// Called by `send` just before it waits for a permit.
+    fn before_acquire(&self, permits: &tokio::sync::Semaphore) {
+        let mut p = self.lock();
+        if permits.available_permits() == 0 {
+            p.stalled_after = Some(p.acks);
+        }
+    }
 }
 
 /// A client channel to `host:port` (plain HTTP/2).
@@ -956,6 +1008,10 @@ impl GrpcActor {
         let acked = in_flight.clone();
         let (ptx, policies) = watch::channel(None);
         let failure_acks = failure.clone();
+        #[cfg(test)]
+        let probe = Arc::new(SendProbe::default());
+        #[cfg(test)]
+        let probe_acks = probe.clone();
         let runtime_acks = runtime.block_on(async {
             let mut client = learner_client(host_port, tls, token).await?;
             let watch_stream = client
@@ -977,7 +1033,9 @@ impl GrpcActor {
             let acks_done = tokio::spawn(async move {
                 let freed = acked.clone();
                 drain(acks, failure_acks, "record", move |_ack| {
-                    freed.add_permits(1)
+                    #[cfg(test)]
+                    let _counted = probe_acks.acked();
+                    freed.add_permits(1);
                 })
                 .await;
                 // Senders waiting for room hear of the failure.
@@ -994,8 +1052,18 @@ impl GrpcActor {
             failure,
             policies,
             seen: 0,
+            #[cfg(test)]
+            probe,
             _runtime: runtime,
         })
+    }
+
+    /// Test-only: what this link's sends have seen of its in-flight bound.
+    #[cfg(test)]
+    // Read by the conformance suite, which is built with both transports.
+    #[cfg_attr(not(feature = "shm"), allow(dead_code))]
+    pub(super) fn probe(&self) -> Arc<SendProbe> {
+        self.probe.clone()
     }
 
     fn failed(&self) -> Option<TransportError> {
@@ -1071,6 +1139,8 @@ impl ActorLink for GrpcActor {
         // Room first: a learner that takes records slowly holds its actors here, with
         // at most `limit` batches unacknowledged (not megabytes of old records in
         // HTTP/2 windows, which it would train on long after they were chosen).
+        #[cfg(test)]
+        self.probe.before_acquire(&self.in_flight);
         let permit = self
             ._runtime
             .block_on(self.in_flight.clone().acquire_owned());

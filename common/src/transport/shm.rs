@@ -318,6 +318,10 @@ pub struct ShmActor {
     run_id: String,
     seen: u64,
     stall_limit: Duration,
+    /// Test-only: calls of the publisher's backpressure handler, each a retry against
+    /// a full learner buffer (so a test sees that `send` waits, without sleeping).
+    #[cfg(test)]
+    backpressure: Arc<std::sync::atomic::AtomicU64>,
 }
 
 /// How long an actor's `send` waits for a learner that takes nothing before it gives
@@ -339,6 +343,10 @@ impl ShmActor {
         stall_limit: Duration,
     ) -> Result<Self, TransportError> {
         let node = node()?;
+        #[cfg(test)]
+        let backpressure = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        #[cfg(test)]
+        let retries = backpressure.clone();
         let unreachable = |what: &str, e: &dyn std::fmt::Debug| TransportError::Unreachable {
             addr: format!("shm://{run_id}"),
             reason: format!("{what}: {e:?}"),
@@ -361,6 +369,8 @@ impl ShmActor {
             // While the learner's buffer is full: retry, yielding the core after a
             // short spin (the learner may need it), until the stall limit.
             .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
+                #[cfg(test)]
+                retries.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
                 if info.elapsed_time > stall_limit {
                     return iceoryx2::port::BackpressureAction::DiscardDataAndFail;
                 }
@@ -387,7 +397,18 @@ impl ShmActor {
             run_id: run_id.to_owned(),
             seen: 0,
             stall_limit,
+            #[cfg(test)]
+            backpressure,
         })
+    }
+
+    /// Test-only: calls of the publisher's backpressure handler so far (it is called
+    /// over and over while `send` waits for room in the learner's buffer).
+    #[cfg(test)]
+    // Read by the conformance suite, which is built with both transports.
+    #[cfg_attr(not(feature = "grpc"), allow(dead_code))]
+    pub(super) fn backpressure_calls(&self) -> Arc<std::sync::atomic::AtomicU64> {
+        self.backpressure.clone()
     }
 
     fn learner_alive(&self) -> bool {

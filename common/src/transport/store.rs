@@ -43,6 +43,13 @@ impl PolicyStore {
         self.newest.subscribe()
     }
 
+    /// The receivers of [`PolicyStore::subscribe`] alive now: a gRPC endpoint holds one
+    /// for as long as it serves, and each open `WatchPolicy` stream one more, dropped
+    /// when its client hangs up (what a learner that closes waits for).
+    pub fn subscribers(&self) -> usize {
+        self.newest.receiver_count()
+    }
+
     /// The newest snapshot.
     pub fn latest(&self) -> Option<Arc<v1::PolicySnapshot>> {
         self.kept
@@ -79,5 +86,16 @@ mod tests {
         assert_eq!(store.get(0).map(|s| s.version), Some(10));
         assert_eq!(store.get(3).map(|s| s.version), Some(3));
         assert!(store.get(2).is_none(), "only the newest 8 are kept");
+    }
+
+    #[test]
+    fn the_store_counts_its_live_subscribers() {
+        let store = PolicyStore::default();
+        assert_eq!(store.subscribers(), 0);
+        let a = store.subscribe();
+        let b = a.clone();
+        assert_eq!(store.subscribers(), 2);
+        drop((a, b));
+        assert_eq!(store.subscribers(), 0);
     }
 }
