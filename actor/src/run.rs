@@ -363,6 +363,11 @@ pub fn run(opts: &ActorOptions) -> Result<ActorReport, ActorError> {
                         return Err(ActorError::Rejected(TransportError::Rejected(m)));
                     }
                     Err(e) => {
+                        // A learner that finished and closed may have told us so before
+                        // it went: read what the link already holds before reconnecting.
+                        if let Ok(Some(s)) = link.poll_policy() {
+                            report.run_finished |= s.run_finished;
+                        }
                         if report.run_finished || done {
                             break 'connect;
                         }

@@ -1,8 +1,8 @@
-"""Stable-Baselines3 SAC training speed on HalfCheetah-v4, one torch thread.
+"""Stable-Baselines3 SAC training speed on HalfCheetah-v4, one torch thread (or THREADS).
 
 Same network ([256, 256]), batch size (256), learning rate (1e-3), one gradient
 update per env step as delayrl's default run; prints env steps/s over the steps after
-the warm-up. Usage: sb3_speed.py [TOTAL_STEPS] [WARMUP]
+the warm-up. Usage: sb3_speed.py [TOTAL_STEPS] [WARMUP] [THREADS]
 """
 import json
 import sys
@@ -17,7 +17,8 @@ from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 
 total = int(sys.argv[1]) if len(sys.argv) > 1 else 4000
 warmup = int(sys.argv[2]) if len(sys.argv) > 2 else 1000
-torch.set_num_threads(1)
+threads = int(sys.argv[3]) if len(sys.argv) > 3 else 1
+torch.set_num_threads(threads)
 
 
 class Clock(BaseCallback):
@@ -37,4 +38,4 @@ model = SAC("MlpPolicy", gym.make("HalfCheetah-v4"), batch_size=256, learning_st
             policy_kwargs=dict(net_arch=[256, 256]), device="cpu", seed=0, verbose=0)
 model.learn(total_timesteps=total, callback=clock)
 elapsed = time.perf_counter() - clock.start
-print(json.dumps({"sb3_env_steps_per_s": (total - warmup) / elapsed, "steps": total - warmup}))
+print(json.dumps({"sb3_env_steps_per_s": (total - warmup) / elapsed, "steps": total - warmup, "threads": threads}))

@@ -6,7 +6,7 @@
 //! ```text
 //! cargo run --release -p delayrl-learner --example update_profile -- \
 //!     [--env HalfCheetah-v4] [--method augmented-mlp] [--algo sac] [--delay 4] \
-//!     [--batch 256] [--threads 1] [--device cpu] [--precision f32,bf16] [--updates 300]
+//!     [--batch 256] [--threads 1 (run.learner_threads)] [--device cpu] [--precision f32,bf16] [--updates 300]
 //! ```
 //!
 //! Prints a table per precision and one JSON line per precision (for scripts).
@@ -106,7 +106,8 @@ fn time_us<F: FnMut()>(n: usize, mut f: F) -> f64 {
 
 fn main() {
     let a = args();
-    tch::set_num_threads(a.threads);
+    // The bare matmul below: one core's rate.
+    tch::set_num_threads(1);
     let device: Device = match a.device.as_str() {
         "cpu" => Device::Cpu,
         d => Device::Cuda(
@@ -142,8 +143,12 @@ fn main() {
                 format!("agent.batch_size={}", a.batch),
                 format!("agent.device={}", a.device),
                 format!("agent.precision={precision}"),
+                format!("run.learner_threads={}", a.threads),
             ])
             .expect("config");
+        // libtorch's own threads: 1 on the fast path (the learner's threads split the
+        // update), else the learner's threads.
+        tch::set_num_threads(cfg.torch_threads());
         let mut agent = build_agent(&cfg).expect("agent");
         let probe = cfg.env.build(0).expect("env");
         let (obs, act) = (probe.observation_space().dim(), probe.action_space().dim());

@@ -156,6 +156,8 @@ pub struct AgentConfig {
     pub device: Device,
     /// The matmuls' arithmetic (see [`crate::params`]).
     pub precision: Precision,
+    /// Threads of the fast CPU update (`run.learner_threads`; 1: the caller alone).
+    pub threads: usize,
 }
 
 /// Losses of one update (0 where not computed).
@@ -680,15 +682,27 @@ impl Agent {
                 self.update_autograd(&step);
             }
         }
+        // Split over the fast path's threads (bit for bit the one-thread result).
+        let pool = self.fast.as_ref().map(fast::FastPath::pool);
         if actor_due {
             if let Some(t) = &mut self.actor_target {
-                t.soft_update_from(&self.actor, self.cfg.tau);
+                match pool {
+                    Some(pool) => t.soft_update_from_par(&self.actor, self.cfg.tau, pool),
+                    None => t.soft_update_from(&self.actor, self.cfg.tau),
+                }
             }
             self.version += 1;
         }
         if actor_due || self.cfg.algo != Algo::Td3 {
-            self.critic_target
-                .soft_update_from(&self.critic, self.cfg.tau);
+            match pool {
+                Some(pool) => {
+                    self.critic_target
+                        .soft_update_from_par(&self.critic, self.cfg.tau, pool)
+                }
+                None => self
+                    .critic_target
+                    .soft_update_from(&self.critic, self.cfg.tau),
+            }
         }
         self.mark("soft update");
         if let Some((p, _)) = &mut self.profile {
@@ -975,6 +989,7 @@ mod tests {
             max_delay: 2,
             device: Device::Cpu,
             precision: Precision::F32,
+            threads: 1,
         }
     }
 
@@ -1119,6 +1134,133 @@ mod tests {
         Method::ALL
             .into_iter()
             .filter(|m| m.sequence_model().is_none())
+    }
+
+    /// The flat master weights' bits.
+    fn bits(set: &ParamSet) -> Vec<u32> {
+        set.master_slice().iter().map(|v| v.to_bits()).collect()
+    }
+
+    /// The losses of an update as bits (absent: `u64::MAX`).
+    fn loss_bits(a: &Agent) -> [u64; 5] {
+        let l = a.losses();
+        [l.critic, l.actor, l.aux, l.q, l.alpha]
+            .map(|v| if v.is_nan() { u64::MAX } else { v.to_bits() })
+    }
+
+    #[test]
+    fn a_thread_count_gives_the_same_bits_every_time() {
+        // Threads split each update's rows; the same config, seed, batches and thread
+        // count give the same losses and weights bit for bit, on every fast method,
+        // algorithm and precision, with uneven parts (batch 37 over 2 and 3 threads).
+        let b = batch(37, dims());
+        for (method, algo) in
+            fast_methods().flat_map(|m| [Algo::Sac, Algo::Td3, Algo::Ddpg].map(move |a| (m, a)))
+        {
+            for precision in [Precision::F32, Precision::Bf16] {
+                for threads in [2, 3] {
+                    let c = AgentConfig {
+                        precision,
+                        threads,
+                        ..cfg(method, algo)
+                    };
+                    let mut x = Agent::new(c.clone(), dims(), &space(), 3);
+                    let mut y = Agent::new(c, dims(), &space(), 3);
+                    assert!(x.fast(), "{method} {algo} {precision}");
+                    for step in 0..4 {
+                        x.update(&b);
+                        y.update(&b);
+                        assert_eq!(
+                            loss_bits(&x),
+                            loss_bits(&y),
+                            "{method} {algo} {precision} {threads} threads, step {step}"
+                        );
+                    }
+                    for (name, p, q) in [
+                        ("actor", &x.actor, &y.actor),
+                        ("critic", &x.critic, &y.critic),
+                        ("critic target", &x.critic_target, &y.critic_target),
+                        ("alpha", &x.alpha, &y.alpha),
+                    ] {
+                        assert!(
+                            bits(p) == bits(q),
+                            "{method} {algo} {precision} {threads} threads: {name} differs"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn more_threads_change_only_the_rounding() {
+        // 1 thread against 2 and 4 (batch 256, uneven for 3): the split changes the
+        // order of the sums over rows, nothing else. Measured after 20 updates
+        // (f32): losses within a relative 1e-6, weights within 1e-7 (a few ulps) —
+        // the tolerances asserted are ten times that; bf16 rounds the products' inputs,
+        // so a different sum can flip a bf16 rounding: 100 times.
+        let mut b = batch(256, dims());
+        for v in [
+            &mut b.state,
+            &mut b.next_state,
+            &mut b.seen,
+            &mut b.next_seen,
+            &mut b.history,
+            &mut b.next_history,
+        ] {
+            v.iter_mut().for_each(|x| *x *= 0.3);
+        }
+        for method in [Method::AugmentedMlp, Method::Prediction, Method::Encoding] {
+            for precision in [Precision::F32, Precision::Bf16] {
+                let c = |threads| AgentConfig {
+                    precision,
+                    threads,
+                    ..cfg(method, Algo::Sac)
+                };
+                for threads in [2, 3, 4] {
+                    let mut many = Agent::new(c(threads), dims(), &space(), 9);
+                    let mut base = Agent::new(c(1), dims(), &space(), 9);
+                    let (loss_tol, weight_tol) = match precision {
+                        Precision::F32 => (1e-5, 1e-6),
+                        Precision::Bf16 => (1e-3, 1e-4),
+                    };
+                    for step in 0..20 {
+                        many.update(&b);
+                        base.update(&b);
+                        let (l1, l2) = (base.losses(), many.losses());
+                        for (name, x, y) in [
+                            ("critic", l1.critic, l2.critic),
+                            ("actor", l1.actor, l2.actor),
+                            ("aux", l1.aux, l2.aux),
+                            ("q", l1.q, l2.q),
+                            ("alpha", l1.alpha, l2.alpha),
+                        ] {
+                            assert!(
+                                rel(x, y) < loss_tol,
+                                "{method} {precision} {threads} threads, step {step}: {name} {x} vs {y}"
+                            );
+                        }
+                    }
+                    for (name, p, q) in [
+                        ("actor", &base.actor, &many.actor),
+                        ("critic", &base.critic, &many.critic),
+                        ("critic target", &base.critic_target, &many.critic_target),
+                    ] {
+                        let d = max_diff(p, q);
+                        assert!(
+                            d < weight_tol,
+                            "{method} {precision} {threads} threads: {name} differs by {d:e}"
+                        );
+                    }
+                    eprintln!(
+                        "{method} {precision} {threads} threads: weights within {:e} / {:e} / {:e}",
+                        max_diff(&base.actor, &many.actor),
+                        max_diff(&base.critic, &many.critic),
+                        max_diff(&base.critic_target, &many.critic_target)
+                    );
+                }
+            }
+        }
     }
 
     #[test]

@@ -542,7 +542,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             // Evaluation only acts, which runs on the CPU: a GPU run's checkpoint
             // evaluates on any machine.
             cfg.agent.device = crate::hardware::DeviceChoice::Cpu;
-            tch::set_num_threads(cfg.threads());
+            tch::set_num_threads(cfg.torch_threads());
             let mut agent = train::build_agent(&cfg)?;
             let state = train::load_checkpoint(&run, &mut agent)?;
             let n = episodes.unwrap_or(cfg.run.eval_episodes);

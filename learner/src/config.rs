@@ -49,8 +49,10 @@
 //! eval_every = 5000
 //! eval_episodes = 10           # deterministic episodes, same delay
 //! # checkpoint_every = N       # env steps; default: with every evaluation
-//! torch_threads = "auto"       # or a number; auto: 1 on the CPU fast path and on GPUs, else the
-//!                              # cores less one per local actor process
+//! learner_threads = "auto"     # or a number: the update's threads on the CPU fast path
+//!                              # (auto: 1), libtorch's on the autograd path (auto: the cores
+//!                              # less one per local actor process; 1 on a GPU). Old name:
+//!                              # torch_threads.
 //! num_envs = 1                 # M: envs per actor (per actor process in distributed runs)
 //! in_process = false           # a one-process run (`train --in-process` sets it)
 //!
@@ -221,6 +223,14 @@ impl TrainConfig {
                 _ => err("config", message),
             }
         })?;
+        let mut cfg = cfg;
+        if let Some(old) = cfg.run.torch_threads.take() {
+            tracing::info!(
+                "run.torch_threads is the old name of run.learner_threads: read as learner_threads = {}",
+                toml::Value::try_from(old).map_or_else(|_| "?".into(), |v| v.to_string())
+            );
+            cfg.run.learner_threads = old;
+        }
         cfg.validate()?;
         Ok(cfg)
     }
@@ -248,7 +258,11 @@ impl TrainConfig {
             let (key, value) = item
                 .split_once('=')
                 .ok_or_else(|| err(item, "expected KEY=VALUE"))?;
-            let key = key.trim();
+            // The old name of the key, set as the new one.
+            let key = match key.trim() {
+                "run.torch_threads" => "run.learner_threads",
+                k => k,
+            };
             if !known.iter().any(|k| k == key) {
                 return Err(err(
                     key,
@@ -405,7 +419,7 @@ impl TrainConfig {
         }
     }
 
-    /// The same config with `device`, `precision` and `torch_threads` made concrete for
+    /// The same config with `device`, `precision` and `learner_threads` made concrete for
     /// this machine (`local_actors`: actor processes sharing the host with the
     /// learner); an error when a CUDA device is asked for and missing.
     pub fn resolved(&self, local_actors: usize) -> Result<Self, HardwareError> {
@@ -413,7 +427,7 @@ impl TrainConfig {
         let mut out = self.clone();
         out.agent.device = DeviceChoice::of(device);
         out.agent.precision = PrecisionChoice::of(self.agent.precision.resolve(device));
-        out.run.torch_threads = ThreadsChoice::Fixed(self.run.torch_threads.resolve(
+        out.run.learner_threads = ThreadsChoice::Fixed(self.run.learner_threads.resolve(
             device,
             local_actors,
             self.fast_path(device),
@@ -428,12 +442,23 @@ impl TrainConfig {
             && crate::blas::Blas::get().is_some()
     }
 
-    /// The learner's intra-op threads (`auto` resolved for a learner alone on its host).
-    pub fn threads(&self) -> i32 {
+    /// The learner's threads (`auto` resolved for a learner alone on its host).
+    pub fn learner_threads(&self) -> i32 {
         let device = self.agent.device.resolve().unwrap_or(tch::Device::Cpu);
         self.run
-            .torch_threads
+            .learner_threads
             .resolve(device, 0, self.fast_path(device))
+    }
+
+    /// libtorch's intra-op threads: 1 on the CPU fast path (its own threads split the
+    /// update; MKL's products run one thread each), else the learner's threads.
+    pub fn torch_threads(&self) -> i32 {
+        let device = self.agent.device.resolve().unwrap_or(tch::Device::Cpu);
+        if self.fast_path(device) {
+            1
+        } else {
+            self.learner_threads()
+        }
     }
 
     /// The agent as it is built, on `device` in `precision`.
@@ -459,6 +484,7 @@ impl TrainConfig {
             max_delay: self.env.delay.max,
             device,
             precision,
+            threads: self.learner_threads().max(1) as usize,
         }
     }
 
@@ -490,6 +516,58 @@ mod tests {
     fn set(items: &[&str]) -> Result<TrainConfig, ConfigError> {
         TrainConfig::default()
             .with_overrides(&items.iter().map(|s| s.to_string()).collect::<Vec<_>>())
+    }
+
+    #[test]
+    fn the_old_name_of_learner_threads_still_loads_and_sets_it() {
+        use crate::hardware::ThreadsChoice;
+        let old = TrainConfig::from_toml("[run]\ntorch_threads = 1\n").expect("old key");
+        assert_eq!(old.run.learner_threads, ThreadsChoice::Fixed(1));
+        let text = old.to_toml();
+        assert!(text.contains("learner_threads = 1"), "{text}");
+        assert!(!text.contains("torch_threads"), "never written: {text}");
+        assert_eq!(TrainConfig::from_toml(&text).expect("again"), old);
+        let set = set(&["run.torch_threads=3"]).expect("old key by --set");
+        assert_eq!(set.run.learner_threads, ThreadsChoice::Fixed(3));
+        let later = set_then(&set, &["run.learner_threads=2"]);
+        assert_eq!(later.run.learner_threads, ThreadsChoice::Fixed(2));
+        assert_eq!(
+            TrainConfig::default().run.learner_threads,
+            ThreadsChoice::Auto
+        );
+        let e = TrainConfig::from_toml("[run]\nlearner_threads = 0\n").expect_err("0");
+        assert!(e.to_string().contains("learner_threads"), "{e}");
+        // Every run of the committed grids (their configs say `torch_threads = 1`)
+        // loads. (The older folders of docs/results predate the nested layout.)
+        let results = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/results");
+        let mut loaded = 0;
+        for group in ["table1", "relu-control"] {
+            for run in std::fs::read_dir(results.join(group))
+                .into_iter()
+                .flatten()
+                .flatten()
+            {
+                let path = run.path().join("config.toml");
+                if let Ok(text) = std::fs::read_to_string(&path) {
+                    let cfg = TrainConfig::from_toml(&text)
+                        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                    assert_eq!(
+                        cfg.run.learner_threads,
+                        ThreadsChoice::Fixed(1),
+                        "{}",
+                        path.display()
+                    );
+                    loaded += 1;
+                }
+            }
+        }
+        assert!(loaded >= 168, "{loaded} committed configs");
+    }
+
+    fn set_then(cfg: &TrainConfig, items: &[&str]) -> TrainConfig {
+        cfg.clone()
+            .with_overrides(&items.iter().map(|s| s.to_string()).collect::<Vec<_>>())
+            .expect("overrides")
     }
 
     #[test]

@@ -122,7 +122,7 @@ pub fn export(args: &ExportArgs) -> Result<Exported, ExportError> {
     let mut cfg = TrainConfig::load(Some(&config), &[])?;
     // Acting runs on the CPU: a GPU run exports on any machine.
     cfg.agent.device = crate::hardware::DeviceChoice::Cpu;
-    tch::set_num_threads(cfg.threads());
+    tch::set_num_threads(cfg.torch_threads());
     let mut agent = train::build_agent(&cfg)?;
     let (state, checkpoint) = match args.checkpoint {
         Some(step) => train::load_checkpoint_at(&args.run, step, &mut agent)?,

@@ -1,11 +1,11 @@
-//! The hardware a run trains on: the `device`, `precision` and `torch_threads` config
+//! The hardware a run trains on: the `device`, `precision` and `learner_threads` config
 //! keys, and how their `"auto"` values are resolved (once, at the start of a run, so
 //! the run directory's `config.toml` records what was chosen).
 //!
 //! - `device = "auto"`: the first CUDA device when libtorch sees one, else the CPU.
-//! - `precision = "auto"`: `bf16` on CUDA and on CPUs with bf16 matmul units (AMX or
-//!   AVX-512 BF16, read from `/proc/cpuinfo`), `f32` elsewhere.
-//! - `torch_threads = "auto"`: see [`ThreadsChoice::resolve`].
+//! - `precision = "auto"`: `bf16` on CUDA and on CPUs with AMX (read from
+//!   `/proc/cpuinfo`), `f32` elsewhere.
+//! - `learner_threads = "auto"`: see [`ThreadsChoice::resolve`].
 
 use std::fmt;
 
@@ -147,15 +147,15 @@ impl PrecisionChoice {
     }
 }
 
-/// True when this CPU has bf16 matmul units (AMX-BF16 or AVX-512 BF16), which
-/// libtorch's oneDNN uses for bf16 matmuls.
+/// True when this CPU computes bf16 matmuls fast enough for `precision = "auto"` to
+/// pick them: AMX-BF16 (measured: the update 2.5–3× faster than f32 on an Intel Xeon).
+/// AVX-512 BF16 alone is not enough: on an AMD EPYC with it, MKL's bf16 product made
+/// the update slower than f32 and did not gain from a second thread
+/// (`docs/benchmarks.md`, issue 34).
 pub fn cpu_has_bf16() -> bool {
     std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
-        cpuinfo_field(&info, "flags").is_some_and(|flags| {
-            flags
-                .split_whitespace()
-                .any(|f| f == "amx_bf16" || f == "avx512_bf16")
-        })
+        cpuinfo_field(&info, "flags")
+            .is_some_and(|flags| flags.split_whitespace().any(|f| f == "amx_bf16"))
     })
 }
 
@@ -188,23 +188,27 @@ pub fn available_cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
-/// The `torch_threads` key: a number, or `"auto"`.
+/// The `learner_threads` key: a number, or `"auto"`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum ThreadsChoice {
     /// Chosen from the cores (see [`ThreadsChoice::resolve`]).
     #[default]
     Auto,
-    /// Exactly this many intra-op threads.
+    /// Exactly this many threads.
     Fixed(i32),
 }
 
 impl ThreadsChoice {
-    /// The learner's intra-op threads: a fixed number as given; `"auto"`: one when
-    /// the learner trains on the CPU fast path (`fast`) or on a GPU — measured: two
-    /// threads make the fast path's 256-row matmuls slower (OpenMP hand-offs cost
-    /// more than the split saves; `docs/benchmarks.md`), and a GPU leaves the CPU little
-    /// to do — else the cores this process may use, less one for each actor process
-    /// sharing the host (`local_actors`), at least one.
+    /// The learner's threads: a fixed number as given. On the CPU fast path (`fast`)
+    /// they split each update (the agent's own pool); on the autograd path they are
+    /// libtorch's intra-op threads. `"auto"`: one on the fast path and on a GPU (which
+    /// leaves the CPU little to do), else the cores this process may use less one for
+    /// each actor process sharing the host (`local_actors`), at least one.
+    ///
+    /// The fast path stays at one thread by default for now: two threads speed an
+    /// in-process update up (`docs/benchmarks.md`), but a two-thread learner beside a
+    /// local actor process on two cores was measured far slower than one thread (its
+    /// threads wait on cores the actor holds); `learner_threads = N` asks for them.
     pub fn resolve(self, device: Device, local_actors: usize, fast: bool) -> i32 {
         match self {
             ThreadsChoice::Fixed(n) => n,
@@ -234,11 +238,11 @@ impl<'de> Deserialize<'de> for ThreadsChoice {
         match Raw::deserialize(d)? {
             Raw::N(n) if (1..=1024).contains(&n) => Ok(ThreadsChoice::Fixed(n as i32)),
             Raw::N(n) => Err(serde::de::Error::custom(format!(
-                "torch_threads must be between 1 and 1024 or \"auto\", got {n}"
+                "learner_threads must be between 1 and 1024 or \"auto\", got {n}"
             ))),
             Raw::S(s) if s == "auto" => Ok(ThreadsChoice::Auto),
             Raw::S(s) => Err(serde::de::Error::custom(format!(
-                "torch_threads must be a number or \"auto\", got {s:?}"
+                "learner_threads must be a number or \"auto\", got {s:?}"
             ))),
         }
     }
@@ -287,6 +291,10 @@ mod tests {
         assert_eq!(
             ThreadsChoice::Auto.resolve(Device::Cpu, 0, false) as usize,
             available_cores()
+        );
+        assert_eq!(
+            ThreadsChoice::Auto.resolve(Device::Cpu, 1, false) as usize,
+            available_cores().saturating_sub(1).max(1)
         );
         assert_eq!(ThreadsChoice::Auto.resolve(Device::Cpu, 0, true), 1);
         assert_eq!(ThreadsChoice::Auto.resolve(Device::Cuda(0), 0, false), 1);

@@ -282,7 +282,7 @@ fn groups(
         let key: Vec<String> = r
             .overrides
             .iter()
-            .filter(|o| !o.starts_with("run.seed="))
+            .filter(|o| !o.starts_with("run.seed=") && !crate::sweep::sets_threads(o))
             .cloned()
             .collect();
         let extra: Vec<String> = r
@@ -292,7 +292,13 @@ fn groups(
                 let k = o.split('=').next().unwrap_or("");
                 !matches!(
                     k,
-                    "env.id" | "env.delay.kind" | "env.delay.max" | "agent.method" | "run.seed"
+                    "env.id"
+                        | "env.delay.kind"
+                        | "env.delay.max"
+                        | "agent.method"
+                        | "run.seed"
+                        | "run.learner_threads"
+                        | "run.torch_threads"
                 )
             })
             .filter(|o| !sweep.runs.iter().all(|other| other.overrides.contains(o)))

@@ -142,7 +142,7 @@ pub struct ServeOptions {
     /// `Status`, health) until `stop`, instead of returning.
     pub keep_serving: bool,
     /// Actor processes on this host (they share its cores with the learner; what
-    /// `torch_threads = "auto"` leaves them).
+    /// `learner_threads = "auto"` leaves them).
     pub local_actors: usize,
 }
 
@@ -769,7 +769,7 @@ pub fn serve(
     tracing::info!(
         run_id = %svc.ready.run_id, grpc = ?svc.ready.grpc, shm = svc.ready.shm,
         env = %cfg.env.id, delay = %cfg.env.delay, method = %cfg.agent.method, algo = %cfg.agent.algo,
-        device = %cfg.agent.device, precision = ?cfg.agent.precision, torch_threads = cfg.threads(), fast_path = t.agent().fast(),
+        device = %cfg.agent.device, precision = ?cfg.agent.precision, learner_threads = cfg.learner_threads(), torch_threads = cfg.torch_threads(), fast_path = t.agent().fast(),
         "serving"
     );
     if let Some(cb) = opts.on_ready.take() {

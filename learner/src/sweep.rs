@@ -36,8 +36,12 @@
 //! that matter most first. The order does not change the runs, only when each runs,
 //! so a sweep under way may change it and resume. Runs are
 //! `delayrl-learner train` child processes (`--in-process` unless `--distributed`),
-//! at most `--parallel` at once, each with `run.torch_threads = 1` unless the grid
-//! says otherwise, its output in `OUT/<name>.log`. A run whose `metrics.csv` reaches
+//! at most `--parallel` at once, each with its share of the cores as
+//! `run.learner_threads` (the cores over `--parallel`, at least 1; 1 for distributed
+//! runs, whose actor processes take cores of their own) unless the grid sets it, its
+//! output in `OUT/<name>.log`. The thread count is not part of a run's identity (a run
+//! may resume with another share; records that name the key's old name,
+//! `run.torch_threads`, compare the same). A run whose `metrics.csv` reaches
 //! its `run.total_steps` is skipped; one with a checkpoint resumes from it; anything
 //! else starts afresh. A failed run is reported and the sweep goes on; SIGINT/SIGTERM
 //! stops the runs (each writes a checkpoint) and the sweep, which a second invocation
@@ -308,7 +312,6 @@ impl Sweep {
             .iter()
             .map(|(k, v)| format!("{k}={}", set_value(v)))
             .collect();
-        let threads = !grid.set.contains_key("run.torch_threads");
         TrainConfig::load(base.as_deref(), &[]).map_err(|source| SweepError::Config {
             path: path.to_owned(),
             run: "base".into(),
@@ -340,9 +343,6 @@ impl Sweep {
                     let varied: Vec<(String, toml::Value)> =
                         axis.iter().chain(&expansion).cloned().collect();
                     let mut overrides = fixed.clone();
-                    if threads {
-                        overrides.push("run.torch_threads=1".into());
-                    }
                     overrides.extend(varied.iter().map(|(k, v)| format!("{k}={}", set_value(v))));
                     overrides.push(format!("run.seed={seed}"));
                     let cfg = TrainConfig::load(base.as_deref(), &overrides).map_err(|source| {
@@ -398,6 +398,20 @@ fn last_row(metrics: &Path) -> Option<(u64, f64)> {
     Some((f.get(step)?.parse().ok()?, f.get(ret)?.parse().ok()?))
 }
 
+/// Whether an override sets the learner's threads (under either name: records
+/// written before the rename say `run.torch_threads`).
+pub fn sets_threads(o: &str) -> bool {
+    o.starts_with("run.learner_threads=") || o.starts_with("run.torch_threads=")
+}
+
+/// Whether two lists of overrides make the same run: the thread count is how a run
+/// computes (it may resume with another share of another machine's cores), not what.
+fn same_run(a: &[String], b: &[String]) -> bool {
+    let what =
+        |o: &[String]| -> Vec<String> { o.iter().filter(|o| !sets_threads(o)).cloned().collect() };
+    what(a) == what(b)
+}
+
 /// What the sweep finds in `dir` for `run`.
 fn state(dir: &Path, run: &SweepRun) -> Result<RunState, SweepError> {
     let record = dir.join("sweep-run.json");
@@ -406,7 +420,7 @@ fn state(dir: &Path, run: &SweepRun) -> Result<RunState, SweepError> {
             dir: dir.to_owned(),
             reason: format!("{}: {e}", record.display()),
         })?;
-        if held.overrides != run.overrides {
+        if !same_run(&held.overrides, &run.overrides) {
             return Err(SweepError::Changed {
                 dir: dir.to_owned(),
                 reason: format!(
@@ -497,6 +511,13 @@ pub fn sweep(
     }
     fs::write(&listing, text + "\n").map_err(io(&listing))?;
     let parallel = args.parallel.unwrap_or_else(crate::serve::num_cores).max(1);
+    // Each run's share of the cores (a distributed run's actor processes take cores of
+    // their own: its learner gets one thread), so parallel runs never oversubscribe.
+    let share = if args.distributed {
+        1
+    } else {
+        (crate::hardware::available_cores() / parallel).max(1)
+    };
     println!(
         "sweep: {total} runs, {done} finished before, {} to run, {parallel} at a time, into {}",
         todo.len(),
@@ -545,6 +566,9 @@ pub fn sweep(
             }
             if let Some(base) = &plan.base {
                 cmd.arg("--config").arg(base);
+            }
+            if !run.overrides.iter().any(|o| sets_threads(o)) {
+                cmd.arg("--set").arg(format!("run.learner_threads={share}"));
             }
             for o in &run.overrides {
                 cmd.arg("--set").arg(o);
@@ -724,7 +748,6 @@ seeds = [0, 1]
             r.overrides,
             [
                 "run.total_steps=500",
-                "run.torch_threads=1",
                 "env.id=\"InvertedPendulum-v4\"",
                 "agent.actor_lr=0.001",
                 "agent.method=\"augmented-mlp\"",
@@ -733,6 +756,18 @@ seeds = [0, 1]
                 "run.seed=0"
             ]
         );
+    }
+
+    #[test]
+    fn the_thread_count_is_not_part_of_a_run() {
+        let o = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let held = o(&["run.total_steps=500", "run.torch_threads=1", "run.seed=0"]);
+        assert!(same_run(&held, &o(&["run.total_steps=500", "run.seed=0"])));
+        assert!(same_run(
+            &held,
+            &o(&["run.total_steps=500", "run.learner_threads=8", "run.seed=0"])
+        ));
+        assert!(!same_run(&held, &o(&["run.total_steps=600", "run.seed=0"])));
     }
 
     #[test]

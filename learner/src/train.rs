@@ -163,8 +163,12 @@ pub struct RunSettings {
     /// Env steps between checkpoints; default: with every evaluation.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub checkpoint_every: Option<u64>,
-    /// libtorch intra-op threads of the learner.
-    pub torch_threads: crate::hardware::ThreadsChoice,
+    /// The learner's threads (`"auto"` or N; see [`crate::hardware::ThreadsChoice`]).
+    pub learner_threads: crate::hardware::ThreadsChoice,
+    /// The old name of `learner_threads`, still read (as `learner_threads`, with a
+    /// note) so configs written before the rename load; never written.
+    #[serde(default, skip_serializing)]
+    pub torch_threads: Option<crate::hardware::ThreadsChoice>,
     /// Envs per actor (M).
     pub num_envs: u32,
     /// A one-process run (`train --in-process`); recorded in the run's config.
@@ -181,7 +185,8 @@ impl Default for RunSettings {
             eval_every: 5_000,
             eval_episodes: 10,
             checkpoint_every: None,
-            torch_threads: crate::hardware::ThreadsChoice::Auto,
+            learner_threads: crate::hardware::ThreadsChoice::Auto,
+            torch_threads: None,
             num_envs: 1,
             in_process: false,
         }
@@ -656,7 +661,7 @@ pub fn train(
     tracing::info!(
         env = %cfg.env.id, delay = %cfg.env.delay, method = %cfg.agent.method, algo = %cfg.agent.algo,
         history = cfg.history_len(), replay_mib = t.replay().config().capacity * Replay::bytes_per_step(obs_dim, action_dim) / (1 << 20),
-        device = %cfg.agent.device, precision = ?cfg.agent.precision, torch_threads = cfg.threads(), fast_path = t.agent().fast(),
+        device = %cfg.agent.device, precision = ?cfg.agent.precision, learner_threads = cfg.learner_threads(), torch_threads = cfg.torch_threads(), fast_path = t.agent().fast(),
         "training"
     );
     while !t.all_in() {

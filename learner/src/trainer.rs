@@ -342,7 +342,7 @@ impl Trainer {
         // Device, precision and threads made concrete once; config.toml records them,
         // so a run is reproducible from its own config.
         let cfg = cfg.resolved(local_actors)?;
-        tch::set_num_threads(cfg.threads());
+        tch::set_num_threads(cfg.torch_threads());
         let io = |path: &Path| {
             let path = path.to_owned();
             move |source| TrainError::Io { path, source }

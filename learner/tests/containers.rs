@@ -346,7 +346,7 @@ fn learner_cmd(total_steps: u64, extra_sets: &[&str], flags: &[&'static str]) ->
         "distributed.actor_batch=16".into(),
         "distributed.publish_every=40".into(),
         "distributed.max_policy_lag=100000".into(),
-        "run.torch_threads=1".into(),
+        "run.learner_threads=1".into(),
     ];
     for kv in sets
         .iter()

@@ -46,11 +46,14 @@ const ROW_MAJOR: i32 = 101;
 const NO_TRANS: i32 = 111;
 const TRANS: i32 = 112;
 
+type SetThreadsFn = unsafe extern "C" fn(i32) -> i32;
+
 /// The two products, resolved once.
 #[derive(Debug, Clone, Copy)]
 pub struct Blas {
     sgemm: SgemmFn,
     gemm_bf16: GemmBf16Fn,
+    set_local_threads: Option<SetThreadsFn>,
 }
 
 fn lookup(name: &std::ffi::CStr) -> Option<*mut libc::c_void> {
@@ -68,14 +71,35 @@ impl Blas {
             let _ = tch::Tensor::zeros([1], (tch::Kind::Float, tch::Device::Cpu));
             let s = lookup(c"sgemm_")?;
             let b = lookup(c"cblas_gemm_bf16bf16f32")?;
+            // The C entry (by value); the lower-case names are the Fortran one (by pointer).
+            let t = lookup(c"MKL_Set_Num_Threads_Local");
             // SAFETY: MKL's documented signatures (LP64 integers), as declared above.
             Some(unsafe {
                 Blas {
                     sgemm: std::mem::transmute::<*mut libc::c_void, SgemmFn>(s),
                     gemm_bf16: std::mem::transmute::<*mut libc::c_void, GemmBf16Fn>(b),
+                    set_local_threads: t
+                        .map(|t| std::mem::transmute::<*mut libc::c_void, SetThreadsFn>(t)),
                 }
             })
         })
+    }
+}
+
+impl Blas {
+    /// Makes MKL's products called from this thread run on this thread alone. MKL's
+    /// thread count is per calling thread (`mkl_set_num_threads_local`, what libtorch's
+    /// `set_num_threads` sets on its own thread): a thread of the learner's pool would
+    /// otherwise start an OpenMP team for every product, one thread per core, on cores
+    /// the other pool threads are busy on.
+    pub fn one_thread_here(&self) {
+        if let Some(set) = self.set_local_threads {
+            // SAFETY: MKL's `int mkl_set_num_threads_local(int)`; it changes only the
+            // calling thread's setting.
+            unsafe {
+                set(1);
+            }
+        }
     }
 }
 

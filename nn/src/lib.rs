@@ -10,9 +10,12 @@
 //!   MLPs on raw CPU buffers.
 //! - [`kernels`], [`blas`]: the fused CPU loops (AVX-512 / AVX2 / baseline, chosen at
 //!   run time) and MKL's products, found in the loaded libtorch.
+//! - [`pool`]: the learner's own worker threads (a persistent fork–join pool) and the
+//!   fixed split of work over them.
 
 pub mod blas;
 pub mod kernels;
 pub mod method;
 pub mod nets;
 pub mod params;
+pub mod pool;

@@ -31,6 +31,7 @@ use tch::nn::Init;
 use tch::{Device, Kind, Tensor};
 
 use crate::kernels;
+use crate::pool::Pool;
 
 /// The arithmetic of the matmuls.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -538,6 +539,41 @@ impl ParamSet {
         self.refresh();
     }
 
+    /// [`ParamSet::soft_update_from`] with the buffer split over the threads of
+    /// `pool` (bit for bit the one thread's result).
+    pub fn soft_update_from_par(&mut self, source: &ParamSet, tau: f64, pool: &Pool) {
+        if pool.threads() == 1 || self.tensor_ops || source.device != Device::Cpu {
+            return self.soft_update_from(source, tau);
+        }
+        assert_eq!(
+            self.numel(),
+            source.numel(),
+            "invariant: a target has its source's structure"
+        );
+        let (n, low) = (self.numel(), self.low_numel);
+        let has_shadow = self.shadow.is_some();
+        // SAFETY: contiguous CPU buffers owned by the two sets (distinct), the bf16
+        // copy distinct from both.
+        let (target, src, shadow) = unsafe {
+            (
+                kernels::slice_elem_mut::<f32>(&mut self.master, n),
+                kernels::slice_elem::<f32>(&source.master, n),
+                match self.shadow.as_mut() {
+                    Some(s) => kernels::slice_elem_mut::<kernels::Bf16>(s, low),
+                    None => &mut [],
+                },
+            )
+        };
+        let parts = Parts::new(n, low, pool.threads(), target, &mut [], &mut [], shadow);
+        pool.run(|t| {
+            let part = parts.take(t);
+            kernels::lerp(part.p, &src[part.range.clone()], tau as f32);
+            if has_shadow && part.low_len > 0 {
+                kernels::cast_bf16(&part.p[..part.low_len], part.shadow);
+            }
+        });
+    }
+
     /// The gradients of `loss` with respect to every compute leaf (entry order;
     /// undefined for leaves the loss does not reach).
     pub fn grads(&self, loss: &Tensor) -> Vec<Tensor> {
@@ -685,6 +721,41 @@ impl Adam {
         kernels::adam_f32(&k, p_rest, &grad[low..], m_rest, v_rest, None);
     }
 
+    /// [`Adam::step_flat`] with the buffer split over the threads of `pool` (each
+    /// element's update is the same arithmetic, so the result is bit for bit the one
+    /// thread's, whatever the thread count).
+    pub fn step_flat_par(&mut self, set: &mut ParamSet, grad: &[f32], pool: &Pool) {
+        if pool.threads() == 1 {
+            return self.step_flat(set, grad);
+        }
+        assert!(
+            !set.tensor_ops && grad.len() == set.numel(),
+            "invariant: a CPU set and its gradient"
+        );
+        self.step += 1;
+        let bc1 = 1.0 - self.beta1.powi(self.step as i32);
+        let bc2 = 1.0 - self.beta2.powi(self.step as i32);
+        let k = self.kernel_step(bc1, bc2);
+        let low = set.low_numel;
+        let n = set.numel();
+        let (p, m, v, shadow) = cpu_slices(&mut self.m, &mut self.v, set);
+        let parts = Parts::new(n, low, pool.threads(), p, m, v, shadow);
+        pool.run(|t| {
+            let part = parts.take(t);
+            let g = &grad[part.range.clone()];
+            let (g_low, g_rest) = g.split_at(part.low_len);
+            let (p_low, p_rest) = part.p.split_at_mut(part.low_len);
+            let (m_low, m_rest) = part.m.split_at_mut(part.low_len);
+            let (v_low, v_rest) = part.v.split_at_mut(part.low_len);
+            if !p_low.is_empty() {
+                kernels::adam_f32(&k, p_low, g_low, m_low, v_low, Some(&mut *part.shadow));
+            }
+            if !p_rest.is_empty() {
+                kernels::adam_f32(&k, p_rest, g_rest, m_rest, v_rest, None);
+            }
+        });
+    }
+
     /// The state as named tensors (`<prefix>.m/<param>`, `<prefix>.v/<param>`,
     /// `<prefix>.step`), for checkpoints.
     pub fn state(&self, set: &ParamSet, prefix: &str) -> Vec<(String, Tensor)> {
@@ -736,6 +807,73 @@ impl Adam {
 
 /// The flat buffers a fused CPU step works on: the set's masters, the moments `m`, `v`,
 /// and the bf16 copy (empty without one).
+/// One thread's share of a flat buffer and its moments and bf16 copy.
+struct Part<'a> {
+    range: std::ops::Range<usize>,
+    /// How many of its elements have a bf16 copy (they come first).
+    low_len: usize,
+    p: &'a mut [f32],
+    m: &'a mut [f32],
+    v: &'a mut [f32],
+    shadow: &'a mut [kernels::Bf16],
+}
+
+/// A flat buffer (with moments and bf16 copy, where given: empty slices otherwise)
+/// split into one [`Part`] per thread ([`crate::pool::part`], 64-element aligned).
+struct Parts<'a>(Vec<std::sync::Mutex<Option<Part<'a>>>>);
+
+impl<'a> Parts<'a> {
+    fn new(
+        n: usize,
+        low: usize,
+        threads: usize,
+        mut p: &'a mut [f32],
+        mut m: &'a mut [f32],
+        mut v: &'a mut [f32],
+        mut shadow: &'a mut [kernels::Bf16],
+    ) -> Self {
+        let moments = !m.is_empty();
+        let mut parts = Vec::with_capacity(threads);
+        for t in 0..threads {
+            let range = crate::pool::part(n, threads, t, 64);
+            let len = range.len();
+            let low_len = low.saturating_sub(range.start).min(len);
+            let (pp, rest) = std::mem::take(&mut p).split_at_mut(len);
+            p = rest;
+            let (mm, vv) = if moments {
+                let (mm, rest) = std::mem::take(&mut m).split_at_mut(len);
+                m = rest;
+                let (vv, rest) = std::mem::take(&mut v).split_at_mut(len);
+                v = rest;
+                (mm, vv)
+            } else {
+                (<&mut [f32]>::default(), <&mut [f32]>::default())
+            };
+            let shadow_len = low_len.min(shadow.len());
+            let (ss, rest) = std::mem::take(&mut shadow).split_at_mut(shadow_len);
+            shadow = rest;
+            parts.push(std::sync::Mutex::new(Some(Part {
+                range,
+                low_len,
+                p: pp,
+                m: mm,
+                v: vv,
+                shadow: ss,
+            })));
+        }
+        Self(parts)
+    }
+
+    /// Thread `t`'s part (once).
+    fn take(&self, t: usize) -> Part<'a> {
+        self.0[t]
+            .lock()
+            .expect("invariant: never poisoned")
+            .take()
+            .expect("invariant: each part is taken once")
+    }
+}
+
 fn cpu_slices<'a>(
     m: &'a mut Tensor,
     v: &'a mut Tensor,

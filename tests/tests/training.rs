@@ -85,7 +85,7 @@ fn augmented_mlp_learns_inverted_pendulum_under_delay() {
     assert_eq!(resolved, cfg.resolved(0).expect("resolves"));
     assert_ne!(resolved.agent.device, DeviceChoice::Auto);
     assert_ne!(resolved.agent.precision, PrecisionChoice::Auto);
-    assert!(matches!(resolved.run.torch_threads, ThreadsChoice::Fixed(n) if n >= 1));
+    assert!(matches!(resolved.run.learner_threads, ThreadsChoice::Fixed(n) if n >= 1));
     assert_eq!(
         resolved.resolved(0).expect("resolves"),
         resolved,

@@ -119,7 +119,7 @@ spec:
             timeoutSeconds: 5
             failureThreshold: 6
           # One process: `cpu` is what its trainer and gRPC runtime use together
-          # (torch_threads stays "auto", 1 on the CPU fast path). No CPU limit (it
+          # (learner_threads stays "auto", 1 on the CPU fast path). No CPU limit (it
           # would only throttle); a memory limit equal to the request, so the
           # scheduler's arithmetic holds. The replay buffer lives in memory: raise both
           # with replay.capacity or a larger env.

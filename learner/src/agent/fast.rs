@@ -4,6 +4,19 @@
 //! the MLPs through [`crate::nets::fast`] (MKL products, fused passes between them), the
 //! losses' own derivatives written out by hand, gradients into one flat buffer per
 //! network, fused Adam. The tests hold it to the autograd update.
+//!
+//! **Threads** (`run.learner_threads`): the batch's rows are split into one contiguous
+//! part per thread of the agent's [`Pool`]; each thread runs the forward and backward
+//! passes of its rows into buffers and a gradient of its own, the gradients are summed
+//! in thread order, and Adam and the soft update run split over the flat buffers. Every
+//! random number is drawn before the split, from the agent's one stream, in the order
+//! one thread draws them. So a thread count gives the same bits run after run; with one
+//! thread the update is exactly the single-threaded one (same operations, same order);
+//! other counts differ from it only by the rounding of the split sums (over the rows
+//! inside each product and across the parts).
+
+use std::ops::Range;
+use std::sync::Mutex;
 
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -16,9 +29,10 @@ use crate::nets::fast::{RawNet, RawParams, RawTape};
 use crate::params::{ParamSet, Precision};
 use crate::replay::Batch;
 use delayrl_actor::policy::{AuxNet, PolicyTape, RawPolicy};
+use delayrl_nn::pool::{Pool, part};
 
 /// An activation type of the fast path, with where its weights are read.
-pub(crate) trait FastElem: GemmElem + Act + Default {
+pub(crate) trait FastElem: GemmElem + Act + Default + Send + Sync {
     /// The set's weights in this kind (bf16 copy or f32 masters).
     fn weights(set: &ParamSet) -> &[Self];
 }
@@ -50,11 +64,9 @@ struct Nets {
     critic: RawNet,
 }
 
-/// Buffers of the fast update, reused from one update to the next.
+/// One thread's buffers, reused from one update to the next.
 #[derive(Debug, Default)]
-pub(crate) struct Work<T> {
-    nets: Option<Nets>,
-    blas: Option<Blas>,
+struct Work<T> {
     /// The actor network's pass.
     policy: PolicyTape<T>,
     critic: RawTape<T>,
@@ -64,6 +76,7 @@ pub(crate) struct Work<T> {
     cx: Vec<f32>,
     q: Vec<f32>,
     y: Vec<f32>,
+    /// This part's rows of the noise.
     eps: Vec<f32>,
     a: Vec<f32>,
     logp: Vec<f32>,
@@ -76,70 +89,126 @@ pub(crate) struct Work<T> {
     feats: Vec<f32>,
     actor_grad: Vec<f32>,
     critic_grad: Vec<f32>,
+    /// This part's sums (in row order) of what the losses average.
+    sums: Sums,
+}
+
+/// Sums over a part's rows, f64, in row order.
+#[derive(Debug, Default, Clone, Copy)]
+struct Sums {
+    critic: f64,
+    q0: f64,
+    actor: f64,
+    aux: f64,
+    logp: f64,
+}
+
+/// The fast path's state: the networks, the threads and one [`Work`] per thread.
+#[derive(Debug)]
+pub(crate) struct Fast<T> {
+    nets: Nets,
+    blas: Blas,
+    pool: Pool,
+    works: Vec<Mutex<Work<T>>>,
+    /// The noise of the target's actions and of the actor's (all rows).
+    eps_next: Vec<f32>,
+    eps_cur: Vec<f32>,
+    /// The gradient summed over the threads (more than one thread).
+    grad: Vec<f32>,
+    /// The action space's centre and half-range (to normalise actions).
+    mid: Vec<f32>,
+    half: Vec<f32>,
+}
+
+impl<T: Default> Fast<T> {
+    fn new(nets: Nets, blas: Blas, threads: usize, mid: &[f32], half: &[f32]) -> Self {
+        let pool = Pool::new(threads);
+        // Every thread's products run on that thread alone (the caller's too: the
+        // update may run on another thread than libtorch's `set_num_threads` did).
+        pool.run(|_| blas.one_thread_here());
+        Self {
+            mid: mid.to_vec(),
+            half: half.to_vec(),
+            nets,
+            blas,
+            works: (0..pool.threads())
+                .map(|_| Mutex::new(Work::default()))
+                .collect(),
+            pool,
+            eps_next: Vec::new(),
+            eps_cur: Vec::new(),
+            grad: Vec::new(),
+        }
+    }
 }
 
 /// The fast path of an agent, by precision.
 #[derive(Debug)]
 pub(crate) enum FastPath {
     /// f32 products.
-    F32(Box<Work<f32>>),
+    F32(Box<Fast<f32>>),
     /// bf16 products with f32 accumulation.
-    Bf16(Box<Work<Bf16>>),
+    Bf16(Box<Fast<Bf16>>),
+}
+
+impl FastPath {
+    /// The update's threads.
+    pub(crate) fn pool(&self) -> &Pool {
+        match self {
+            FastPath::F32(f) => &f.pool,
+            FastPath::Bf16(f) => &f.pool,
+        }
+    }
 }
 
 const HALF_LN_2PI: f32 = 0.918_938_5;
 /// `1 + 1e-6` in f32, as libtorch adds the scalar.
 const ONE_EPS: f32 = 1.0 + 1e-6;
 
-impl Agent {
-    /// The fast path when it applies: the CPU, MKL's products present, MLP networks
-    /// over flat inputs, and (under bf16) every layer with a bf16 copy.
-    pub(super) fn fast_path(&self) -> Option<FastPath> {
-        let blas = Blas::get()?;
-        if self.cfg.device != tch::Device::Cpu || self.critic_net.trunks.len() != 1 {
-            return None;
-        }
-        let nets = Nets {
-            policy: self.actor_net.raw(&self.actor)?,
-            critic: self.critic_net.q.raw(&self.critic),
-        };
-        match self.cfg.precision {
-            Precision::F32 => Some(FastPath::F32(Box::new(Work {
-                nets: Some(nets),
-                blas: Some(blas),
-                ..Work::default()
-            }))),
-            Precision::Bf16 if self.actor.all_low() && self.critic.all_low() => {
-                Some(FastPath::Bf16(Box::new(Work {
-                    nets: Some(nets),
-                    blas: Some(blas),
-                    ..Work::default()
-                })))
-            }
-            Precision::Bf16 => None,
-        }
+/// What every part of an update reads: plain values and borrowed slices, shared by
+/// the threads.
+struct Ctx<'a> {
+    /// Rows of the whole batch (the losses are means over all of them).
+    n: usize,
+    obs: usize,
+    a_dim: usize,
+    /// `H · action` values of action history per row.
+    hist: usize,
+    /// `δ` is divided by this.
+    scale: f32,
+    mid: &'a [f32],
+    half: &'a [f32],
+    algo: Algo,
+    members: usize,
+    alpha: f32,
+    gamma: f32,
+    critic_in: Input,
+    actor_in: Input,
+    target_noise: f32,
+    noise_clip: f32,
+    aux_weight: f32,
+    has_aux: bool,
+    /// The head's gradient flows into the predictor or encoder (not detached).
+    through: bool,
+    nets: &'a Nets,
+}
+
+impl Ctx<'_> {
+    fn sac(&self) -> bool {
+        self.algo == Algo::Sac
     }
 
-    fn normals(&self, n: usize, out: &mut Vec<f32>) {
-        let mut rng = self.rng.borrow_mut();
-        out.clear();
-        out.extend((0..n).map(|_| rng.sample::<f32, _>(StandardNormal)));
-    }
-
-    /// Rows of what a network reads, f32: `õ`, `s`, `s̄ = (õ, a_{t−H:t−1})` or
+    /// Rows `r` of what a network reads, f32: `õ`, `s`, `s̄ = (õ, a_{t−H:t−1})` or
     /// `(s̄, δ/T)`, of the current or next decisions.
-    fn input_rows(&self, input: Input, b: &Batch, next: bool, out: &mut Vec<f32>) {
+    fn input_rows(&self, input: Input, b: &Batch, next: bool, r: Range<usize>, out: &mut Vec<f32>) {
         let (seen, state, hist, delay) = if next {
             (&b.next_seen, &b.next_state, &b.next_history, &b.next_delay)
         } else {
             (&b.seen, &b.state, &b.history, &b.delay)
         };
-        let (obs, act) = (self.dims.obs as usize, self.dims.action as usize);
-        let h = self.dims.history as usize * act;
-        let scale = self.delay_scale();
-        let (mid, half) = (self.actor_net.mid(), self.actor_net.half());
+        let (obs, act, h) = (self.obs, self.a_dim, self.hist);
         out.clear();
-        for r in 0..b.size {
+        for r in r {
             match input {
                 Input::State => out.extend_from_slice(&state[r * obs..(r + 1) * obs]),
                 Input::Seen => out.extend_from_slice(&seen[r * obs..(r + 1) * obs]),
@@ -149,10 +218,10 @@ impl Agent {
                         hist[r * h..(r + 1) * h]
                             .iter()
                             .enumerate()
-                            .map(|(i, v)| (v - mid[i % act]) / half[i % act]),
+                            .map(|(i, v)| (v - self.mid[i % act]) / self.half[i % act]),
                     );
                     if input == Input::AugmentedDelay {
-                        out.push(delay[r] / scale);
+                        out.push(delay[r] / self.scale);
                     }
                 }
                 Input::Window | Input::SeenWindow => {
@@ -162,38 +231,10 @@ impl Agent {
         }
     }
 
-    /// The actor's forward pass on `w.x` rows: head output into `w.policy.out`, the
-    /// reconstruction (auxiliary methods) into `w.policy.recon`.
-    fn actor_forward<T: FastElem>(&self, w: &mut Work<T>, set: &ParamSet, rows: usize) {
-        let nets = w.nets.as_ref().expect("invariant: built with its nets");
-        let p = params::<T>(nets.policy.blas(), set);
-        nets.policy.forward(p, rows, &mut w.policy, &w.x);
-    }
-
-    /// Every critic's Q on `w.cx` rows into `w.q` (`[rows, K]`).
-    fn critic_forward<T: FastElem>(&self, w: &mut Work<T>, set: &ParamSet, rows: usize) {
-        let blas = w.blas.expect("invariant: built with MKL");
-        let nets = w.nets.as_ref().expect("invariant: built with its nets");
-        T::cast(&w.cx, w.critic.input(w.cx.len(), T::default()));
-        nets.critic
-            .forward(params::<T>(blas, set), rows, &mut w.critic, &mut w.q);
-    }
-
-    /// `w.cx = [features | action]` rows.
-    fn critic_rows(&self, features: &[f32], action: &[f32], rows: usize, out: &mut Vec<f32>) {
-        let f = features.len() / rows.max(1);
-        let a = self.dims.action as usize;
-        out.clear();
-        for r in 0..rows {
-            out.extend_from_slice(&features[r * f..(r + 1) * f]);
-            out.extend_from_slice(&action[r * a..(r + 1) * a]);
-        }
-    }
-
     /// SAC's squashed Gaussian on `w.policy.out` with noise `w.eps`: actions into `w.a`,
     /// log-probabilities into `w.logp`.
     fn squash<T>(&self, w: &mut Work<T>, rows: usize) {
-        let a = self.dims.action as usize;
+        let a = self.a_dim;
         w.a.resize(rows * a, 0.0);
         w.logp.resize(rows, 0.0);
         for r in 0..rows {
@@ -210,152 +251,141 @@ impl Agent {
         }
     }
 
-    /// One update on the fast path (see the module docs).
-    pub(super) fn update_fast<T: FastElem>(&mut self, w: &mut Work<T>, b: &Batch, actor_due: bool) {
-        let rows = b.size;
-        let n = rows as f32;
-        let a_dim = self.dims.action as usize;
-        let sac = self.cfg.algo == Algo::Sac;
-        let members = self.critic_net.q.members() as usize;
-        let alpha = if sac {
-            self.alpha.master_slice()[0].exp()
-        } else {
-            0.0
-        };
-        let gamma = self.cfg.gamma as f32;
-        let critic_in = self.cfg.method.critic_input();
-        let actor_in = self.cfg.method.actor_input();
-        let mut feats = std::mem::take(&mut w.feats);
+    /// Every critic's Q on `w.cx` rows into `w.q` (`[rows, K]`).
+    fn critic_forward<T: FastElem>(&self, w: &mut Work<T>, p: RawParams<'_, T>, rows: usize) {
+        T::cast(&w.cx, w.critic.input(w.cx.len(), T::default()));
+        self.nets.critic.forward(p, rows, &mut w.critic, &mut w.q);
+    }
 
-        // Target: y = r + γ (1 − terminated) · (min_k Q'_k(s', a') − α log π(a'|s̄')).
-        self.input_rows(actor_in, b, true, &mut w.x);
-        let mut eps = std::mem::take(&mut w.eps);
-        match self.cfg.algo {
+    /// The critics' part of an update on rows `r`: the target
+    /// `y = r + γ (1 − terminated) · (min_k Q'_k(s', a') − α log π(a'|s̄'))`, then the
+    /// gradient of `Σ_k mean_b (Q_k(s, a) − y)²` into `w.critic_grad`.
+    fn critic_part<T: FastElem>(
+        &self,
+        w: &mut Work<T>,
+        b: &Batch,
+        r: Range<usize>,
+        p: &Params<'_, T>,
+        eps_next: &[f32],
+    ) {
+        let rows = r.len();
+        let n = self.n as f32;
+        let (a_dim, members) = (self.a_dim, self.members);
+        let mut feats = std::mem::take(&mut w.feats);
+        self.input_rows(self.actor_in, b, true, r.clone(), &mut w.x);
+        w.eps.clear();
+        w.eps
+            .extend_from_slice(eps_next.get(r.start * a_dim..r.end * a_dim).unwrap_or(&[]));
+        match self.algo {
             Algo::Sac => {
-                self.actor_forward(w, &self.actor, rows);
-                self.normals(rows * a_dim, &mut eps);
-                w.eps = eps;
+                self.nets.policy.forward(p.actor, rows, &mut w.policy, &w.x);
                 self.squash(w, rows);
             }
             Algo::Td3 | Algo::Ddpg => {
-                let target = self
+                let target = p
                     .actor_target
-                    .as_ref()
                     .expect("invariant: TD3/DDPG have a target actor");
-                self.actor_forward(w, target, rows);
+                self.nets.policy.forward(target, rows, &mut w.policy, &w.x);
                 w.a.clear();
                 w.a.extend(w.policy.out.iter().map(|v| v.tanh()));
-                if self.cfg.algo == Algo::Td3 {
-                    self.normals(rows * a_dim, &mut eps);
-                    let (sigma, clip) = (self.cfg.target_noise as f32, self.cfg.noise_clip as f32);
-                    for (a, e) in w.a.iter_mut().zip(&eps) {
+                if self.algo == Algo::Td3 {
+                    let (sigma, clip) = (self.target_noise, self.noise_clip);
+                    for (a, e) in w.a.iter_mut().zip(&w.eps) {
                         *a = (*a + (e * sigma).clamp(-clip, clip)).clamp(-1.0, 1.0);
                     }
                 }
-                w.eps = eps;
             }
         }
-        self.input_rows(critic_in, b, true, &mut feats);
-        let (a2, mut cx) = (std::mem::take(&mut w.a), std::mem::take(&mut w.cx));
-        self.critic_rows(&feats, &a2, rows, &mut cx);
-        w.a = a2;
-        w.cx = cx;
-        self.critic_forward(w, &self.critic_target, rows);
+        self.input_rows(self.critic_in, b, true, r.clone(), &mut feats);
+        critic_rows(&feats, &w.a, rows, &mut w.cx);
+        self.critic_forward(w, p.critic_target, rows);
         w.y.resize(rows, 0.0);
-        for r in 0..rows {
-            let q = &w.q[r * members..(r + 1) * members];
-            let q_next = if self.cfg.algo == Algo::Ddpg {
+        for i in 0..rows {
+            let q = &w.q[i * members..(i + 1) * members];
+            let q_next = if self.algo == Algo::Ddpg {
                 q[0]
             } else {
                 q.iter().copied().fold(f32::INFINITY, f32::min)
             };
-            let next = if sac {
-                q_next - w.logp[r] * alpha
+            let next = if self.sac() {
+                q_next - w.logp[i] * self.alpha
             } else {
                 q_next
             };
-            w.y[r] = b.reward[r] + ((1.0 - b.terminated[r]) * next) * gamma;
+            let row = r.start + i;
+            w.y[i] = b.reward[row] + ((1.0 - b.terminated[row]) * next) * self.gamma;
         }
-        self.mark("target (actor + target critics, forward)");
 
-        // Critics: Σ_k mean_b (Q_k(s, a) − y)².
-        self.input_rows(critic_in, b, false, &mut feats);
-        let mut action = std::mem::take(&mut w.a);
-        let (mid, half) = (self.actor_net.mid(), self.actor_net.half());
-        action.clear();
-        action.extend(
-            b.action
+        self.input_rows(self.critic_in, b, false, r.clone(), &mut feats);
+        w.a.clear();
+        w.a.extend(
+            b.action[r.start * a_dim..r.end * a_dim]
                 .iter()
                 .enumerate()
-                .map(|(i, v)| (v - mid[i % a_dim]) / half[i % a_dim]),
+                .map(|(i, v)| (v - self.mid[i % a_dim]) / self.half[i % a_dim]),
         );
-        let mut cx = std::mem::take(&mut w.cx);
-        self.critic_rows(&feats, &action, rows, &mut cx);
-        w.cx = cx;
-        w.a = action;
-        self.critic_forward(w, &self.critic, rows);
+        critic_rows(&feats, &w.a, rows, &mut w.cx);
+        self.critic_forward(w, p.critic, rows);
         w.dq.resize(rows * members, 0.0);
         let (mut loss, mut q0) = (0.0f64, 0.0f64);
-        for r in 0..rows {
+        for i in 0..rows {
             for k in 0..members {
-                let d = w.q[r * members + k] - w.y[r];
+                let d = w.q[i * members + k] - w.y[i];
                 loss += f64::from(d * d);
-                w.dq[r * members + k] = d * (2.0 / n);
+                w.dq[i * members + k] = d * (2.0 / n);
             }
-            q0 += f64::from(w.q[r * members]);
+            q0 += f64::from(w.q[i * members]);
         }
-        self.last.critic = Some(Scalar::Host(loss / rows as f64));
-        self.last.q = Some(Scalar::Host(q0 / rows as f64));
-        self.mark("critics forward");
-        {
-            let blas = w.blas.expect("invariant: built with MKL");
-            let nets = w.nets.as_ref().expect("invariant: built with its nets");
-            w.critic_grad.resize(self.critic.numel(), 0.0);
-            nets.critic.backward(
-                params::<T>(blas, &self.critic),
-                rows,
-                &mut w.critic,
-                &w.dq,
-                Some(&mut w.critic_grad),
-                None,
-            );
-        }
-        self.mark("critics backward");
-        self.critic_opt.step_flat(&mut self.critic, &w.critic_grad);
-        self.mark("critics Adam");
+        w.sums.critic = loss;
+        w.sums.q0 = q0;
+        w.critic_grad.resize(p.critic_numel, 0.0);
+        self.nets.critic.backward(
+            p.critic,
+            rows,
+            &mut w.critic,
+            &w.dq,
+            Some(&mut w.critic_grad),
+            None,
+        );
+        w.feats = feats;
+    }
 
-        if !actor_due {
-            w.feats = feats;
-            return;
-        }
-        // Actor: mean(α log π(a|s̄) − min_k Q_k(s, a)) (SAC) or −mean Q_0(s, μ(s̄)),
-        // plus the auxiliary loss.
-        self.input_rows(actor_in, b, false, &mut w.x);
-        self.actor_forward(w, &self.actor, rows);
+    /// The actor's part of an update on rows `r` (the critics already stepped):
+    /// the gradient of `mean(α log π(a|s̄) − min_k Q_k(s, a))` (SAC) or
+    /// `−mean Q_0(s, μ(s̄))`, plus the auxiliary loss, into `w.actor_grad`.
+    fn actor_part<T: FastElem>(
+        &self,
+        w: &mut Work<T>,
+        b: &Batch,
+        r: Range<usize>,
+        p: &Params<'_, T>,
+        eps_cur: &[f32],
+    ) {
+        let rows = r.len();
+        let n = self.n as f32;
+        let (a_dim, members, sac) = (self.a_dim, self.members, self.sac());
+        self.input_rows(self.actor_in, b, false, r.clone(), &mut w.x);
+        self.nets.policy.forward(p.actor, rows, &mut w.policy, &w.x);
         if sac {
-            let mut eps = std::mem::take(&mut w.eps);
-            self.normals(rows * a_dim, &mut eps);
-            w.eps = eps;
+            w.eps.clear();
+            w.eps
+                .extend_from_slice(&eps_cur[r.start * a_dim..r.end * a_dim]);
             self.squash(w, rows);
         } else {
             w.a.clear();
             w.a.extend(w.policy.out.iter().map(|v| v.tanh()));
         }
         // `feats` still holds the current decisions' critic features.
-        let (a_new, mut cx) = (std::mem::take(&mut w.a), std::mem::take(&mut w.cx));
-        self.critic_rows(&feats, &a_new, rows, &mut cx);
-        w.a = a_new;
-        w.cx = cx;
-        w.feats = feats;
-        self.critic_forward(w, &self.critic, rows);
+        critic_rows(&w.feats, &w.a, rows, &mut w.cx);
+        self.critic_forward(w, p.critic, rows);
         let mut actor_loss = 0.0f64;
-        for r in 0..rows {
-            let q = &w.q[r * members..(r + 1) * members];
-            let dq = &mut w.dq[r * members..(r + 1) * members];
+        for i in 0..rows {
+            let q = &w.q[i * members..(i + 1) * members];
+            let dq = &mut w.dq[i * members..(i + 1) * members];
             dq.fill(0.0);
             if sac {
                 let q_min = q.iter().copied().fold(f32::INFINITY, f32::min);
-                actor_loss += f64::from(w.logp[r] * alpha - q_min);
+                actor_loss += f64::from(w.logp[i] * self.alpha - q_min);
                 // amin's backward: shared evenly among the members at the minimum.
                 let ties = q.iter().filter(|v| **v == q_min).count() as f32;
                 for k in 0..members {
@@ -368,91 +398,73 @@ impl Agent {
                 dq[0] = -1.0 / n;
             }
         }
-        {
-            let blas = w.blas.expect("invariant: built with MKL");
-            let nets = w.nets.as_ref().expect("invariant: built with its nets");
-            nets.critic.backward(
-                params::<T>(blas, &self.critic),
-                rows,
-                &mut w.critic,
-                &w.dq,
-                None,
-                Some(&mut w.dx),
-            );
-        }
-        let width = w.dx.len() / rows;
+        self.nets
+            .critic
+            .backward(p.critic, rows, &mut w.critic, &w.dq, None, Some(&mut w.dx));
+        let width = w.dx.len() / rows.max(1);
         let features = width - a_dim;
         w.d_out.clear();
         w.d_out.resize(w.policy.out.len(), 0.0);
-        let dlogp = alpha / n;
-        for r in 0..rows {
+        let dlogp = self.alpha / n;
+        for i in 0..rows {
             for j in 0..a_dim {
-                let da = w.dx[r * width + features + j];
-                let act = w.a[r * a_dim + j];
+                let da = w.dx[i * width + features + j];
+                let act = w.a[i * a_dim + j];
                 if sac {
-                    let raw = w.policy.out[r * 2 * a_dim + a_dim + j];
+                    let raw = w.policy.out[i * 2 * a_dim + a_dim + j];
                     let ls = raw.clamp(-20.0, 2.0);
-                    let e = w.eps[r * a_dim + j];
+                    let e = w.eps[i * a_dim + j];
                     let da = da + dlogp * 2.0 * act / (-(act * act) + ONE_EPS);
                     let du = da * (1.0 - act * act);
                     let dls = du * ls.exp() * e - dlogp;
-                    w.d_out[r * 2 * a_dim + j] = du;
-                    w.d_out[r * 2 * a_dim + a_dim + j] = if (-20.0..=2.0).contains(&raw) {
+                    w.d_out[i * 2 * a_dim + j] = du;
+                    w.d_out[i * 2 * a_dim + a_dim + j] = if (-20.0..=2.0).contains(&raw) {
                         dls
                     } else {
                         0.0
                     };
                 } else {
-                    w.d_out[r * a_dim + j] = da * (1.0 - act * act);
+                    w.d_out[i * a_dim + j] = da * (1.0 - act * act);
                 }
             }
         }
-        self.last.actor = Some(Scalar::Host(actor_loss / rows as f64));
-        let has_aux = !matches!(self.actor_net.aux(), AuxNet::None);
-        if has_aux {
-            let obs = self.dims.obs as usize;
-            let scale = 2.0 * self.cfg.aux_weight as f32 / (rows * obs) as f32;
+        w.sums.actor = actor_loss;
+        w.sums.aux = 0.0;
+        if self.has_aux {
+            let obs = self.obs;
+            let scale = 2.0 * self.aux_weight / (self.n * obs) as f32;
             let mut aux = 0.0f64;
             w.d_recon.resize(rows * obs, 0.0);
+            let state = &b.state[r.start * obs..r.end * obs];
             for i in 0..rows * obs {
-                let d = w.policy.recon[i] - b.state[i];
+                let d = w.policy.recon[i] - state[i];
                 aux += f64::from(d * d);
                 w.d_recon[i] = d * scale;
             }
-            self.last.aux = Some(Scalar::Host(aux / (rows * obs) as f64));
+            w.sums.aux = aux;
+        }
+        w.sums.logp = if sac {
+            w.logp.iter().map(|v| f64::from(*v)).sum::<f64>()
         } else {
-            self.last.aux = None;
-        }
-        self.mark("actor forward (actor + critics)");
-        self.actor_backward(w, rows);
-        self.mark("actor backward");
-        self.actor_opt.step_flat(&mut self.actor, &w.actor_grad);
-        self.mark("actor Adam");
-        if sac {
-            let mean_logp = w.logp.iter().map(|v| f64::from(*v)).sum::<f64>() / rows as f64;
-            let g = -(mean_logp + self.target_entropy) as f32;
-            self.alpha_opt.step_flat(&mut self.alpha, &[g]);
-            self.mark("alpha");
-        }
+            0.0
+        };
+        self.actor_backward(w, rows, p);
     }
 
     /// The actor's backward pass from `w.d_out` (and `w.d_recon`) into `w.actor_grad`.
-    fn actor_backward<T: FastElem>(&self, w: &mut Work<T>, rows: usize) {
-        let blas = w.blas.expect("invariant: built with MKL");
-        let nets = w.nets.as_ref().expect("invariant: built with its nets");
-        let p = params::<T>(blas, &self.actor);
-        w.actor_grad.resize(self.actor.numel(), 0.0);
-        let through = (nets.policy.predictor().is_some() || nets.policy.encoder().is_some())
-            && !self.actor_net.detached();
-        nets.policy.head().backward(
-            p,
+    fn actor_backward<T: FastElem>(&self, w: &mut Work<T>, rows: usize, p: &Params<'_, T>) {
+        let policy = &self.nets.policy;
+        w.actor_grad.resize(p.actor_numel, 0.0);
+        let through = self.through;
+        policy.head().backward(
+            p.actor,
             rows,
             &mut w.policy.head,
             &w.d_out,
             Some(&mut w.actor_grad),
             through.then_some(&mut w.d_head_in),
         );
-        match (nets.policy.predictor(), nets.policy.encoder()) {
+        match (policy.predictor(), policy.encoder()) {
             (Some(f), _) => {
                 if through {
                     for (d, h) in w.d_recon.iter_mut().zip(&w.d_head_in) {
@@ -460,7 +472,7 @@ impl Agent {
                     }
                 }
                 f.backward(
-                    p,
+                    p.actor,
                     rows,
                     &mut w.policy.aux,
                     &w.d_recon,
@@ -471,7 +483,7 @@ impl Agent {
             (_, Some((enc, dec))) => {
                 let mut dz = std::mem::take(&mut w.dx);
                 dec.backward(
-                    p,
+                    p.actor,
                     rows,
                     &mut w.policy.dec,
                     &w.d_recon,
@@ -489,7 +501,7 @@ impl Agent {
                     }
                 }
                 enc.backward(
-                    p,
+                    p.actor,
                     rows,
                     &mut w.policy.aux,
                     &dz,
@@ -499,6 +511,232 @@ impl Agent {
                 w.dx = dz;
             }
             _ => {}
+        }
+    }
+}
+
+/// The weights one part of an update reads.
+struct Params<'a, T> {
+    actor: RawParams<'a, T>,
+    actor_target: Option<RawParams<'a, T>>,
+    critic: RawParams<'a, T>,
+    critic_target: RawParams<'a, T>,
+    actor_numel: usize,
+    critic_numel: usize,
+}
+
+/// `out = [features | action]` rows.
+fn critic_rows(features: &[f32], action: &[f32], rows: usize, out: &mut Vec<f32>) {
+    let f = features.len() / rows.max(1);
+    let a = action.len() / rows.max(1);
+    out.clear();
+    for r in 0..rows {
+        out.extend_from_slice(&features[r * f..(r + 1) * f]);
+        out.extend_from_slice(&action[r * a..(r + 1) * a]);
+    }
+}
+
+/// Runs `f(part, rows)` on every thread of `pool` that has rows of the `n`.
+fn on_parts<T: Send>(
+    pool: &Pool,
+    works: &[Mutex<Work<T>>],
+    n: usize,
+    f: impl Fn(&mut Work<T>, Range<usize>) + Sync,
+) {
+    let threads = pool.threads().min(n.max(1));
+    pool.run(|t| {
+        if t < threads {
+            let mut w = works[t].lock().expect("invariant: never poisoned");
+            f(&mut w, part(n, threads, t, 1));
+        }
+    });
+}
+
+/// `pick(work)` summed over the parts that ran, in thread order (the one part's own
+/// value when one ran).
+fn total<T>(works: &[Mutex<Work<T>>], parts: usize, pick: impl Fn(&Sums) -> f64) -> f64 {
+    let mut it = works[..parts]
+        .iter()
+        .map(|w| pick(&w.lock().expect("invariant: never poisoned").sums));
+    let first = it.next().unwrap_or(0.0);
+    it.fold(first, |acc, v| acc + v)
+}
+
+/// The gradient of the whole batch: the one part's own (one thread), else the parts'
+/// summed in thread order into `out`, split over the threads.
+fn summed<'g, T: Send>(
+    pool: &Pool,
+    works: &'g mut [Mutex<Work<T>>],
+    parts: usize,
+    grad: impl Fn(&Work<T>) -> &[f32] + Sync,
+    out: &'g mut Vec<f32>,
+) -> &'g [f32] {
+    if parts == 1 {
+        return grad(works[0].get_mut().expect("invariant: never poisoned"));
+    }
+    let held: Vec<std::sync::MutexGuard<'_, Work<T>>> = works[..parts]
+        .iter()
+        .map(|w| w.lock().expect("invariant: never poisoned"))
+        .collect();
+    let grads: Vec<&[f32]> = held.iter().map(|w| grad(w)).collect();
+    let numel = grads[0].len();
+    out.resize(numel, 0.0);
+    let threads = pool.threads();
+    let mut chunks: Vec<Mutex<&mut [f32]>> = Vec::with_capacity(threads);
+    let mut rest: &mut [f32] = out;
+    for t in 0..threads {
+        let (c, r) = std::mem::take(&mut rest).split_at_mut(part(numel, threads, t, 64).len());
+        chunks.push(Mutex::new(c));
+        rest = r;
+    }
+    pool.run(|t| {
+        let range = part(numel, threads, t, 64);
+        let mut chunk = chunks[t].lock().expect("invariant: never poisoned");
+        chunk.copy_from_slice(&grads[0][range.clone()]);
+        for g in &grads[1..] {
+            for (o, v) in chunk.iter_mut().zip(&g[range.clone()]) {
+                *o += v;
+            }
+        }
+    });
+    drop(chunks);
+    drop(held);
+    out
+}
+
+impl Agent {
+    /// The fast path when it applies: the CPU, MKL's products present, MLP networks
+    /// over flat inputs, and (under bf16) every layer with a bf16 copy.
+    pub(super) fn fast_path(&self) -> Option<FastPath> {
+        let blas = Blas::get()?;
+        if self.cfg.device != tch::Device::Cpu || self.critic_net.trunks.len() != 1 {
+            return None;
+        }
+        let nets = Nets {
+            policy: self.actor_net.raw(&self.actor)?,
+            critic: self.critic_net.q.raw(&self.critic),
+        };
+        let threads = self.cfg.threads.max(1);
+        let (mid, half) = (self.actor_net.mid(), self.actor_net.half());
+        match self.cfg.precision {
+            Precision::F32 => Some(FastPath::F32(Box::new(Fast::new(
+                nets, blas, threads, mid, half,
+            )))),
+            Precision::Bf16 if self.actor.all_low() && self.critic.all_low() => Some(
+                FastPath::Bf16(Box::new(Fast::new(nets, blas, threads, mid, half))),
+            ),
+            Precision::Bf16 => None,
+        }
+    }
+
+    fn normals(&self, n: usize, out: &mut Vec<f32>) {
+        let mut rng = self.rng.borrow_mut();
+        out.clear();
+        out.extend((0..n).map(|_| rng.sample::<f32, _>(StandardNormal)));
+    }
+
+    /// One update on the fast path (see the module docs).
+    pub(super) fn update_fast<T: FastElem>(&mut self, f: &mut Fast<T>, b: &Batch, actor_due: bool) {
+        let n = b.size;
+        let a_dim = self.dims.action as usize;
+        let sac = self.cfg.algo == Algo::Sac;
+        let parts = f.pool.threads().min(n.max(1));
+        // The noise, drawn as one thread draws it: the target's, then the actor's.
+        if sac || self.cfg.algo == Algo::Td3 {
+            self.normals(n * a_dim, &mut f.eps_next);
+        }
+        if sac && actor_due {
+            self.normals(n * a_dim, &mut f.eps_cur);
+        }
+        let alpha = if sac {
+            self.alpha.master_slice()[0].exp()
+        } else {
+            0.0
+        };
+        let through = (f.nets.policy.predictor().is_some() || f.nets.policy.encoder().is_some())
+            && !self.actor_net.detached();
+        let ctx = Ctx {
+            n,
+            obs: self.dims.obs as usize,
+            a_dim,
+            hist: self.dims.history as usize * a_dim,
+            scale: self.delay_scale(),
+            mid: &f.mid,
+            half: &f.half,
+            algo: self.cfg.algo,
+            members: self.critic_net.q.members() as usize,
+            alpha,
+            gamma: self.cfg.gamma as f32,
+            critic_in: self.cfg.method.critic_input(),
+            actor_in: self.cfg.method.actor_input(),
+            target_noise: self.cfg.target_noise as f32,
+            noise_clip: self.cfg.noise_clip as f32,
+            aux_weight: self.cfg.aux_weight as f32,
+            has_aux: !matches!(self.actor_net.aux(), AuxNet::None),
+            through,
+            nets: &f.nets,
+        };
+        let p = Params {
+            actor: params::<T>(f.blas, &self.actor),
+            actor_target: self.actor_target.as_ref().map(|s| params::<T>(f.blas, s)),
+            critic: params::<T>(f.blas, &self.critic),
+            critic_target: params::<T>(f.blas, &self.critic_target),
+            actor_numel: self.actor.numel(),
+            critic_numel: self.critic.numel(),
+        };
+        let eps_next = &f.eps_next;
+        on_parts(&f.pool, &f.works, n, |w, r| {
+            ctx.critic_part(w, b, r, &p, eps_next);
+        });
+        drop(p);
+        let (loss, q0) = (
+            total(&f.works, parts, |s| s.critic),
+            total(&f.works, parts, |s| s.q0),
+        );
+        self.last.critic = Some(Scalar::Host(loss / n as f64));
+        self.last.q = Some(Scalar::Host(q0 / n as f64));
+        self.mark("critics: target, forward, backward");
+        let grad = summed(
+            &f.pool,
+            &mut f.works,
+            parts,
+            |w| &w.critic_grad,
+            &mut f.grad,
+        );
+        self.critic_opt
+            .step_flat_par(&mut self.critic, grad, &f.pool);
+        self.mark("critics: gradient sum, Adam");
+        if !actor_due {
+            return;
+        }
+
+        let p = Params {
+            actor: params::<T>(f.blas, &self.actor),
+            actor_target: None,
+            critic: params::<T>(f.blas, &self.critic),
+            critic_target: params::<T>(f.blas, &self.critic_target),
+            actor_numel: self.actor.numel(),
+            critic_numel: self.critic.numel(),
+        };
+        let eps_cur = &f.eps_cur;
+        on_parts(&f.pool, &f.works, n, |w, r| {
+            ctx.actor_part(w, b, r, &p, eps_cur);
+        });
+        drop(p);
+        let has_aux = ctx.has_aux;
+        let obs = ctx.obs;
+        self.last.actor = Some(Scalar::Host(total(&f.works, parts, |s| s.actor) / n as f64));
+        self.last.aux =
+            has_aux.then(|| Scalar::Host(total(&f.works, parts, |s| s.aux) / (n * obs) as f64));
+        let mean_logp = total(&f.works, parts, |s| s.logp) / n as f64;
+        self.mark("actor: forward, critics, backward");
+        let grad = summed(&f.pool, &mut f.works, parts, |w| &w.actor_grad, &mut f.grad);
+        self.actor_opt.step_flat_par(&mut self.actor, grad, &f.pool);
+        self.mark("actor: gradient sum, Adam");
+        if sac {
+            let g = -(mean_logp + self.target_entropy) as f32;
+            self.alpha_opt.step_flat(&mut self.alpha, &[g]);
+            self.mark("alpha");
         }
     }
 }
