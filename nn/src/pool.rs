@@ -131,7 +131,7 @@ impl Pool {
         let mut spins = 0u32;
         while s.pending.load(Ordering::Acquire) > 0 {
             spins = spins.wrapping_add(1);
-            if spins % 64 == 0 && started.elapsed() >= SPIN {
+            if spins.is_multiple_of(64) && started.elapsed() >= SPIN {
                 let mut guard = s.lock.lock().expect("invariant: never poisoned");
                 s.caller_parked.store(true, Ordering::SeqCst);
                 while s.pending.load(Ordering::SeqCst) > 0 {
@@ -164,7 +164,7 @@ fn worker(s: &Shared, t: usize) {
                 break g;
             }
             spins = spins.wrapping_add(1);
-            if spins % 64 == 0 && started.elapsed() >= SPIN {
+            if spins.is_multiple_of(64) && started.elapsed() >= SPIN {
                 let mut guard = s.lock.lock().expect("invariant: never poisoned");
                 s.parked.fetch_add(1, Ordering::SeqCst);
                 while s.generation.load(Ordering::SeqCst) == seen

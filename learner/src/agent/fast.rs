@@ -436,10 +436,10 @@ impl Ctx<'_> {
             let mut aux = 0.0f64;
             w.d_recon.resize(rows * obs, 0.0);
             let state = &b.state[r.start * obs..r.end * obs];
-            for i in 0..rows * obs {
-                let d = w.policy.recon[i] - state[i];
+            for ((dr, r), s) in w.d_recon.iter_mut().zip(&w.policy.recon).zip(state) {
+                let d = r - s;
                 aux += f64::from(d * d);
-                w.d_recon[i] = d * scale;
+                *dr = d * scale;
             }
             w.sums.aux = aux;
         }
@@ -688,7 +688,6 @@ impl Agent {
         on_parts(&f.pool, &f.works, n, |w, r| {
             ctx.critic_part(w, b, r, &p, eps_next);
         });
-        drop(p);
         let (loss, q0) = (
             total(&f.works, parts, |s| s.critic),
             total(&f.works, parts, |s| s.q0),
@@ -722,7 +721,6 @@ impl Agent {
         on_parts(&f.pool, &f.works, n, |w, r| {
             ctx.actor_part(w, b, r, &p, eps_cur);
         });
-        drop(p);
         let has_aux = ctx.has_aux;
         let obs = ctx.obs;
         self.last.actor = Some(Scalar::Host(total(&f.works, parts, |s| s.actor) / n as f64));
