@@ -1136,6 +1136,23 @@ mod tests {
             .filter(|m| m.sequence_model().is_none())
     }
 
+    /// A batch scaled down so that no squashed action saturates (see
+    /// `the_fast_path_computes_what_autograd_computes`).
+    fn quiet_batch(n: usize) -> Batch {
+        let mut b = batch(n, dims());
+        for v in [
+            &mut b.state,
+            &mut b.next_state,
+            &mut b.seen,
+            &mut b.next_seen,
+            &mut b.history,
+            &mut b.next_history,
+        ] {
+            v.iter_mut().for_each(|x| *x *= 0.3);
+        }
+        b
+    }
+
     /// The flat master weights' bits.
     fn bits(set: &ParamSet) -> Vec<u32> {
         set.master_slice().iter().map(|v| v.to_bits()).collect()
@@ -1194,22 +1211,12 @@ mod tests {
 
     #[test]
     fn more_threads_change_only_the_rounding() {
-        // 1 thread against 2 and 4 (batch 256, uneven for 3): the split changes the
-        // order of the sums over rows, nothing else. Measured after 20 updates
-        // (f32): losses within a relative 1e-6, weights within 1e-7 (a few ulps) —
-        // the tolerances asserted are ten times that; bf16 rounds the products' inputs,
-        // so a different sum can flip a bf16 rounding: 100 times.
-        let mut b = batch(256, dims());
-        for v in [
-            &mut b.state,
-            &mut b.next_state,
-            &mut b.seen,
-            &mut b.next_seen,
-            &mut b.history,
-            &mut b.next_history,
-        ] {
-            v.iter_mut().for_each(|x| *x *= 0.3);
-        }
+        // 1 thread against 2, 3 (uneven parts) and 4, batch 256: the split changes the
+        // order of the sums over rows, nothing else. Measured after 20 updates: weights
+        // within 1.2e-7 (f32) and 5.4e-7 (bf16, where a different sum can flip a bf16
+        // rounding of a product's input) of one thread's; asserted: 1e-6 and 1e-4, and
+        // losses within a relative 1e-5 and 1e-3.
+        let b = quiet_batch(256);
         for method in [Method::AugmentedMlp, Method::Prediction, Method::Encoding] {
             for precision in [Precision::F32, Precision::Bf16] {
                 let c = |threads| AgentConfig {
@@ -1271,17 +1278,7 @@ mod tests {
         // scaled down so no squashed action saturates: at |u| ≳ 8, 1 − tanh²(u) is
         // below f32's resolution and log(1 − a² + 1e-6) amplifies a 1-ulp difference
         // in tanh into 0.1 of log-probability.
-        let mut b = batch(32, dims());
-        for v in [
-            &mut b.state,
-            &mut b.next_state,
-            &mut b.seen,
-            &mut b.next_seen,
-            &mut b.history,
-            &mut b.next_history,
-        ] {
-            v.iter_mut().for_each(|x| *x *= 0.3);
-        }
+        let b = quiet_batch(32);
         for (method, algo, activation) in fast_methods().flat_map(|m| {
             [Algo::Sac, Algo::Td3, Algo::Ddpg]
                 .into_iter()

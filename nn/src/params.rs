@@ -701,9 +701,8 @@ impl Adam {
         }
     }
 
-    /// One step from a flat f32 gradient laid out like the set (CPU sets; every
-    /// parameter's gradient written), refreshing the bf16 copy in the same pass.
-    pub fn step_flat(&mut self, set: &mut ParamSet, grad: &[f32]) {
+    /// Counts a step from a flat gradient of `set` (checked) and gives its scalars.
+    fn begin_flat(&mut self, set: &ParamSet, grad: &[f32]) -> kernels::AdamStep {
         assert!(
             !set.tensor_ops && grad.len() == set.numel(),
             "invariant: a CPU set and its gradient"
@@ -711,7 +710,13 @@ impl Adam {
         self.step += 1;
         let bc1 = 1.0 - self.beta1.powi(self.step as i32);
         let bc2 = 1.0 - self.beta2.powi(self.step as i32);
-        let k = self.kernel_step(bc1, bc2);
+        self.kernel_step(bc1, bc2)
+    }
+
+    /// One step from a flat f32 gradient laid out like the set (CPU sets; every
+    /// parameter's gradient written), refreshing the bf16 copy in the same pass.
+    pub fn step_flat(&mut self, set: &mut ParamSet, grad: &[f32]) {
+        let k = self.begin_flat(set, grad);
         let low = set.low_numel;
         let (p, m, v, shadow) = cpu_slices(&mut self.m, &mut self.v, set);
         let (p, p_rest) = p.split_at_mut(low);
@@ -728,14 +733,7 @@ impl Adam {
         if pool.threads() == 1 {
             return self.step_flat(set, grad);
         }
-        assert!(
-            !set.tensor_ops && grad.len() == set.numel(),
-            "invariant: a CPU set and its gradient"
-        );
-        self.step += 1;
-        let bc1 = 1.0 - self.beta1.powi(self.step as i32);
-        let bc2 = 1.0 - self.beta2.powi(self.step as i32);
-        let k = self.kernel_step(bc1, bc2);
+        let k = self.begin_flat(set, grad);
         let low = set.low_numel;
         let n = set.numel();
         let (p, m, v, shadow) = cpu_slices(&mut self.m, &mut self.v, set);
