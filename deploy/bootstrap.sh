@@ -48,11 +48,12 @@ log() { echo "bootstrap: $*" >&2; }
 
 # The Python package, installed editable (tests always see the sources). Its stubs are
 # generated from proto/ at install time, so it is installed again when the schema or
-# the packaging changes: the stamp holds their hash and the pinned versions.
+# the packaging changes, or the checkout moved (the editable install points at it): the
+# stamp holds their hash, the checkout's path and the pinned versions.
 python_package() {
   local want
   want="$(cat "$root/proto/delayrl/v1/delayrl.proto" "$root/python/pyproject.toml" \
-    "$root/python/setup.py" | sha256sum | cut -c1-16)-pytest$PYTEST_VERSION-setuptools$SETUPTOOLS_VERSION"
+    "$root/python/setup.py" <(echo "$root") | sha256sum | cut -c1-16)-pytest$PYTEST_VERSION-setuptools$SETUPTOOLS_VERSION"
   if [ "$(cat "$deps/.python-package" 2>/dev/null)" = "$want" ] \
      && [ -e "$root/python/delayrl/_proto/delayrl/v1/delayrl_pb2_grpc.py" ]; then
     return 0
