@@ -1130,6 +1130,20 @@ mod tests {
         (a - b).abs() / a.abs().max(b.abs()).max(1e-3)
     }
 
+    /// Every loss of the last update of `a` and `b` within a relative `tol`.
+    fn assert_losses_close(a: &Agent, b: &Agent, tol: f64, what: &str) {
+        let (l1, l2) = (a.losses(), b.losses());
+        for (name, x, y) in [
+            ("critic", l1.critic, l2.critic),
+            ("actor", l1.actor, l2.actor),
+            ("aux", l1.aux, l2.aux),
+            ("q", l1.q, l2.q),
+            ("alpha", l1.alpha, l2.alpha),
+        ] {
+            assert!(rel(x, y) < tol, "{what}: {name} {x} vs {y}");
+        }
+    }
+
     fn fast_methods() -> impl Iterator<Item = Method> {
         Method::ALL
             .into_iter()
@@ -1234,19 +1248,12 @@ mod tests {
                     for step in 0..20 {
                         many.update(&b);
                         base.update(&b);
-                        let (l1, l2) = (base.losses(), many.losses());
-                        for (name, x, y) in [
-                            ("critic", l1.critic, l2.critic),
-                            ("actor", l1.actor, l2.actor),
-                            ("aux", l1.aux, l2.aux),
-                            ("q", l1.q, l2.q),
-                            ("alpha", l1.alpha, l2.alpha),
-                        ] {
-                            assert!(
-                                rel(x, y) < loss_tol,
-                                "{method} {precision} {threads} threads, step {step}: {name} {x} vs {y}"
-                            );
-                        }
+                        assert_losses_close(
+                            &base,
+                            &many,
+                            loss_tol,
+                            &format!("{method} {precision} {threads} threads, step {step}"),
+                        );
                     }
                     for (name, p, q) in [
                         ("actor", &base.actor, &many.actor),
@@ -1307,19 +1314,12 @@ mod tests {
                 for step in 0..6 {
                     fast.update(&b);
                     slow.update(&b);
-                    let (l1, l2) = (fast.losses(), slow.losses());
-                    for (name, x, y) in [
-                        ("critic", l1.critic, l2.critic),
-                        ("actor", l1.actor, l2.actor),
-                        ("aux", l1.aux, l2.aux),
-                        ("q", l1.q, l2.q),
-                        ("alpha", l1.alpha, l2.alpha),
-                    ] {
-                        assert!(
-                            rel(x, y) < loss_tol,
-                            "{method} {algo} {activation:?} step {step}: {name} {x} vs {y}"
-                        );
-                    }
+                    assert_losses_close(
+                        &fast,
+                        &slow,
+                        loss_tol,
+                        &format!("{method} {algo} {activation:?} step {step}"),
+                    );
                 }
                 let da = max_diff(&fast.actor, &slow.actor);
                 let dc = max_diff(&fast.critic, &slow.critic);
