@@ -3,7 +3,9 @@
 # alternating in the same minutes, batch 256 (the paper's MLP setting) and 2048 (its
 # 32 × 64 sequence rows), f32 and bf16; then in-process training, HalfCheetah-v4 fixed
 # delay 4, augmented-mlp, at each thread count (env steps/s after the warm-up).
-#   [SB3_STEPS=N] deploy/experiments/threads.sh [ROUNDS] [TRAIN_STEPS] [THREADS...]
+#   [SB3_STEPS=N] [DIST_STEPS=N] deploy/experiments/threads.sh [ROUNDS] [TRAIN_STEPS] [THREADS...]
+# DIST_STEPS=N also times the distributed `train` (the learner's own process and one
+# local actor process on the same cores) at each thread count, ROUNDS times alternating.
 # Prints one line per measurement; docs/benchmarks.md records them with the machine.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
@@ -31,6 +33,18 @@ if [ "$train" -gt 0 ]; then
       --set agent.precision=f32 --set run.total_steps="$train" --set run.warmup_steps=1000 \
       --set run.eval_every="$train" --set run.eval_episodes=1 \
       --set run.learner_threads="$t" | grep '^trained' | sed "s/^/train threads $t: /"
+  done
+fi
+if [ -n "${DIST_STEPS:-}" ]; then
+  for r in $(seq 1 "$rounds"); do
+    for t in "${threads[@]}"; do
+      dir=runs/threads-dist-$t
+      target/release/delayrl-learner train --actors 1 --no-progress --overwrite --run-dir "$dir" \
+        --set env.id=HalfCheetah-v4 --set env.delay.max=4 --set agent.method=augmented-mlp \
+        --set agent.precision=f32 --set run.total_steps="$DIST_STEPS" --set run.warmup_steps=1000 \
+        --set run.eval_every="$DIST_STEPS" --set run.eval_episodes=1 \
+        --set run.learner_threads="$t" | grep '^trained' | sed "s/^/round $r distributed 1 actor, threads $t: /"
+    done
   done
 fi
 # Against Stable-Baselines3 SAC given the same cores (SB3_STEPS=N; needs .venv-sb3/, see

@@ -201,18 +201,23 @@ pub enum ThreadsChoice {
 impl ThreadsChoice {
     /// The learner's threads: a fixed number as given. On the CPU fast path (`fast`)
     /// they split each update (the agent's own pool); on the autograd path they are
-    /// libtorch's intra-op threads. `"auto"`: one on the fast path and on a GPU (which
-    /// leaves the CPU little to do), else the cores this process may use less one for
-    /// each actor process sharing the host (`local_actors`), at least one.
+    /// libtorch's intra-op threads. `"auto"`: one on a GPU (which leaves the CPU little
+    /// to do); on the fast path every core this process may use, local actor processes
+    /// or not; on the autograd path those cores less one for each actor process sharing
+    /// the host (`local_actors`), at least one.
     ///
-    /// The fast path stays at one thread by default for now: two threads speed an
-    /// in-process update up (`docs/benchmarks.md`), but a two-thread learner beside a
-    /// local actor process on two cores was measured far slower than one thread (its
-    /// threads wait on cores the actor holds); `learner_threads = N` asks for them.
+    /// Why the fast path ignores local actors: they act at the learner's pace (the
+    /// update ratio holds them back), so they take a small share of a core, and a
+    /// worker the OS holds off a core leaves its part of the update to the others
+    /// ([`delayrl_nn::pool`]). Measured on two cores (`docs/benchmarks.md`): a
+    /// distributed `train` with one actor process ran 1.7–1.8× faster with two learner
+    /// threads than with one. libtorch's OpenMP threads wait for each other instead, so
+    /// the autograd path keeps the actors' cores free.
     pub fn resolve(self, device: Device, local_actors: usize, fast: bool) -> i32 {
         match self {
             ThreadsChoice::Fixed(n) => n,
-            ThreadsChoice::Auto if device != Device::Cpu || fast => 1,
+            ThreadsChoice::Auto if device != Device::Cpu => 1,
+            ThreadsChoice::Auto if fast => available_cores().max(1) as i32,
             ThreadsChoice::Auto => available_cores().saturating_sub(local_actors).max(1) as i32,
         }
     }
@@ -296,7 +301,14 @@ mod tests {
             ThreadsChoice::Auto.resolve(Device::Cpu, 1, false) as usize,
             available_cores().saturating_sub(1).max(1)
         );
-        assert_eq!(ThreadsChoice::Auto.resolve(Device::Cpu, 0, true), 1);
+        assert_eq!(
+            ThreadsChoice::Auto.resolve(Device::Cpu, 0, true) as usize,
+            available_cores()
+        );
+        assert_eq!(
+            ThreadsChoice::Auto.resolve(Device::Cpu, 10_000, true) as usize,
+            available_cores()
+        );
         assert_eq!(ThreadsChoice::Auto.resolve(Device::Cuda(0), 0, false), 1);
     }
 }

@@ -37,8 +37,8 @@
 //! so a sweep under way may change it and resume. Runs are
 //! `delayrl-learner train` child processes (`--in-process` unless `--distributed`),
 //! at most `--parallel` at once, each with its share of the cores as
-//! `run.learner_threads` (the cores over `--parallel`, at least 1; 1 for distributed
-//! runs, whose actor processes take cores of their own) unless the grid sets it, its
+//! `run.learner_threads` (the cores over `--parallel`, at least 1) unless the grid
+//! sets it, its
 //! output in `OUT/<name>.log`. The thread count is not part of a run's identity (a run
 //! may resume with another share; records that name the key's old name,
 //! `run.torch_threads`, compare the same). A run whose `metrics.csv` reaches
@@ -511,13 +511,10 @@ pub fn sweep(
     }
     fs::write(&listing, text + "\n").map_err(io(&listing))?;
     let parallel = args.parallel.unwrap_or_else(crate::serve::num_cores).max(1);
-    // Each run's share of the cores (a distributed run's actor processes take cores of
-    // their own: its learner gets one thread), so parallel runs never oversubscribe.
-    let share = if args.distributed {
-        1
-    } else {
-        (crate::hardware::available_cores() / parallel).max(1)
-    };
+    // Each run's share of the cores, so parallel runs never oversubscribe (a
+    // distributed run's actor processes act at its learner's pace and take little of
+    // them: its learner gets the same share, `hardware::ThreadsChoice::resolve`).
+    let share = (crate::hardware::available_cores() / parallel).max(1);
     println!(
         "sweep: {total} runs, {done} finished before, {} to run, {parallel} at a time, into {}",
         todo.len(),

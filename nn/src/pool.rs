@@ -1,13 +1,17 @@
-//! The learner's own worker threads: a persistent pool that runs one closure on every
-//! thread at once (`run(|t| …)`, thread 0 being the caller) and returns when all are
-//! done — a fork–join barrier per call. Between calls a worker spins for a short while
-//! (the next phase of an update comes within microseconds) and then parks, so an idle
-//! learner costs no core. No OpenMP, no allocation per call, no channel: a generation
-//! counter starts a call, a countdown ends it.
+//! The learner's own worker threads: a persistent pool that runs one closure over a
+//! fixed set of parts (`run(|p| …)`, `p` in `0..threads`) and returns when every part
+//! is done — a fork–join barrier per call. A part is *claimed* by whichever thread gets
+//! to it first, the caller included: a worker the OS has not scheduled yet (a core
+//! shared with an actor, a busy machine) does not hold the call up — the caller takes
+//! its part. Between calls a worker spins for a short while (the next phase of an
+//! update comes within microseconds) and then parks, so an idle learner costs no core.
+//! No OpenMP, no allocation per call, no channel: one atomic word carries a call's
+//! generation, its part count and the next part to claim; a countdown ends it.
 //!
-//! The work a closure does is split by the caller (rows of a batch, ranges of a flat
-//! buffer), so what each thread computes — and so every reduction's order — is fixed
-//! by the thread count alone: the same inputs give the same bits, run after run.
+//! The work is split by the caller into parts (rows of a batch, ranges of a flat
+//! buffer) whose results depend on the part alone, never on the thread that ran it, so
+//! every reduction's order — and the bits — are fixed by the part count: the same
+//! inputs give the same bits, run after run, however the OS schedules the threads.
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
@@ -18,23 +22,35 @@ use std::time::{Duration, Instant};
 /// How long an idle worker spins before it parks.
 const SPIN: Duration = Duration::from_micros(100);
 
-/// The closure of one call, its lifetime erased (see [`Pool::run`]).
+/// The most parts one call may have (they are counted in 16 bits of the call's word).
+pub const MAX_PARTS: usize = u16::MAX as usize;
+
+/// The closure of one call, its lifetime erased (see [`Pool::run_parts`]).
 type Job = *const (dyn Fn(usize) + Sync);
 
+/// The call's word: generation (high 32 bits), parts (16), next part to claim (16).
+fn word(generation: u64, parts: usize, next: usize) -> u64 {
+    (generation << 32) | ((parts as u64) << 16) | next as u64
+}
+
+fn generation_of(w: u64) -> u64 {
+    w >> 32
+}
+
 struct Shared {
-    /// Bumped by every call; a worker runs the job of each generation once.
-    generation: AtomicU64,
-    /// The current call's closure (valid while `pending > 0`).
+    /// The current call: see [`word`].
+    call: AtomicU64,
+    /// The current call's closure (valid while a claimed part is not done).
     job: Mutex<Option<SendJob>>,
-    /// Workers still running the current call.
-    pending: AtomicUsize,
-    /// A worker's closure panicked in the current call.
+    /// Parts of the current call not yet done.
+    remaining: AtomicUsize,
+    /// A part's closure panicked in the current call.
     panicked: AtomicBool,
     /// Workers parked (or about to park) on `wake`.
     parked: AtomicUsize,
     lock: Mutex<()>,
     wake: Condvar,
-    /// The caller waits (parked) on `done` for the last worker.
+    /// The caller waits (parked) on `done` for the last part.
     caller_parked: AtomicBool,
     done: Condvar,
     shutdown: AtomicBool,
@@ -46,9 +62,12 @@ struct Shared {
 struct SendJob(Job);
 
 // SAFETY: the closure is `Sync` (shared by reference between the threads), and
-// `Pool::run` does not return (so the closure is not dropped) before every worker has
-// finished with it.
+// `Pool::run_parts` does not return (so the closure is not dropped) before every
+// claimed part has finished with it.
 unsafe impl Send for SendJob {}
+
+/// What each worker thread runs once when it starts (a library's per-thread setting).
+pub type ThreadInit = Arc<dyn Fn() + Send + Sync>;
 
 /// A fixed set of worker threads (see the module docs).
 pub struct Pool {
@@ -68,11 +87,16 @@ impl std::fmt::Debug for Pool {
 impl Pool {
     /// A pool of `threads` (at least 1): the caller and `threads − 1` workers.
     pub fn new(threads: usize) -> Self {
-        let threads = threads.max(1);
+        Self::with_init(threads, Arc::new(|| {}))
+    }
+
+    /// [`Pool::new`], each worker running `init` once before its first part.
+    pub fn with_init(threads: usize, init: ThreadInit) -> Self {
+        let threads = threads.clamp(1, MAX_PARTS);
         let shared = Arc::new(Shared {
-            generation: AtomicU64::new(0),
+            call: AtomicU64::new(0),
             job: Mutex::new(None),
-            pending: AtomicUsize::new(0),
+            remaining: AtomicUsize::new(0),
             panicked: AtomicBool::new(false),
             parked: AtomicUsize::new(0),
             lock: Mutex::new(()),
@@ -84,9 +108,13 @@ impl Pool {
         let workers = (1..threads)
             .map(|t| {
                 let shared = Arc::clone(&shared);
+                let init = Arc::clone(&init);
                 std::thread::Builder::new()
                     .name(format!("learner-{t}"))
-                    .spawn(move || worker(&shared, t))
+                    .spawn(move || {
+                        init();
+                        worker(&shared);
+                    })
                     .expect("invariant: the OS gives the learner its threads")
             })
             .collect();
@@ -102,39 +130,61 @@ impl Pool {
         self.threads
     }
 
-    /// Runs `f(t)` for every thread `t` in `0..threads` at once (`t = 0` on the
-    /// caller) and returns when all have returned. A panic in any of them is raised
-    /// here, after all have stopped.
+    /// Runs `f(p)` for every part `p` in `0..threads` (see [`Pool::run_parts`]).
     pub fn run<F: Fn(usize) + Sync>(&self, f: F) {
-        if self.threads == 1 {
-            f(0);
+        self.run_parts(self.threads, f);
+    }
+
+    /// Runs `f(p)` once for every part `p` in `0..parts` (at most [`MAX_PARTS`]), each
+    /// on whichever thread claims it first, and returns when all are done. A panic in
+    /// any of them is raised here, after all have stopped.
+    pub fn run_parts<F: Fn(usize) + Sync>(&self, parts: usize, f: F) {
+        assert!(
+            parts <= MAX_PARTS,
+            "a pool call has at most {MAX_PARTS} parts"
+        );
+        if parts == 0 {
+            return;
+        }
+        if self.threads == 1 || parts == 1 {
+            for p in 0..parts {
+                f(p);
+            }
             return;
         }
         let s = &*self.shared;
         let job: &(dyn Fn(usize) + Sync) = &f;
         // SAFETY: only the lifetime is erased; the pointer is not used after this call
-        // returns (the countdown below reaches 0 only when every worker is done with it).
+        // returns (`remaining` reaches 0 only when every claimed part is done with it,
+        // and a part is claimed only within its own call's generation).
         let job: Job = unsafe { std::mem::transmute::<&(dyn Fn(usize) + Sync), Job>(job) };
         *s.job
             .lock()
             .expect("invariant: the job slot is never poisoned") = Some(SendJob(job));
-        s.pending.store(self.threads - 1, Ordering::Relaxed);
-        s.generation.fetch_add(1, Ordering::SeqCst);
+        s.remaining.store(parts, Ordering::SeqCst);
+        let generation = (generation_of(s.call.load(Ordering::Relaxed)) + 1) & u64::from(u32::MAX);
+        s.call.store(word(generation, parts, 0), Ordering::SeqCst);
         if s.parked.load(Ordering::SeqCst) > 0 {
             let _guard = s.lock.lock().expect("invariant: never poisoned");
             s.wake.notify_all();
         }
-        let mine = catch_unwind(AssertUnwindSafe(|| f(0)));
-        // Spin a while for the others, then park (a core shared with other work is
-        // given back rather than burnt while the workers wait for it).
+        let mut mine = Ok(());
+        while let Some(p) = claim(s, generation) {
+            if let Err(e) = catch_unwind(AssertUnwindSafe(|| f(p))) {
+                mine = Err(e);
+            }
+            s.remaining.fetch_sub(1, Ordering::AcqRel);
+        }
+        // Every part is claimed: spin a while for those a worker holds, then park (a
+        // core shared with other work is given back rather than burnt).
         let started = Instant::now();
         let mut spins = 0u32;
-        while s.pending.load(Ordering::Acquire) > 0 {
+        while s.remaining.load(Ordering::Acquire) > 0 {
             spins = spins.wrapping_add(1);
             if spins.is_multiple_of(64) && started.elapsed() >= SPIN {
                 let mut guard = s.lock.lock().expect("invariant: never poisoned");
                 s.caller_parked.store(true, Ordering::SeqCst);
-                while s.pending.load(Ordering::SeqCst) > 0 {
+                while s.remaining.load(Ordering::SeqCst) > 0 {
                     guard = s.done.wait(guard).expect("invariant: never poisoned");
                 }
                 s.caller_parked.store(false, Ordering::SeqCst);
@@ -152,14 +202,37 @@ impl Pool {
     }
 }
 
-fn worker(s: &Shared, t: usize) {
+/// The next unclaimed part of call `generation`, claimed; `None` once all are (or the
+/// call is over).
+fn claim(s: &Shared, generation: u64) -> Option<usize> {
+    let mut cur = s.call.load(Ordering::Acquire);
+    loop {
+        if generation_of(cur) != generation {
+            return None;
+        }
+        let parts = ((cur >> 16) & 0xffff) as usize;
+        let next = (cur & 0xffff) as usize;
+        if next >= parts {
+            return None;
+        }
+        match s
+            .call
+            .compare_exchange_weak(cur, cur + 1, Ordering::AcqRel, Ordering::Acquire)
+        {
+            Ok(_) => return Some(next),
+            Err(now) => cur = now,
+        }
+    }
+}
+
+fn worker(s: &Shared) {
     let mut seen = 0u64;
     loop {
         // Spin, then park, until a new generation (or shutdown).
         let started = Instant::now();
         let mut spins = 0u32;
         let generation = loop {
-            let g = s.generation.load(Ordering::Acquire);
+            let g = generation_of(s.call.load(Ordering::Acquire));
             if g != seen || s.shutdown.load(Ordering::Relaxed) {
                 break g;
             }
@@ -167,7 +240,7 @@ fn worker(s: &Shared, t: usize) {
             if spins.is_multiple_of(64) && started.elapsed() >= SPIN {
                 let mut guard = s.lock.lock().expect("invariant: never poisoned");
                 s.parked.fetch_add(1, Ordering::SeqCst);
-                while s.generation.load(Ordering::SeqCst) == seen
+                while generation_of(s.call.load(Ordering::SeqCst)) == seen
                     && !s.shutdown.load(Ordering::SeqCst)
                 {
                     guard = s.wake.wait(guard).expect("invariant: never poisoned");
@@ -183,20 +256,24 @@ fn worker(s: &Shared, t: usize) {
             return;
         }
         seen = generation;
-        let job = s
-            .job
-            .lock()
-            .expect("invariant: never poisoned")
-            .expect("invariant: a job is published with its generation");
-        // SAFETY: the caller of `run` keeps the closure alive until `pending` is 0,
-        // which needs this worker's decrement below.
-        let f = unsafe { &*job.0 };
-        if catch_unwind(AssertUnwindSafe(|| f(t))).is_err() {
-            s.panicked.store(true, Ordering::Relaxed);
-        }
-        if s.pending.fetch_sub(1, Ordering::SeqCst) == 1 && s.caller_parked.load(Ordering::SeqCst) {
-            let _guard = s.lock.lock().expect("invariant: never poisoned");
-            s.done.notify_one();
+        while let Some(p) = claim(s, generation) {
+            let job = s
+                .job
+                .lock()
+                .expect("invariant: never poisoned")
+                .expect("invariant: a job is published with its generation");
+            // SAFETY: the caller of `run_parts` keeps the closure alive until
+            // `remaining` is 0, which needs this part's decrement below.
+            let f = unsafe { &*job.0 };
+            if catch_unwind(AssertUnwindSafe(|| f(p))).is_err() {
+                s.panicked.store(true, Ordering::Relaxed);
+            }
+            if s.remaining.fetch_sub(1, Ordering::SeqCst) == 1
+                && s.caller_parked.load(Ordering::SeqCst)
+            {
+                let _guard = s.lock.lock().expect("invariant: never poisoned");
+                s.done.notify_one();
+            }
         }
     }
 }
@@ -229,15 +306,30 @@ mod tests {
     use super::*;
 
     #[test]
-    fn every_thread_runs_each_call_once_and_calls_do_not_overlap() {
-        let pool = Pool::new(4);
-        let hits: Vec<AtomicUsize> = (0..4).map(|_| AtomicUsize::new(0)).collect();
+    fn every_part_runs_once_per_call_and_calls_do_not_overlap() {
+        let inits = Arc::new(AtomicUsize::new(0));
+        let counted = Arc::clone(&inits);
+        let pool = Pool::with_init(
+            4,
+            Arc::new(move || {
+                counted.fetch_add(1, Ordering::Relaxed);
+            }),
+        );
+        let hits: Vec<AtomicUsize> = (0..9).map(|_| AtomicUsize::new(0)).collect();
         for call in 1..=2000 {
-            pool.run(|t| {
-                hits[t].fetch_add(1, Ordering::Relaxed);
+            pool.run(|p| {
+                hits[p].fetch_add(1, Ordering::Relaxed);
             });
-            for h in &hits {
-                assert_eq!(h.load(Ordering::Relaxed), call);
+            // More parts than threads, and fewer.
+            pool.run_parts(9, |p| {
+                hits[p].fetch_add(1, Ordering::Relaxed);
+            });
+            pool.run_parts(2, |p| {
+                hits[p].fetch_add(1, Ordering::Relaxed);
+            });
+            for (p, h) in hits.iter().enumerate() {
+                let want = call * (1 + usize::from(p < 4) + usize::from(p < 2));
+                assert_eq!(h.load(Ordering::Relaxed), want, "part {p}, call {call}");
             }
         }
         // Long enough idle for every worker to park, then woken again.
@@ -249,10 +341,50 @@ mod tests {
             );
             std::thread::yield_now();
         }
-        pool.run(|t| {
-            hits[t].fetch_add(1, Ordering::Relaxed);
+        pool.run(|p| {
+            hits[p].fetch_add(1, Ordering::Relaxed);
         });
-        assert!(hits.iter().all(|h| h.load(Ordering::Relaxed) == 2001));
+        assert!(hits[..4].iter().all(|h| h.load(Ordering::Relaxed) > 4000));
+        assert_eq!(
+            inits.load(Ordering::Relaxed),
+            3,
+            "each worker initialised once"
+        );
+    }
+
+    #[test]
+    fn the_caller_finishes_every_call_alone_while_the_worker_is_held() {
+        // The worker is held in its start-up hook (as the OS may hold a worker off a
+        // core shared with other work): calls do not wait for it, the caller claims
+        // every part.
+        let release = Arc::new(AtomicBool::new(false));
+        let pool = {
+            let release = Arc::clone(&release);
+            Pool::with_init(
+                2,
+                Arc::new(move || {
+                    while !release.load(Ordering::SeqCst) {
+                        std::thread::yield_now();
+                    }
+                }),
+            )
+        };
+        let caller = std::thread::current().id();
+        let on_caller = AtomicUsize::new(0);
+        for _ in 0..200 {
+            pool.run_parts(4, |_| {
+                if std::thread::current().id() == caller {
+                    on_caller.fetch_add(1, Ordering::Relaxed);
+                }
+            });
+        }
+        assert_eq!(on_caller.load(Ordering::Relaxed), 800);
+        release.store(true, Ordering::SeqCst);
+        let ran = AtomicUsize::new(0);
+        pool.run_parts(4, |_| {
+            ran.fetch_add(1, Ordering::Relaxed);
+        });
+        assert_eq!(ran.load(Ordering::Relaxed), 4);
     }
 
     #[test]

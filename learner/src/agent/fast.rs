@@ -6,14 +6,16 @@
 //! network, fused Adam. The tests hold it to the autograd update.
 //!
 //! **Threads** (`run.learner_threads`): the batch's rows are split into one contiguous
-//! part per thread of the agent's [`Pool`]; each thread runs the forward and backward
-//! passes of its rows into buffers and a gradient of its own, the gradients are summed
-//! in thread order, and Adam and the soft update run split over the flat buffers. Every
-//! random number is drawn before the split, from the agent's one stream, in the order
-//! one thread draws them. So a thread count gives the same bits run after run; with one
-//! thread the update is exactly the single-threaded one (same operations, same order);
-//! other counts differ from it only by the rounding of the split sums (over the rows
-//! inside each product and across the parts).
+//! part per thread of the agent's [`Pool`]; whichever thread claims a part (a worker
+//! the OS holds off its core leaves its part to the caller) runs the forward and
+//! backward passes of the part's rows into buffers and a gradient of the part's own,
+//! the gradients are summed in part order, and Adam and the soft update run split over
+//! the flat buffers. Every random number is drawn before the split, from the agent's
+//! one stream, in the order one thread draws them. So a thread count gives the same
+//! bits run after run, however the threads are scheduled; with one thread the update
+//! is exactly the single-threaded one (same operations, same order); other counts
+//! differ from it only by the rounding of the split sums (over the rows inside each
+//! product and across the parts).
 
 use std::ops::Range;
 use std::sync::Mutex;
@@ -122,10 +124,10 @@ pub(crate) struct Fast<T> {
 
 impl<T: Default> Fast<T> {
     fn new(nets: Nets, blas: Blas, threads: usize, mid: &[f32], half: &[f32]) -> Self {
-        let pool = Pool::new(threads);
-        // Every thread's products run on that thread alone (the caller's too: the
-        // update may run on another thread than libtorch's `set_num_threads` did).
-        pool.run(|_| blas.one_thread_here());
+        // Every thread's products run on that thread alone (the caller's too, set at
+        // each update: it may run on another thread than libtorch's `set_num_threads`
+        // did).
+        let pool = Pool::with_init(threads, std::sync::Arc::new(move || blas.one_thread_here()));
         Self {
             mid: mid.to_vec(),
             half: half.to_vec(),
@@ -641,6 +643,7 @@ impl Agent {
         let a_dim = self.dims.action as usize;
         let sac = self.cfg.algo == Algo::Sac;
         let parts = f.pool.threads().min(n.max(1));
+        f.blas.one_thread_here();
         // The noise, drawn as one thread draws it: the target's, then the actor's.
         if sac || self.cfg.algo == Algo::Td3 {
             self.normals(n * a_dim, &mut f.eps_next);
