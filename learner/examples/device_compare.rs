@@ -4,10 +4,12 @@
 //!
 //! ```text
 //! cargo run --release -p delayrl-learner --example device_compare -- \
-//!     [--device cuda:0] [--precision f32] [--updates 100] [--method augmented-mlp] [--algo sac]
+//!     [--device cuda:0] [--precision f32] [--updates 100] [--method augmented-mlp] [--algo sac] \
+//!     [--max-rel TOL]
 //! ```
 //!
-//! Exits non-zero when the device cannot be used.
+//! Exits 1 when the device cannot be used, 2 when a loss differs by more than `TOL`
+//! (relative; `--max-rel`, default: no limit).
 
 #[path = "support/synthetic.rs"]
 mod synthetic;
@@ -26,6 +28,7 @@ fn main() {
     let mut updates = 100usize;
     let mut method = "augmented-mlp".to_string();
     let mut algo = "sac".to_string();
+    let mut max_rel = f64::INFINITY;
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
         let mut value = || it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
@@ -35,6 +38,7 @@ fn main() {
             "--updates" => updates = value().parse().expect("--updates N"),
             "--method" => method = value(),
             "--algo" => algo = value(),
+            "--max-rel" => max_rel = value().parse().expect("--max-rel TOL"),
             other => panic!("unknown flag {other}"),
         }
     }
@@ -105,4 +109,14 @@ fn main() {
         t_cpu * 1e3 / updates as f64,
         t_dev * 1e3 / updates as f64
     );
+    let over: Vec<String> = names
+        .iter()
+        .zip(worst)
+        .filter(|(_, w)| *w > max_rel)
+        .map(|(n, w)| format!("{n} {w:.2e}"))
+        .collect();
+    if !over.is_empty() {
+        println!("over the tolerance {max_rel:e}: {}", over.join(", "));
+        std::process::exit(2);
+    }
 }

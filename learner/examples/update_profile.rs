@@ -108,6 +108,7 @@ fn main() {
     let a = args();
     // The bare matmul below: one core's rate.
     tch::set_num_threads(1);
+    delayrl_learner::hardware::load_torch_cuda();
     let device: Device = match a.device.as_str() {
         "cpu" => Device::Cpu,
         d => Device::Cuda(

@@ -6,8 +6,13 @@
 //! - `precision = "auto"`: `bf16` on CUDA and on CPUs with AMX (read from
 //!   `/proc/cpuinfo`), `f32` elsewhere.
 //! - `learner_threads = "auto"`: see [`ThreadsChoice::resolve`].
+//!
+//! `$DELAYRL_TORCH_CUDA` ([`load_torch_cuda`]) names a `libtorch_cuda.so` to load
+//! before the first CUDA query, for binaries not linked to it (the GPU check's bundle,
+//! `deploy/gpu/`, runs against a host's own torch).
 
 use std::fmt;
+use std::sync::OnceLock;
 
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use tch::Device;
@@ -43,9 +48,55 @@ pub enum HardwareError {
     },
 }
 
+/// The variable naming a `libtorch_cuda.so` to load at start (see [`load_torch_cuda`]).
+pub const TORCH_CUDA_ENV: &str = "DELAYRL_TORCH_CUDA";
+
+/// Loads the library `$DELAYRL_TORCH_CUDA` names, once, before CUDA is first asked for:
+/// libtorch's CUDA half registers its kernels and hooks when it is loaded, so a binary
+/// built without it (linked to `libtorch_cpu` alone) sees the GPUs of a host whose torch
+/// has one. Unset: nothing (the binary's own linking decides). A library that does not
+/// load (no CUDA libraries on this host, say) is reported once on stderr and the run
+/// goes on without CUDA. Returns whether it was loaded.
+pub fn load_torch_cuda() -> bool {
+    static LOADED: OnceLock<bool> = OnceLock::new();
+    *LOADED.get_or_init(|| {
+        let Some(path) = std::env::var_os(TORCH_CUDA_ENV).filter(|p| !p.is_empty()) else {
+            return false;
+        };
+        let Ok(c) =
+            std::ffi::CString::new(std::os::unix::ffi::OsStrExt::as_bytes(path.as_os_str()))
+        else {
+            eprintln!("{TORCH_CUDA_ENV} holds a NUL byte: not loaded");
+            return false;
+        };
+        // SAFETY: dlopen with a NUL-terminated path; RTLD_GLOBAL so its symbols resolve
+        // for libtorch_cpu's dispatcher like a linked library's.
+        let handle = unsafe { libc::dlopen(c.as_ptr(), libc::RTLD_NOW | libc::RTLD_GLOBAL) };
+        if handle.is_null() {
+            // SAFETY: dlerror returns the last error as a C string (or null).
+            let why = unsafe { libc::dlerror() };
+            let why = if why.is_null() {
+                "unknown error".into()
+            } else {
+                // SAFETY: non-null, NUL-terminated, valid until the next dl call.
+                unsafe { std::ffi::CStr::from_ptr(why) }
+                    .to_string_lossy()
+                    .into_owned()
+            };
+            eprintln!(
+                "{TORCH_CUDA_ENV}={}: not loaded ({why}); CUDA is unavailable",
+                path.to_string_lossy()
+            );
+            return false;
+        }
+        true
+    })
+}
+
 impl DeviceChoice {
     /// The concrete device; an error when a CUDA device is asked for and missing.
     pub fn resolve(self) -> Result<Device, HardwareError> {
+        load_torch_cuda();
         let available = if tch::Cuda::is_available() {
             tch::Cuda::device_count().max(0) as usize
         } else {
