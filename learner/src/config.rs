@@ -50,9 +50,9 @@
 //! eval_episodes = 10           # deterministic episodes, same delay
 //! # checkpoint_every = N       # env steps; default: with every evaluation
 //! learner_threads = "auto"     # or a number: the update's threads on the CPU fast path
-//!                              # (auto: 1), libtorch's on the autograd path (auto: the cores
-//!                              # less one per local actor process; 1 on a GPU). Old name:
-//!                              # torch_threads.
+//!                              # (auto: every core), libtorch's on the autograd path (auto:
+//!                              # the cores less one per local actor process); 1 on a GPU.
+//!                              # Old name: torch_threads.
 //! num_envs = 1                 # M: envs per actor (per actor process in distributed runs)
 //! in_process = false           # a one-process run (`train --in-process` sets it)
 //!

@@ -268,7 +268,7 @@ impl ThreadsChoice {
         match self {
             ThreadsChoice::Fixed(n) => n,
             ThreadsChoice::Auto if device != Device::Cpu => 1,
-            ThreadsChoice::Auto if fast => available_cores().max(1) as i32,
+            ThreadsChoice::Auto if fast => available_cores() as i32,
             ThreadsChoice::Auto => available_cores().saturating_sub(local_actors).max(1) as i32,
         }
     }

@@ -314,7 +314,7 @@ fn supervise(
 /// Actor processes `train` launches for `cfg` (`distributed.actors`, 0: one per core).
 pub fn actor_count(cfg: &TrainConfig) -> usize {
     match cfg.distributed.actors {
-        0 => serve::num_cores(),
+        0 => crate::hardware::available_cores(),
         n => n as usize,
     }
 }
@@ -326,7 +326,7 @@ pub fn launch(
     opts: LaunchOptions,
 ) -> Result<(TrainSummary, Supervision), TrainError> {
     let n = if opts.actors == 0 {
-        serve::num_cores()
+        crate::hardware::available_cores()
     } else {
         opts.actors
     };

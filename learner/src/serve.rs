@@ -554,7 +554,10 @@ impl Service {
         let mut endpoints: Vec<Box<dyn LearnerEndpoint>> = Vec::new();
         if opts.shm {
             let limits = ShmLimits {
-                max_actors: (cfg.distributed.actors as usize).max(num_cores()).max(8) + 8,
+                max_actors: (cfg.distributed.actors as usize)
+                    .max(crate::hardware::available_cores())
+                    .max(8)
+                    + 8,
                 buffer: SHM_BUFFER,
             };
             endpoints.push(Box::new(
@@ -1013,11 +1016,6 @@ fn idle_wait(silent_for: Duration) -> Duration {
 
 /// The file of an external env's run that describes the env and its scoring.
 pub const EXTERNAL_NOTE: &str = "external_env.json";
-
-/// Cores of this machine.
-pub fn num_cores() -> usize {
-    std::thread::available_parallelism().map_or(1, |n| n.get())
-}
 
 #[cfg(test)]
 mod tests {

@@ -38,8 +38,7 @@
 //! `delayrl-learner train` child processes (`--in-process` unless `--distributed`),
 //! at most `--parallel` at once, each with its share of the cores as
 //! `run.learner_threads` (the cores over `--parallel`, at least 1) unless the grid
-//! sets it, its
-//! output in `OUT/<name>.log`. The thread count is not part of a run's identity (a run
+//! sets it, its output in `OUT/<name>.log`. The thread count is not part of a run's identity (a run
 //! may resume with another share; records that name the key's old name,
 //! `run.torch_threads`, compare the same). A run whose `metrics.csv` reaches
 //! its `run.total_steps` is skipped; one with a checkpoint resumes from it; anything
@@ -510,7 +509,10 @@ pub fn sweep(
         return Ok(());
     }
     fs::write(&listing, text + "\n").map_err(io(&listing))?;
-    let parallel = args.parallel.unwrap_or_else(crate::serve::num_cores).max(1);
+    let parallel = args
+        .parallel
+        .unwrap_or_else(crate::hardware::available_cores)
+        .max(1);
     // Each run's share of the cores, so parallel runs never oversubscribe (a
     // distributed run's actor processes act at its learner's pace and take little of
     // them: its learner gets the same share, `hardware::ThreadsChoice::resolve`).

@@ -803,9 +803,7 @@ impl Adam {
     }
 }
 
-/// The flat buffers a fused CPU step works on: the set's masters, the moments `m`, `v`,
-/// and the bf16 copy (empty without one).
-/// One thread's share of a flat buffer and its moments and bf16 copy.
+/// One part of a flat buffer and its moments and bf16 copy (a pool call's part).
 struct Part<'a> {
     range: std::ops::Range<usize>,
     /// How many of its elements have a bf16 copy (they come first).
@@ -817,7 +815,7 @@ struct Part<'a> {
 }
 
 /// A flat buffer (with moments and bf16 copy, where given: empty slices otherwise)
-/// split into one [`Part`] per thread ([`crate::pool::part`], 64-element aligned).
+/// split into one [`Part`] per pool thread ([`crate::pool::part`], 64-element aligned).
 struct Parts<'a>(Vec<std::sync::Mutex<Option<Part<'a>>>>);
 
 impl<'a> Parts<'a> {
@@ -862,7 +860,7 @@ impl<'a> Parts<'a> {
         Self(parts)
     }
 
-    /// Thread `t`'s part (once).
+    /// Part `t` (once, by whichever thread claims it).
     fn take(&self, t: usize) -> Part<'a> {
         self.0[t]
             .lock()
@@ -872,6 +870,8 @@ impl<'a> Parts<'a> {
     }
 }
 
+/// The flat buffers a fused CPU step works on: the set's masters, the moments `m`, `v`,
+/// and the bf16 copy (empty without one).
 fn cpu_slices<'a>(
     m: &'a mut Tensor,
     v: &'a mut Tensor,

@@ -256,12 +256,16 @@ fn worker(s: &Shared) {
             return;
         }
         seen = generation;
+        // The call's closure, read once its first part is claimed (the slot holds it
+        // from before the generation was published until every part is done).
+        let mut job: Option<SendJob> = None;
         while let Some(p) = claim(s, generation) {
-            let job = s
-                .job
-                .lock()
-                .expect("invariant: never poisoned")
-                .expect("invariant: a job is published with its generation");
+            let job = *job.get_or_insert_with(|| {
+                s.job
+                    .lock()
+                    .expect("invariant: never poisoned")
+                    .expect("invariant: a job is published with its generation")
+            });
             // SAFETY: the caller of `run_parts` keeps the closure alive until
             // `remaining` is 0, which needs this part's decrement below.
             let f = unsafe { &*job.0 };

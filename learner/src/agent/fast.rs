@@ -538,19 +538,18 @@ fn critic_rows(features: &[f32], action: &[f32], rows: usize, out: &mut Vec<f32>
     }
 }
 
-/// Runs `f(part, rows)` on every thread of `pool` that has rows of the `n`.
+/// Runs `f(work, rows)` for each of `parts` parts of the `n` rows, part `p` in
+/// `works[p]` (the update's `parts`: one per thread, fewer when there are fewer rows).
 fn on_parts<T: Send>(
     pool: &Pool,
     works: &[Mutex<Work<T>>],
     n: usize,
+    parts: usize,
     f: impl Fn(&mut Work<T>, Range<usize>) + Sync,
 ) {
-    let threads = pool.threads().min(n.max(1));
-    pool.run(|t| {
-        if t < threads {
-            let mut w = works[t].lock().expect("invariant: never poisoned");
-            f(&mut w, part(n, threads, t, 1));
-        }
+    pool.run_parts(parts, |p| {
+        let mut w = works[p].lock().expect("invariant: never poisoned");
+        f(&mut w, part(n, parts, p, 1));
     });
 }
 
@@ -688,7 +687,7 @@ impl Agent {
             critic_numel: self.critic.numel(),
         };
         let eps_next = &f.eps_next;
-        on_parts(&f.pool, &f.works, n, |w, r| {
+        on_parts(&f.pool, &f.works, n, parts, |w, r| {
             ctx.critic_part(w, b, r, &p, eps_next);
         });
         let (loss, q0) = (
@@ -721,7 +720,7 @@ impl Agent {
             critic_numel: self.critic.numel(),
         };
         let eps_cur = &f.eps_cur;
-        on_parts(&f.pool, &f.works, n, |w, r| {
+        on_parts(&f.pool, &f.works, n, parts, |w, r| {
             ctx.actor_part(w, b, r, &p, eps_cur);
         });
         let has_aux = ctx.has_aux;
