@@ -280,6 +280,22 @@ fn ip_of(container: &str) -> String {
     .to_owned()
 }
 
+/// `name` from the learner's `/metrics` once they answer (a minute at most; `context`
+/// is shown if they do not).
+fn metric_when_answering(ip: &str, name: &str, context: impl Fn() -> String) -> f64 {
+    let mut value = None;
+    wait_until(
+        Duration::from_secs(60),
+        "the learner's metrics answer",
+        || {
+            value = metric(ip, name);
+            value.is_some()
+        },
+        context,
+    );
+    value.expect("read above")
+}
+
 /// One value of the learner's Prometheus text (`GET /metrics`), if it answers.
 fn metric(ip: &str, name: &str) -> Option<f64> {
     let mut s = std::net::TcpStream::connect_timeout(
@@ -525,17 +541,7 @@ fn three_actor_containers_train_over_tls_through_a_kill_and_a_partition_and_a_cl
     // Both survivors train on: the run goes on by AFTER_HEAL env steps more (however
     // fast this machine is: the run's budget is out of reach, and the test ends it).
     // Fail if the learner stalls for a minute.
-    let mut healed = None;
-    wait_until(
-        Duration::from_secs(60),
-        "the learner's metrics answer",
-        || {
-            healed = metric(&ip, "env_steps_total");
-            healed.is_some()
-        },
-        learner_log,
-    );
-    let healed = healed.expect("read above");
+    let healed = metric_when_answering(&ip, "env_steps_total", learner_log);
     let mut progress = (Instant::now(), healed);
     wait_until(
         Duration::from_secs(1800),
@@ -696,17 +702,7 @@ fn a_killed_learner_container_resumes_on_its_volume_and_the_actors_follow() {
     for a in &actors {
         docker_ok(&["pause", a]);
     }
-    let mut steps = None;
-    wait_until(
-        Duration::from_secs(60),
-        "the learner's metrics answer",
-        || {
-            steps = metric(&ip, "env_steps_total");
-            steps.is_some()
-        },
-        || logs(&first).1,
-    );
-    let steps = steps.expect("read above");
+    let steps = metric_when_answering(&ip, "env_steps_total", || logs(&first).1);
     assert!(
         steps + 1000.0 < RESUME_STEPS as f64,
         "the run was at {steps} of its {RESUME_STEPS} env steps when its actors were \

@@ -2,6 +2,9 @@
 //! processes over iceoryx2 shared memory and over gRPC on 127.0.0.1, clients in Rust
 //! and in Python (generated from `proto/` alone), malformed input.
 
+#[path = "support/proc.rs"]
+mod proc;
+
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -271,7 +274,7 @@ fn two_actors(transport: &str) {
         CONNECTED,
         Duration::from_secs(120),
     );
-    let paused = Paused::new(first.0.id());
+    let paused = proc::Paused::new(first.0.id());
     let mut second = actor(&url, 2, &dir);
     wait_for_line(
         &mut second,
@@ -902,56 +905,19 @@ fn a_resumed_service_numbers_its_policies_on_from_the_run() {
 /// The pid of `parent`'s child that runs actor `id` (`… actor … --actor-id ID …`).
 fn actor_process(parent: u32, id: u32) -> Option<u32> {
     let id = id.to_string();
-    std::fs::read_dir("/proc")
-        .ok()?
-        .flatten()
-        .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
-        .find(|pid| {
-            let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
-            // pid (comm) state ppid …: the comm may hold spaces, so split after ')'.
-            let ppid = stat
-                .rsplit_once(')')
-                .and_then(|(_, rest)| rest.split_whitespace().nth(1))
-                .and_then(|p| p.parse::<u32>().ok());
-            let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
-            let args: Vec<&[u8]> = cmd.split(|&b| b == 0).collect();
-            ppid == Some(parent)
-                && args.contains(&b"actor".as_slice())
-                && args
-                    .windows(2)
-                    .any(|w| w[0] == b"--actor-id" && w[1] == id.as_bytes())
-        })
+    proc::child_of(parent, |pid| {
+        let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        let args: Vec<&[u8]> = cmd.split(|&b| b == 0).collect();
+        args.contains(&b"actor".as_slice())
+            && args
+                .windows(2)
+                .any(|w| w[0] == b"--actor-id" && w[1] == id.as_bytes())
+    })
 }
 
 /// The log of `train`'s actor `id` (appended to by every life of it).
 fn train_actor_log(dir: &Path, id: u32) -> String {
     std::fs::read_to_string(dir.join(format!("actors/actor-{id}.log"))).unwrap_or_default()
-}
-
-/// A process stopped with SIGSTOP, continued when this is dropped (a failed assertion
-/// included).
-struct Paused(u32);
-
-impl Paused {
-    fn new(pid: u32) -> Self {
-        // SAFETY: signalling a process this test's child started.
-        unsafe { libc::kill(pid as libc::pid_t, libc::SIGSTOP) };
-        Self(pid)
-    }
-
-    /// SIGKILLs the stopped process (nothing to continue then).
-    fn kill(self) {
-        // SAFETY: as in `new`.
-        unsafe { libc::kill(self.0 as libc::pid_t, libc::SIGKILL) };
-        std::mem::forget(self);
-    }
-}
-
-impl Drop for Paused {
-    fn drop(&mut self) {
-        // SAFETY: as in `new`.
-        unsafe { libc::kill(self.0 as libc::pid_t, libc::SIGCONT) };
-    }
 }
 
 /// The value of `name=` in a log line.
@@ -1019,7 +985,7 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
     // Actor 2 waits, stopped, until actor 1's restarted self is heard: alone it could
     // finish the run first (a loaded machine starts processes slowly), and the restart
     // would then show nothing.
-    let paused = Paused::new(survivor);
+    let paused = proc::Paused::new(survivor);
     // SIGKILL actor 1 only while the learner holds an episode of it that its restarted
     // self will cut short: stop it, wait until the learner took the last batch it
     // sent, and read that batch's line; if its episodes there are all whole (nothing
@@ -1031,7 +997,7 @@ fn a_killed_actor_of_train_is_restarted_and_the_run_finishes() {
             "actor 1 never had an open episode at the learner: {}",
             learner_log()
         );
-        let stopped = Paused::new(victim);
+        let stopped = proc::Paused::new(victim);
         let sent = train_actor_log(&dir, 1)
             .lines()
             .filter(|l| l.contains(": sent "))
@@ -1128,7 +1094,7 @@ fn kill_after_a_checkpoint(learner: &mut Proc, dir: &Path, actor: &Proc) {
         assert!(Instant::now() < deadline, "no checkpoint was written");
         std::thread::sleep(Duration::from_millis(50));
     }
-    let paused = Paused::new(actor.0.id());
+    let paused = proc::Paused::new(actor.0.id());
     // SAFETY: signalling our own child.
     unsafe { libc::kill(learner.0.id() as libc::pid_t, libc::SIGKILL) };
     let _ = learner.wait_for(Duration::from_secs(60));

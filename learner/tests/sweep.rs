@@ -4,6 +4,9 @@
 //! run is missing); the same grid as distributed runs (a learner and its actor
 //! processes each) runs and reports too.
 
+#[path = "support/proc.rs"]
+mod proc;
+
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -115,29 +118,14 @@ fn read_all(mut out: impl std::io::Read + Send + 'static) -> std::thread::JoinHa
     })
 }
 
-/// Fields of `/proc/PID/stat` after the command name (which may hold spaces).
-fn stat_fields(pid: u32) -> Option<Vec<String>> {
-    let stat = fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    let (_, rest) = stat.rsplit_once(')')?;
-    Some(rest.split_whitespace().map(str::to_owned).collect())
-}
-
 /// The one child process of `parent`.
 fn child_of(parent: u32) -> Option<u32> {
-    fs::read_dir("/proc")
-        .ok()?
-        .flatten()
-        .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
-        .find(|pid| {
-            stat_fields(*pid)
-                .and_then(|f| f.get(1)?.parse::<u32>().ok())
-                .is_some_and(|ppid| ppid == parent)
-        })
+    proc::child_of(parent, |_| true)
 }
 
 /// The state letter of a process (`R`, `S`, `T` for stopped, …).
 fn proc_state(pid: u32) -> Option<char> {
-    stat_fields(pid)?.first()?.chars().next()
+    proc::stat_fields(pid)?.first()?.chars().next()
 }
 
 /// Whether a SIGTERM waits on the process (bit 15 of its shared pending set).
@@ -168,25 +156,6 @@ fn metrics_step(run: &Path) -> u64 {
         .filter_map(|l| l.split(',').next()?.parse().ok())
         .last()
         .unwrap_or(0)
-}
-
-/// A process stopped with SIGSTOP, continued when this is dropped (a failed assertion
-/// included).
-struct Paused(u32);
-
-impl Paused {
-    fn new(pid: u32) -> Self {
-        // SAFETY: signalling a process this test's child started.
-        unsafe { libc::kill(pid as libc::pid_t, libc::SIGSTOP) };
-        Self(pid)
-    }
-}
-
-impl Drop for Paused {
-    fn drop(&mut self) {
-        // SAFETY: as in `new`.
-        unsafe { libc::kill(self.0 as libc::pid_t, libc::SIGCONT) };
-    }
 }
 
 /// In the sweep's order: every run of seed 0 first.
@@ -226,7 +195,7 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
         std::thread::sleep(Duration::from_millis(2));
     }
     let run = child_of(child.id()).expect("the first run's process");
-    let frozen = Paused::new(run);
+    let frozen = proc::Paused::new(run);
     wait_until("the run to stop", || proc_state(run) == Some('T'));
     let at = metrics_step(&first);
     assert!(
