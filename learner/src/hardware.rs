@@ -218,20 +218,41 @@ fn cpuinfo_field<'a>(info: &'a str, name: &str) -> Option<&'a str> {
         .map(|(_, v)| v.trim())
 }
 
-/// This CPU as a run's record names it: its model and the vector units that decide
-/// which kernels libtorch takes (so which bits an f32 run gives), e.g.
-/// `Intel(R) Xeon(R) Processor @ 2.00GHz [avx2 avx512f]`; `unknown` off Linux.
-pub fn cpu_kind() -> String {
-    let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") else {
-        return "unknown".into();
-    };
-    let model = cpuinfo_field(&info, "model name").unwrap_or("unknown");
+/// The vector units that decide which kernels libtorch and MKL take, so which bits an
+/// f32 run gives and how fast bf16 is: the ones of these this CPU has.
+pub const RESULT_FLAGS: [&str; 4] = ["avx2", "avx512f", "avx512_bf16", "amx_bf16"];
+
+/// This CPU's model name (`/proc/cpuinfo`), `unknown` off Linux.
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|info| cpuinfo_field(&info, "model name").map(str::to_owned))
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// Which of [`RESULT_FLAGS`] this CPU has, in that order.
+pub fn cpu_flags() -> Vec<String> {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let flags = cpuinfo_field(&info, "flags").unwrap_or_default();
-    let units: Vec<&str> = ["avx2", "avx512f", "avx512_bf16", "amx_bf16"]
+    RESULT_FLAGS
         .into_iter()
         .filter(|u| flags.split_whitespace().any(|f| f == *u))
-        .collect();
-    format!("{model} [{}]", units.join(" "))
+        .map(str::to_owned)
+        .collect()
+}
+
+/// A CPU as a run's record names it: its model and its [`RESULT_FLAGS`], e.g.
+/// `Intel(R) Xeon(R) Processor @ 2.00GHz [avx2 avx512f]`.
+pub fn kind_of(model: &str, flags: &[String]) -> String {
+    format!("{model} [{}]", flags.join(" "))
+}
+
+/// This CPU as a run's record names it ([`kind_of`]); `unknown` off Linux.
+pub fn cpu_kind() -> String {
+    if !std::path::Path::new("/proc/cpuinfo").exists() {
+        return "unknown".into();
+    }
+    kind_of(&cpu_model(), &cpu_flags())
 }
 
 /// Cores this process may run on.

@@ -26,6 +26,7 @@ pub mod export;
 pub mod hardware;
 pub mod launch;
 pub mod plot;
+pub mod provenance;
 pub mod reconcile;
 pub mod replay;
 pub mod report;

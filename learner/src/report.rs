@@ -92,6 +92,9 @@ struct Run {
     curve: Vec<(f64, f64)>,
     score: f64,
     budget: u64,
+    /// The CPU kind it ran on (every kind, in order, where it resumed on another), from
+    /// its `provenance.json` or its sweep record; `None`: not recorded.
+    cpu: Option<String>,
 }
 
 /// Runs that differ only in their seed.
@@ -103,7 +106,78 @@ struct Group {
     method: String,
     /// Other settings the grid varies, `key=value`.
     extra: String,
+    /// The first run's config as dotted keys, but for the seed and the threads: every
+    /// run of the group must have the same.
+    identity: BTreeMap<String, String>,
     runs: Vec<Run>,
+}
+
+/// `cfg` as dotted `key = value` pairs, but for what may differ between the seeds of one
+/// setting: `run.seed`, and the thread count (rounding only, never a run's identity).
+fn identity(cfg: &TrainConfig) -> BTreeMap<String, String> {
+    fn flatten(prefix: &str, t: &toml::Table, out: &mut BTreeMap<String, String>) {
+        for (k, v) in t {
+            let key = if prefix.is_empty() {
+                k.clone()
+            } else {
+                format!("{prefix}.{k}")
+            };
+            match v {
+                toml::Value::Table(inner) => flatten(&key, inner, out),
+                v => {
+                    out.insert(key, v.to_string());
+                }
+            }
+        }
+    }
+    let table: toml::Table =
+        toml::from_str(&cfg.to_toml()).expect("invariant: a config's TOML parses");
+    let mut out = BTreeMap::new();
+    flatten("", &table, &mut out);
+    out.remove("run.seed");
+    out.remove("run.learner_threads");
+    out
+}
+
+/// The keys where `b` differs from `a`, as `key (a vs b)`.
+fn differences(a: &BTreeMap<String, String>, b: &BTreeMap<String, String>) -> Vec<String> {
+    let none = "unset".to_owned();
+    let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
+    keys.sort();
+    keys.dedup();
+    keys.into_iter()
+        .filter(|k| a.get(*k) != b.get(*k))
+        .map(|k| {
+            format!(
+                "{k} ({} vs {})",
+                a.get(k).unwrap_or(&none),
+                b.get(k).unwrap_or(&none)
+            )
+        })
+        .collect()
+}
+
+/// The CPU kind(s) a run ran on: its `provenance.json` (every kind it ran on), else the
+/// `cpu` of its sweep record, else `None`.
+fn cpu_of(run_dir: &Path) -> Result<Option<String>, ReportError> {
+    if let Some(p) = crate::provenance::read(run_dir)
+        .map_err(|e| ReportError::Input(e.to_string()))?
+        .filter(|p| p.session.cpu_model != "unknown" || !p.resumes.is_empty())
+    {
+        let kinds: Vec<String> = p
+            .cpu_kinds()
+            .into_iter()
+            .filter(|k| !k.starts_with("unknown"))
+            .collect();
+        if !kinds.is_empty() {
+            return Ok(Some(kinds.join(" then ")));
+        }
+    }
+    let record = run_dir.join("sweep-run.json");
+    Ok(fs::read_to_string(&record)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v.get("cpu").and_then(|c| c.as_str()).map(str::to_owned)))
 }
 
 /// Mean and S.E.M. (sample std / √n). One value has no S.E.M.: `None`, not 0, so a
@@ -310,22 +384,31 @@ fn groups(
             curve: rows,
             score,
             budget,
+            cpu: cpu_of(&run_dir)?,
         };
         if !by_key.contains_key(&key) {
             order.push(key.clone());
         }
-        by_key
-            .entry(key)
-            .or_insert_with(|| Group {
-                env: cfg.env.id.clone(),
-                kind: cfg.env.delay.kind.to_string(),
-                max: cfg.env.delay.max,
-                method: cfg.agent.method.to_string(),
-                extra: extra.join(", "),
-                runs: Vec::new(),
-            })
-            .runs
-            .push(run);
+        let id = identity(&cfg);
+        let group = by_key.entry(key).or_insert_with(|| Group {
+            env: cfg.env.id.clone(),
+            kind: cfg.env.delay.kind.to_string(),
+            max: cfg.env.delay.max,
+            method: cfg.agent.method.to_string(),
+            extra: extra.join(", "),
+            identity: id.clone(),
+            runs: Vec::new(),
+        });
+        let diff = differences(&group.identity, &id);
+        if !diff.is_empty() {
+            return Err(ReportError::Input(format!(
+                "runs {} and {} are seeds of one setting, but their config.toml files differ in more than the seed: {}; a report averages only runs that differ in their seed (run them again with one config, or tell them apart by an override)",
+                group.runs[0].name,
+                r.name,
+                diff.join(", ")
+            )));
+        }
+        group.runs.push(run);
     }
     let groups = order
         .into_iter()
@@ -819,24 +902,51 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
          figures, an env with one seed).\n\n{figure_md}"
     );
 
-    // The runs and their configs.
+    // The runs, their configs and the CPU kinds they ran on (an f32 run regenerates bit
+    // for bit on the same kind only).
     let _ = writeln!(md, "#### Runs\n");
+    let mut kinds: BTreeMap<&str, usize> = BTreeMap::new();
+    for r in groups.iter().flat_map(|g| &g.runs) {
+        *kinds
+            .entry(r.cpu.as_deref().unwrap_or("not recorded"))
+            .or_default() += 1;
+    }
+    let kinds: Vec<String> = kinds.iter().map(|(k, n)| format!("{k}: {n}")).collect();
+    let _ = writeln!(
+        md,
+        "CPU kinds (model [the vector units that decide the kernels]), runs each: {}.\n",
+        kinds.join("; ")
+    );
     for g in &groups {
+        let one_kind = g.runs.iter().all(|r| r.cpu == g.runs[0].cpu);
         let links: Vec<String> = g
             .runs
             .iter()
             .map(|r| {
+                let cpu = if one_kind {
+                    String::new()
+                } else {
+                    format!(", {}", r.cpu.as_deref().unwrap_or("CPU not recorded"))
+                };
                 format!(
-                    "[seed {}]({}) ({:.1})",
+                    "[seed {}]({}) ({:.1}{cpu})",
                     r.seed,
                     Path::new(&r.name).join("config.toml").display(),
                     r.score
                 )
             })
             .collect();
+        let on = if one_kind {
+            format!(
+                " · {}",
+                g.runs[0].cpu.as_deref().unwrap_or("CPU not recorded")
+            )
+        } else {
+            String::new()
+        };
         let _ = writeln!(
             md,
-            "- {} · {} · {}: {}",
+            "- {} · {} · {}: {}{on}",
             g.env,
             g.delay(),
             g.label(),

@@ -908,7 +908,7 @@ pub fn serve(
         gaps = rs.gaps,
         "run finished"
     );
-    Ok(t.finish())
+    t.finish()
 }
 
 /// The trainer and the service of a run. A run on an external env that is not

@@ -19,6 +19,7 @@
 //! "agent.method" = ["vanilla", "augmented-mlp"]
 //! "env.delay.kind" = ["fixed", "unfixed"]
 //! "env.delay.max" = 4
+//! seeds = [0]                      # this cell's own seeds (default: the grid's)
 //! ```
 //!
 //! (`order = "cell"` at the top runs each cell on every seed before the next cell;
@@ -46,7 +47,10 @@
 //! stops the runs (each writes a checkpoint) and the sweep, which a second invocation
 //! resumes. Each run is a process group of its own, so a terminal's Ctrl-C reaches
 //! the sweep alone and each run gets one SIGTERM from it; runs also get SIGTERM when
-//! the sweep dies. `OUT/sweep.json` lists every run with its overrides.
+//! the sweep dies. `OUT/sweep.json` lists every run with its overrides. With
+//! `--max-runs N` a command starts at most N runs (the first N not finished, in
+//! order) and stops when they end, so a session with time for one long run starts
+//! exactly one.
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -79,6 +83,10 @@ pub struct SweepArgs {
     /// List the runs and what would be done with each, and stop.
     #[arg(long)]
     pub dry_run: bool,
+    /// Start at most N runs (the first N not finished, in the sweep's order), wait for
+    /// them and stop: the rest wait for a later command.
+    #[arg(long, value_name = "N")]
+    pub max_runs: Option<usize>,
 }
 
 /// Errors of a sweep.
@@ -306,6 +314,44 @@ impl Sweep {
         } else {
             grid.cells
         };
+        // A cell's own `seeds` list replaces the grid's for that cell.
+        let mut cell_seeds: Vec<(toml::Table, Vec<u64>)> = Vec::new();
+        for (i, mut cell) in cells.into_iter().enumerate() {
+            let own = match cell.remove("seeds") {
+                None => seeds.clone(),
+                Some(v) => {
+                    let list = v
+                        .as_array()
+                        .map(|a| {
+                            a.iter()
+                                .map(|x| x.as_integer().and_then(|n| u64::try_from(n).ok()))
+                                .collect::<Option<Vec<u64>>>()
+                        })
+                        .unwrap_or(None)
+                        .filter(|l| !l.is_empty());
+                    list.ok_or_else(|| {
+                        bad(format!(
+                            "cells[{i}].seeds: a cell's seeds are a non-empty list of seeds (0, 1, ...), not {v}"
+                        ))
+                    })?
+                }
+            };
+            if cell.contains_key("run.seed") {
+                return Err(bad(format!(
+                    "cells[{i}].run.seed: a seeds list sets it (`seeds = [...]` in the cell)"
+                )));
+            }
+            cell_seeds.push((cell, own));
+        }
+        // Every seed any cell runs, the grid's first, in order of first appearance.
+        let mut all_seeds = seeds.clone();
+        for (_, own) in &cell_seeds {
+            for s in own {
+                if !all_seeds.contains(s) {
+                    all_seeds.push(*s);
+                }
+            }
+        }
         let fixed: Vec<String> = grid
             .set
             .iter()
@@ -322,13 +368,18 @@ impl Sweep {
         // seed before any second seed: whole rows early, without error bars) or cell
         // by cell (each cell on every seed before the next: its error bars early).
         let order: Vec<(u64, &toml::Table)> = match grid.order.as_deref() {
-            None | Some("seed") => seeds
+            None | Some("seed") => all_seeds
                 .iter()
-                .flat_map(|s| cells.iter().map(move |c| (*s, c)))
+                .flat_map(|s| {
+                    cell_seeds
+                        .iter()
+                        .filter(move |(_, own)| own.contains(s))
+                        .map(move |(c, _)| (*s, c))
+                })
                 .collect(),
-            Some("cell") => cells
+            Some("cell") => cell_seeds
                 .iter()
-                .flat_map(|c| seeds.iter().map(move |s| (*s, c)))
+                .flat_map(|(c, own)| own.iter().map(move |s| (*s, c)))
                 .collect(),
             Some(other) => {
                 return Err(bad(format!(
@@ -524,7 +575,8 @@ pub fn sweep(
     );
     let cpu = crate::hardware::cpu_kind();
     let exe = std::env::current_exe().map_err(io(Path::new("the delayrl-learner binary")))?;
-    let mut queue = todo.into_iter();
+    let left_for_later = args.max_runs.map_or(0, |n| todo.len().saturating_sub(n));
+    let mut queue = todo.into_iter().take(args.max_runs.unwrap_or(usize::MAX));
     let mut running: Vec<Running> = Vec::new();
     let mut failed: Vec<String> = Vec::new();
     let mut last_report = Instant::now();
@@ -690,6 +742,12 @@ pub fn sweep(
             names: failed.join(", "),
         });
     }
+    if left_for_later > 0 {
+        println!(
+            "sweep: {done}/{total} done; --max-runs: {left_for_later} left for a later command"
+        );
+        return Ok(());
+    }
     println!("sweep: all {total} runs done");
     Ok(())
 }
@@ -767,6 +825,56 @@ seeds = [0, 1]
             &o(&["run.total_steps=500", "run.learner_threads=8", "run.seed=0"])
         ));
         assert!(!same_run(&held, &o(&["run.total_steps=600", "run.seed=0"])));
+    }
+
+    #[test]
+    fn a_cell_may_name_its_own_seeds() {
+        let text = r#"
+seeds = [0, 1]
+[[cells]]
+"agent.method" = "vanilla"
+"env.delay.max" = 0
+[[cells]]
+"agent.method" = "vanilla"
+"env.delay.max" = 8
+seeds = [0]
+[[cells]]
+"agent.method" = "augmented-mlp"
+"env.delay.max" = 8
+seeds = [2]
+"#;
+        let names = |s: &Sweep| s.runs.iter().map(|r| r.name.clone()).collect::<Vec<_>>();
+        assert_eq!(
+            names(&grid(text).expect("grid")),
+            [
+                "HalfCheetah-v4-d0-vanilla-seed0",
+                "HalfCheetah-v4-fixed8-vanilla-seed0",
+                "HalfCheetah-v4-d0-vanilla-seed1",
+                "HalfCheetah-v4-fixed8-augmented-mlp-seed2",
+            ],
+            "seed by seed over every seed any cell runs"
+        );
+        assert_eq!(
+            names(&grid(&format!("order = \"cell\"\n{text}")).expect("grid")),
+            [
+                "HalfCheetah-v4-d0-vanilla-seed0",
+                "HalfCheetah-v4-d0-vanilla-seed1",
+                "HalfCheetah-v4-fixed8-vanilla-seed0",
+                "HalfCheetah-v4-fixed8-augmented-mlp-seed2",
+            ]
+        );
+        for (cell, said) in [
+            ("seeds = []", "cells[0].seeds"),
+            ("seeds = [-1]", "cells[0].seeds"),
+            ("seeds = 3", "cells[0].seeds"),
+            ("\"run.seed\" = 3", "cells[0].run.seed"),
+        ] {
+            let e = grid(&format!(
+                "[[cells]]\n\"agent.method\" = \"vanilla\"\n{cell}\n"
+            ))
+            .expect_err(cell);
+            assert!(e.to_string().contains(said), "{cell}: {e}");
+        }
     }
 
     #[test]

@@ -78,6 +78,9 @@ pub enum TrainError {
     /// The configured device cannot be used here.
     #[error(transparent)]
     Hardware(#[from] crate::hardware::HardwareError),
+    /// The run's `provenance.json` could not be kept.
+    #[error(transparent)]
+    Provenance(#[from] crate::provenance::ProvenanceError),
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
@@ -369,8 +372,9 @@ pub(crate) fn save_checkpoint_with(
 
 /// What a run writes into its directory (`actors/` logs aside, which a new run's
 /// actors overwrite).
-const RUN_FILES: [&str; 8] = [
+const RUN_FILES: [&str; 9] = [
     "config.toml",
+    crate::provenance::FILE,
     crate::serve::EXTERNAL_NOTE,
     "learner.log",
     "metrics.csv",
@@ -691,7 +695,7 @@ pub fn train(
             break;
         }
     }
-    Ok(t.finish())
+    t.finish()
 }
 
 /// The files of a run directory a run writes as it goes: `metrics.csv`, TensorBoard

@@ -370,6 +370,7 @@ impl Trainer {
             );
             from = Some(dir);
         }
+        crate::provenance::started(run_dir, &cfg, from.as_ref().map(|_| state.env_steps))?;
         let probe = cfg.env.build(0)?;
         let obs_dim = probe.observation_space().dim();
         let action_space = probe.action_space().clone();
@@ -726,19 +727,23 @@ impl Trainer {
         )
     }
 
-    /// Ends the run: the summary.
-    pub fn finish(self) -> TrainSummary {
+    /// Ends the run: the summary (and, every env step in, the end time in its
+    /// `provenance.json`).
+    pub fn finish(self) -> Result<TrainSummary, TrainError> {
+        if self.all_in() {
+            crate::provenance::finished(&self.run_dir)?;
+        }
         let (rows, elapsed) = self.log.finish();
         let env_steps = self.state.env_steps;
         let learning_steps_per_s = self.learning_since.map_or(f64::NAN, |(t, at)| {
             (env_steps - at) as f64 / t.elapsed().as_secs_f64().max(1e-9)
         });
-        TrainSummary {
+        Ok(TrainSummary {
             rows,
             env_steps_per_s: (env_steps - self.start_steps) as f64 / elapsed.max(1e-9),
             learning_steps_per_s,
             run_dir: self.run_dir,
-        }
+        })
     }
 }
 

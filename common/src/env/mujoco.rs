@@ -115,6 +115,15 @@ pub fn numpy_pairwise_sum(x: &[f64], f: impl Fn(f64) -> f64) -> f64 {
     x[whole..].iter().fold(tree, |acc, v| acc + f(*v))
 }
 
+/// The MuJoCo library this process runs, as it names itself (`mj_versionString`, e.g.
+/// `3.17.0`).
+pub fn mujoco_version() -> String {
+    // SAFETY: mj_versionString takes nothing and returns a pointer to a static
+    // NUL-terminated string owned by the library.
+    let s = unsafe { std::ffi::CStr::from_ptr(mujoco_rs::mujoco_c::mj_versionString()) };
+    s.to_string_lossy().into_owned()
+}
+
 /// Gymnasium's `envs/mujoco/assets` folder: `$DELAYRL_GYM_ASSETS` at run time, else
 /// `share/assets` beside the running binary's `bin/` (a release bundle, see
 /// `deploy/package.sh`), else the folder the bootstrap linked when this crate was built.
