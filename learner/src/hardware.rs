@@ -230,6 +230,17 @@ pub fn cpu_model() -> String {
         .unwrap_or_else(|| "unknown".into())
 }
 
+/// This CPU's family, model and stepping numbers (`/proc/cpuinfo`), which tell apart
+/// generations that share a model name (a virtual `AMD EPYC` is Zen 1 at family 23
+/// model 1, Zen 2 at 23/49, Zen 3 at 25/1) and so their kernels' speed and bits.
+pub fn cpu_id() -> Option<String> {
+    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let family = cpuinfo_field(&info, "cpu family")?;
+    let model = cpuinfo_field(&info, "model")?;
+    let stepping = cpuinfo_field(&info, "stepping").unwrap_or("?");
+    Some(format!("family {family} model {model} stepping {stepping}"))
+}
+
 /// Which of [`RESULT_FLAGS`] this CPU has, in that order.
 pub fn cpu_flags() -> Vec<String> {
     let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
@@ -241,10 +252,13 @@ pub fn cpu_flags() -> Vec<String> {
         .collect()
 }
 
-/// A CPU as a run's record names it: its model and its [`RESULT_FLAGS`], e.g.
-/// `Intel(R) Xeon(R) Processor @ 2.00GHz [avx2 avx512f]`.
-pub fn kind_of(model: &str, flags: &[String]) -> String {
-    format!("{model} [{}]", flags.join(" "))
+/// A CPU as a run's record names it: its model, its [`cpu_id`] where known and its
+/// [`RESULT_FLAGS`], e.g. `AMD EPYC (family 23 model 1 stepping 2) [avx2]`.
+pub fn kind_of(model: &str, id: Option<&str>, flags: &[String]) -> String {
+    match id {
+        Some(id) => format!("{model} ({id}) [{}]", flags.join(" ")),
+        None => format!("{model} [{}]", flags.join(" ")),
+    }
 }
 
 /// This CPU as a run's record names it ([`kind_of`]); `unknown` off Linux.
@@ -252,7 +266,7 @@ pub fn cpu_kind() -> String {
     if !std::path::Path::new("/proc/cpuinfo").exists() {
         return "unknown".into();
     }
-    kind_of(&cpu_model(), &cpu_flags())
+    kind_of(&cpu_model(), cpu_id().as_deref(), &cpu_flags())
 }
 
 /// Cores this process may run on.

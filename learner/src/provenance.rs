@@ -38,6 +38,10 @@ pub struct Session {
     pub mkl: Option<String>,
     /// `/proc/cpuinfo`'s model name.
     pub cpu_model: String,
+    /// Its family, model and stepping numbers (`null`: not known), which tell apart
+    /// CPUs of one model name.
+    #[serde(default)]
+    pub cpu_id: Option<String>,
     /// Which of `avx2`, `avx512f`, `avx512_bf16`, `amx_bf16` the CPU has.
     pub cpu_flags: Vec<String>,
     /// The resolved device (`cpu`, `cuda:0`).
@@ -75,17 +79,24 @@ pub struct Provenance {
     pub resumes: Vec<Resume>,
 }
 
+impl Session {
+    /// Its CPU kind, as `report` and sweep records name it.
+    pub fn cpu_kind(&self) -> String {
+        crate::hardware::kind_of(&self.cpu_model, self.cpu_id.as_deref(), &self.cpu_flags)
+    }
+}
+
 impl Provenance {
     /// The CPU kind of the run's first process, as `report` and sweep records name it.
     pub fn cpu_kind(&self) -> String {
-        crate::hardware::kind_of(&self.session.cpu_model, &self.session.cpu_flags)
+        self.session.cpu_kind()
     }
 
     /// The CPU kinds of every process of the run, first one first, each once.
     pub fn cpu_kinds(&self) -> Vec<String> {
         let mut kinds = vec![self.cpu_kind()];
         for r in &self.resumes {
-            let k = crate::hardware::kind_of(&r.session.cpu_model, &r.session.cpu_flags);
+            let k = r.session.cpu_kind();
             if !kinds.contains(&k) {
                 kinds.push(k);
             }
@@ -156,6 +167,7 @@ pub fn this_session(cfg: &TrainConfig) -> Session {
         mujoco: delayrl_common::env::mujoco::mujoco_version(),
         mkl: mkl_version(),
         cpu_model: crate::hardware::cpu_model(),
+        cpu_id: crate::hardware::cpu_id(),
         cpu_flags: crate::hardware::cpu_flags(),
         device: cfg.agent.device.to_string(),
         precision: serde_json::to_value(cfg.agent.precision)
@@ -196,6 +208,7 @@ pub fn started(
                 mujoco: "unknown".into(),
                 mkl: None,
                 cpu_model: "unknown".into(),
+                cpu_id: None,
                 cpu_flags: Vec::new(),
                 ..session.clone()
             },

@@ -271,6 +271,37 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
             .contains("resumed from the latest checkpoint"),
         "the first run went on from its checkpoint"
     );
+    // Its provenance: made by one commit on this CPU, resumed once from the step its
+    // checkpoint held, finished.
+    let prov: serde_json::Value = serde_json::from_str(
+        &fs::read_to_string(first.join("provenance.json")).expect("provenance.json"),
+    )
+    .expect("json");
+    for key in [
+        "commit",
+        "dirty",
+        "cpu_model",
+        "cpu_flags",
+        "libtorch",
+        "mujoco",
+        "started",
+    ] {
+        assert!(!prov[key].is_null(), "{key}: {prov}");
+    }
+    assert!(
+        cpu.starts_with(prov["cpu_model"].as_str().expect("model")),
+        "{prov}"
+    );
+    let resumes = prov["resumes"].as_array().expect("resumes");
+    assert_eq!(resumes.len(), 1, "{prov}");
+    assert!(
+        resumes[0]["at_step"]
+            .as_u64()
+            .is_some_and(|s| s >= 250 && s < 2000),
+        "{prov}"
+    );
+    assert_eq!(resumes[0]["commit"], prov["commit"], "{prov}");
+    assert!(prov["finished"].is_string(), "{prov}");
     // A third time there is nothing to do.
     let third = sweep(&grid, &out).output().expect("sweep");
     let text = String::from_utf8_lossy(&third.stdout);
@@ -307,6 +338,17 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
     assert!(
         md.contains("(out/InvertedPendulum-v4-fixed2-augmented-mlp-seed1/config.toml)"),
         "links relative to the results file: {md}"
+    );
+    // Each run's CPU kind is shown: one kind, the one this machine is.
+    assert!(
+        md.contains(&format!("runs each: {cpu}: 4.")),
+        "the CPU kinds line: {md}"
+    );
+    assert!(
+        md.lines()
+            .filter(|l| l.starts_with("- InvertedPendulum-v4 · fixed 2 · "))
+            .all(|l| l.ends_with(&format!(" · {cpu}"))),
+        "{md}"
     );
     // The other method's row says when the baseline's mean curve reached its score:
     // a step within the budget, or `> budget`.
@@ -368,6 +410,55 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
         row.matches("± n/a").count(),
         2,
         "one seed: neither its score nor its percent has an S.E.M.: {row}"
+    );
+    let _ = fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn max_runs_starts_that_many_and_a_report_refuses_seeds_of_different_configs() {
+    let dir = scratch("max");
+    let grid = dir.join("g.toml");
+    let small = GRID
+        .replace("\"run.total_steps\" = 2000", "\"run.total_steps\" = 400")
+        .replace("[\"vanilla\", \"augmented-mlp\"]", "[\"vanilla\"]");
+    fs::write(&grid, &small).expect("grid");
+    let out = dir.join("out");
+    let one = sweep(&grid, &out)
+        .args(["--max-runs", "1"])
+        .output()
+        .expect("sweep");
+    let text =
+        String::from_utf8_lossy(&one.stdout).into_owned() + &String::from_utf8_lossy(&one.stderr);
+    assert!(one.status.success(), "{text}");
+    assert!(
+        text.contains("sweep: 1/2 done; --max-runs: 1 left for a later command"),
+        "{text}"
+    );
+    let (first, second) = (
+        "InvertedPendulum-v4-fixed2-vanilla-seed0",
+        "InvertedPendulum-v4-fixed2-vanilla-seed1",
+    );
+    assert_eq!(metrics_step(&out.join(first)), 400);
+    assert!(!out.join(second).exists(), "the second run did not start");
+    let rest = sweep(&grid, &out).output().expect("sweep");
+    let text = String::from_utf8_lossy(&rest.stdout);
+    assert!(rest.status.success(), "{text}");
+    assert!(text.contains("1 finished before, 1 to run"), "{text}");
+    assert_eq!(metrics_step(&out.join(second)), 400);
+    // Seeds of one setting whose configs differ in more than the seed (a run's config
+    // changed by hand here): the report refuses to average them, naming the key.
+    let config = out.join(second).join("config.toml");
+    let text = fs::read_to_string(&config).expect("config");
+    assert!(text.contains("gamma = 0.99\n"), "{text}");
+    fs::write(&config, text.replace("gamma = 0.99\n", "gamma = 0.98\n")).expect("config");
+    let e = report(&out, &["--baseline", "method=vanilla,delay=2"]);
+    let err = String::from_utf8_lossy(&e.stderr);
+    assert!(!e.status.success());
+    assert!(
+        err.contains(&format!(
+            "runs {first} and {second} are seeds of one setting"
+        )) && err.contains("agent.gamma (0.99 vs 0.98)"),
+        "{err}"
     );
     let _ = fs::remove_dir_all(&dir);
 }
