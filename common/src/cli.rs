@@ -15,6 +15,11 @@
 //! `--wrapper-seed N` (see [`crate::spec`]).
 //! - `delayrl-env report [--episodes N] [--seed N]` — every task under a uniform
 //!   random policy: mean return, episode length and env steps/s.
+//! - `delayrl-env random-score [--env ID]... [--episodes N] [--seed N]` — the return of
+//!   the uniform random policy per task, as CSV (`env,episodes,seed,return_mean,
+//!   return_sem,return_std,length_mean`): every step's action drawn afresh from one
+//!   seeded stream, episode k reset with seed + k. The `R_random` of a report's
+//!   normalised score (`delayrl-learner report --random FILE`).
 //!
 //! Bad input ends in one `error: …` line on stderr and exit code 1 (usage errors:
 //! clap's message and exit code 2); never a panic trace.
@@ -105,6 +110,20 @@ pub enum Cmd {
         #[arg(long, default_value_t = 5)]
         episodes: usize,
         /// Base seed (episode k of a task resets with seed + k).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// The uniform random policy's return per task, as CSV: the R_random of a
+    /// report's normalised score.
+    RandomScore {
+        /// Task ids (default: every task).
+        #[arg(long = "env")]
+        envs: Vec<String>,
+        /// Episodes per task.
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        /// Seed: episode k resets with seed + k; the actions come from one stream
+        /// seeded with it.
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -274,7 +293,72 @@ pub fn run(cli: Cli, out: &mut dyn Write) -> Result<(), CliError> {
             bench(&env, &opts, out)
         }
         Cmd::Report { episodes, seed } => report(episodes.max(1), seed, out),
+        Cmd::RandomScore {
+            envs,
+            episodes,
+            seed,
+        } => random_score(&envs, episodes, seed, out),
     }
+}
+
+/// `random-score`: per task, `episodes` episodes of uniform random actions, each drawn
+/// afresh (one stream for the whole command, seeded with `seed`), as CSV.
+fn random_score(
+    envs: &[String],
+    episodes: usize,
+    seed: u64,
+    out: &mut dyn Write,
+) -> Result<(), CliError> {
+    if episodes < 2 {
+        return Err(CliError::Flag {
+            flag: "--episodes",
+            reason: format!("{episodes}: give at least 2 (the S.E.M. needs two)"),
+        });
+    }
+    let ids: Vec<&str> = if envs.is_empty() {
+        env::TASKS.iter().map(|t| t.id).collect()
+    } else {
+        for id in envs {
+            env::task(id)?;
+        }
+        envs.iter().map(String::as_str).collect()
+    };
+    writeln!(
+        out,
+        "env,episodes,seed,return_mean,return_sem,return_std,length_mean"
+    )?;
+    for id in ids {
+        let mut env = env::make(id)?;
+        let mut rng = Pcg64::seed_from_u64(seed);
+        let mut returns = Vec::with_capacity(episodes);
+        let mut steps = 0usize;
+        for k in 0..episodes {
+            env.reset(Some(seed + k as u64))?;
+            let mut ret = 0.0;
+            loop {
+                let action = env.action_space().sample(&mut rng);
+                let step = env.step(&action)?;
+                ret += step.reward;
+                steps += 1;
+                if step.terminated || step.truncated {
+                    break;
+                }
+            }
+            returns.push(ret);
+        }
+        let n = returns.len() as f64;
+        let mean = returns.iter().sum::<f64>() / n;
+        let var = returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (n - 1.0);
+        writeln!(
+            out,
+            "{id},{episodes},{seed},{mean:.3},{:.3},{:.3},{:.1}",
+            (var / n).sqrt(),
+            var.sqrt(),
+            steps as f64 / n
+        )?;
+    }
+    out.flush()?;
+    Ok(())
 }
 
 /// A fixed table of uniform random actions, so every loop pays the same for them.

@@ -286,6 +286,55 @@ fn bench_reports_a_missing_python_cleanly() {
 }
 
 #[test]
+fn random_score_is_csv_reproducible_and_checks_its_options() {
+    let args = [
+        "random-score",
+        "--env",
+        "Hopper-v4",
+        "--env",
+        "Walker2d-v4",
+        "--episodes",
+        "4",
+    ];
+    let out = run(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).expect("utf-8");
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(
+        lines[0],
+        "env,episodes,seed,return_mean,return_sem,return_std,length_mean"
+    );
+    assert_eq!(lines.len(), 3, "{text}");
+    for (line, id) in lines[1..].iter().zip(["Hopper-v4", "Walker2d-v4"]) {
+        let f: Vec<&str> = line.split(',').collect();
+        assert_eq!((f[0], f[1], f[2]), (id, "4", "0"), "{line}");
+        let nums: Vec<f64> = f[3..]
+            .iter()
+            .map(|v| v.parse().expect("a number"))
+            .collect();
+        assert!(
+            nums.iter().all(|v| v.is_finite()) && nums[1] >= 0.0,
+            "{line}"
+        );
+        assert!((1.0..=1000.0).contains(&nums[3]), "{line}");
+    }
+    // The same seed gives the same CSV; another seed other returns.
+    assert_eq!(String::from_utf8(run(&args).stdout).expect("utf-8"), text);
+    let mut other = args.to_vec();
+    other.extend(["--seed", "7"]);
+    assert_ne!(String::from_utf8(run(&other).stdout).expect("utf-8"), text);
+    assert_clean_error(&run(&["random-score", "--env", "Nope-v0"]), "Nope-v0");
+    assert_clean_error(
+        &run(&["random-score", "--episodes", "1"]),
+        "--episodes: 1: give at least 2",
+    );
+}
+
+#[test]
 fn report_covers_every_task() {
     let out = run(&["report", "--episodes", "1"]);
     assert!(

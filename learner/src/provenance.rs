@@ -77,6 +77,11 @@ pub struct Provenance {
     /// Each resume, in order.
     #[serde(default)]
     pub resumes: Vec<Resume>,
+    /// For a run made before runs recorded their provenance: how this record was
+    /// made afterwards and which of its values are recorded, inferred or unknown
+    /// (`deploy/experiments/backfill_provenance.py`); absent in a run's own record.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backfilled: Option<serde_json::Value>,
 }
 
 impl Session {
@@ -219,12 +224,14 @@ pub fn started(
                 time: now,
                 session,
             }],
+            backfilled: None,
         },
         (None, _) => Provenance {
             session,
             started: now,
             finished: None,
             resumes: Vec::new(),
+            backfilled: None,
         },
     };
     write(run_dir, &record)

@@ -49,6 +49,51 @@ pub struct ReportArgs {
     /// (without it, an unfinished run is an error).
     #[arg(long)]
     pub partial: bool,
+    /// The uniform random policy's return per env (`delayrl-env random-score`'s CSV:
+    /// `env` and `return_mean` columns): adds the normalised score
+    /// `(R − R_random) / (R_baseline − R_random)` and each method's retention (its
+    /// delayed score over its own score without delay), and draws the percent figures
+    /// on the normalised score.
+    #[arg(long, value_name = "FILE")]
+    pub random: Option<PathBuf>,
+}
+
+/// Reads `random-score`'s CSV: the random policy's mean return per env.
+fn random_returns(path: &Path) -> Result<BTreeMap<String, f64>, ReportError> {
+    let bad = |reason: String| ReportError::Input(format!("--random {}: {reason}", path.display()));
+    let text = fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| h.trim() == name)
+            .ok_or_else(|| bad(format!("no `{name}` column (header: {})", header.join(","))))
+    };
+    let (env_col, ret_col) = (col("env")?, col("return_mean")?);
+    let mut out = BTreeMap::new();
+    for (i, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let fields: Vec<&str> = line.split(',').collect();
+        let (Some(env), Some(ret)) = (fields.get(env_col), fields.get(ret_col)) else {
+            return Err(bad(format!("line {}: too few fields", i + 2)));
+        };
+        let ret: f64 = ret
+            .trim()
+            .parse()
+            .ok()
+            .filter(|r: &f64| r.is_finite())
+            .ok_or_else(|| {
+                bad(format!(
+                    "line {}: return_mean `{ret}` is not a number",
+                    i + 2
+                ))
+            })?;
+        out.insert(env.trim().to_owned(), ret);
+    }
+    if out.is_empty() {
+        return Err(bad("no rows".into()));
+    }
+    Ok(out)
 }
 
 /// Errors of a report.
@@ -514,6 +559,67 @@ pub struct Reported {
     pub figures: Vec<PathBuf>,
 }
 
+/// One Table-1-form table into `md`: methods × delay settings, each cell a score
+/// averaged over the envs, the best per column and those within its S.E.M. in bold.
+fn table_form(
+    md: &mut String,
+    title: &str,
+    settings: &[(String, u32)],
+    methods: &[String],
+    cells: &BTreeMap<(String, String, u32), EnvMean>,
+    n_envs: usize,
+) {
+    if settings.is_empty() || cells.is_empty() {
+        return;
+    }
+    let _ = writeln!(md, "\n#### {title}\n");
+    let header: Vec<String> = settings.iter().map(|(k, t)| format!("{k} {t}")).collect();
+    let _ = writeln!(md, "| method | {} |", header.join(" | "));
+    let _ = writeln!(md, "|---|{}", "---|".repeat(settings.len()));
+    // Per column: which cells are bold (see `bold_in_column`).
+    let bold: BTreeMap<(String, String, u32), bool> = settings
+        .iter()
+        .flat_map(|(k, t)| {
+            let column: Vec<(&(String, String, u32), &EnvMean)> = cells
+                .iter()
+                .filter(|((_, ck, ct), _)| ck == k && ct == t)
+                .collect();
+            let values: Vec<EnvMean> = column.iter().map(|(_, v)| **v).collect();
+            let flags = bold_in_column(&values, n_envs);
+            column
+                .into_iter()
+                .zip(flags)
+                .map(|((key, _), b)| (key.clone(), b))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    for label in methods {
+        let row: Vec<String> = settings
+            .iter()
+            .map(|(k, t)| match cells.get(&(label.clone(), k.clone(), *t)) {
+                None => "—".into(),
+                Some((m, s, n)) => {
+                    let text = if *n < n_envs {
+                        let envs = if *n == 1 { "env" } else { "envs" };
+                        format!("{} ({n} {envs})", fmt_pm(*m, *s))
+                    } else {
+                        fmt_pm(*m, *s)
+                    };
+                    if bold[&(label.clone(), k.clone(), *t)] {
+                        format!("**{text}**")
+                    } else {
+                        text
+                    }
+                }
+            })
+            .collect();
+        if row.iter().any(|c| c != "—") {
+            let _ = writeln!(md, "| {label} | {} |", row.join(" | "));
+        }
+    }
+    let _ = writeln!(md, "\n{}", bold_legend(cells.values(), n_envs));
+}
+
 /// Writes the report of the sweep in `args.dir`.
 pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
     let (groups, unfinished) = groups(&args.dir, args.last, args.partial)?;
@@ -562,6 +668,36 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         let (m, s) = g.score();
         Some(percent_of(m, s, b, sb, is_baseline(g)))
     };
+    let random = args.random.as_deref().map(random_returns).transpose()?;
+    if let Some(r) = &random {
+        if let Some(env) = baseline.keys().find(|e| !r.contains_key(*e)) {
+            return Err(ReportError::Input(format!(
+                "--random {}: no row for {env}",
+                args.random.as_deref().unwrap_or(Path::new("")).display()
+            )));
+        }
+    }
+    // `(R − R_random) / (R_baseline − R_random)` in percent (R_random a constant: its
+    // own S.E.M., from 100 episodes, is left out).
+    let normalised = |g: &Group| -> Option<(f64, Option<f64>)> {
+        let r = *random.as_ref()?.get(&g.env)?;
+        let (b, sb) = *baseline.get(&g.env)?;
+        let (m, s) = g.score();
+        Some(percent_of(m - r, s, b - r, sb, is_baseline(g)))
+    };
+    // A delayed group's score over its own method's score without delay (same env and
+    // other settings), in percent.
+    let retention = |g: &Group| -> Option<(f64, Option<f64>)> {
+        if g.max == 0 {
+            return None;
+        }
+        let own = groups
+            .iter()
+            .find(|o| o.max == 0 && o.env == g.env && o.method == g.method && o.extra == g.extra)?;
+        let (m, s) = g.score();
+        let (b, sb) = own.score();
+        Some(percent_of(m, s, b, sb, false))
+    };
     let envs: Vec<String> = {
         let mut v: Vec<String> = groups.iter().map(|g| g.env.clone()).collect();
         v.sort();
@@ -606,34 +742,60 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
 
     // Per env: every setting's score and percent.
     let mut csv = String::from(
-        "env,delay_kind,delay_max,method,extra,seeds,score_mean,score_sem,percent,percent_sem,baseline_steps,runs\n",
+        "env,delay_kind,delay_max,method,extra,seeds,score_mean,score_sem,percent,percent_sem,baseline_steps,runs",
     );
+    if random.is_some() {
+        csv.push_str(",normalised,normalised_sem,retention,retention_sem");
+    }
+    csv.push('\n');
+    if let Some(r) = &random {
+        let rs: Vec<String> = envs
+            .iter()
+            .filter_map(|e| r.get(e).map(|v| format!("{e} {v:.1}")))
+            .collect();
+        let _ = writeln!(
+            md,
+            "Normalised: `(R − R_random) / (R_baseline − R_random)` in percent, `R_random` the uniform random policy's mean return ({}; `--random`): 0 is a random policy, 100 the baseline, and an env whose baseline is barely above random no longer dominates an average. Retention: a delayed setting's score over the same method's own score without delay (— where that method has no undelayed run): what the method keeps under the delay, apart from what it does for sample efficiency.\n",
+            rs.join(", ")
+        );
+    }
     let _ = writeln!(md, "#### Scores per env\n");
+    let (extra_head, extra_rule) = if random.is_some() {
+        (" normalised | retention |", "---|---|")
+    } else {
+        ("", "")
+    };
     let _ = writeln!(
         md,
-        "| env | delay | method | seeds | score | % of baseline | baseline reached it at |"
+        "| env | delay | method | seeds | score | % of baseline |{extra_head} baseline reached it at |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|---|---|");
+    let _ = writeln!(md, "|---|---|---|---|---|---|{extra_rule}---|");
+    let pm = |v: Option<(f64, Option<f64>)>| v.map_or("—".into(), |(p, e)| fmt_pm(p, e));
     for g in &groups {
         let (m, s) = g.score();
         let pct = percent(g);
         let steps = baseline_steps(g);
+        let extra_cells = if random.is_some() {
+            format!(" {} | {} |", pm(normalised(g)), pm(retention(g)))
+        } else {
+            String::new()
+        };
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} |{extra_cells} {} |",
             g.env,
             g.delay(),
             g.label(),
             g.runs.len(),
             fmt_pm(m, s),
-            pct.map_or("—".into(), |(p, e)| fmt_pm(p, e)),
+            pm(pct),
             match steps {
                 None => "—".into(),
                 Some(Ok(step)) => format!("{step:.0}"),
                 Some(Err(budget)) => format!("> {budget}"),
             }
         );
-        let _ = writeln!(
+        let _ = write!(
             csv,
             "{},{},{},{},\"{}\",{},{m:.3},{},{},{},{},{}",
             g.env,
@@ -652,6 +814,18 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                 .collect::<Vec<_>>()
                 .join(" ")
         );
+        if random.is_some() {
+            let (n, r) = (normalised(g), retention(g));
+            let _ = write!(
+                csv,
+                ",{},{},{},{}",
+                csv_field(n.map(|(p, _)| p), 2),
+                csv_field(n.and_then(|(_, e)| e), 2),
+                csv_field(r.map(|(p, _)| p), 2),
+                csv_field(r.and_then(|(_, e)| e), 2)
+            );
+        }
+        csv.push('\n');
     }
 
     // Table-1 form: methods × delay settings, the percent averaged over envs.
@@ -668,15 +842,13 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
             methods.push(g.label());
         }
     }
-    // The percent of the groups `pick` chooses (one per env), averaged over the envs,
+    // A score (`of`) of the groups `pick` chooses (one per env), averaged over the envs,
     // its S.E.M. from the per-env ones (none if any env has none), and how many envs it
     // averages.
-    let env_mean = |pick: &dyn Fn(&Group) -> bool| -> Option<EnvMean> {
-        let per_env: Vec<(f64, Option<f64>)> = groups
-            .iter()
-            .filter(|g| pick(g))
-            .filter_map(percent)
-            .collect();
+    type Of<'a> = &'a dyn Fn(&Group) -> Option<(f64, Option<f64>)>;
+    let env_mean_of = |of: Of, pick: &dyn Fn(&Group) -> bool| -> Option<EnvMean> {
+        let per_env: Vec<(f64, Option<f64>)> =
+            groups.iter().filter(|g| pick(g)).filter_map(of).collect();
         let n = per_env.len() as f64;
         (!per_env.is_empty()).then(|| {
             let mean = per_env.iter().map(|p| p.0).sum::<f64>() / n;
@@ -688,77 +860,72 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
             (mean, sem, per_env.len())
         })
     };
-    let mut cells: BTreeMap<(String, String, u32), EnvMean> = BTreeMap::new();
-    for label in &methods {
-        for (kind, max) in &settings {
-            let pick = |g: &Group| g.label() == *label && g.kind == *kind && g.max == *max;
-            if let Some(cell) = env_mean(&pick) {
-                cells.insert((label.clone(), kind.clone(), *max), cell);
+    let cells_of = |of: Of| -> BTreeMap<(String, String, u32), EnvMean> {
+        let mut cells = BTreeMap::new();
+        for label in &methods {
+            for (kind, max) in &settings {
+                let pick = |g: &Group| g.label() == *label && g.kind == *kind && g.max == *max;
+                if let Some(cell) = env_mean_of(of, &pick) {
+                    cells.insert((label.clone(), kind.clone(), *max), cell);
+                }
             }
         }
-    }
+        cells
+    };
     // Without delay the kinds are one setting: each method's point at T = 0 in the
     // percent-vs-delay figures.
-    let undelayed: BTreeMap<String, EnvMean> = methods
-        .iter()
-        .filter_map(|label| {
-            let pick = |g: &Group| g.label() == *label && g.max == 0;
-            env_mean(&pick).map(|c| (label.clone(), c))
-        })
-        .collect();
-    if !settings.is_empty() && !cells.is_empty() {
-        let _ = writeln!(
-            md,
-            "\n#### Table 1 form: percent of the baseline, averaged over the envs ({})\n",
-            envs.join(", ")
-        );
-        let header: Vec<String> = settings.iter().map(|(k, t)| format!("{k} {t}")).collect();
-        let _ = writeln!(md, "| method | {} |", header.join(" | "));
-        let _ = writeln!(md, "|---|{}", "---|".repeat(settings.len()));
-        // Per column: which cells are bold (see `bold_in_column`).
-        let bold: BTreeMap<(String, String, u32), bool> = settings
+    let undelayed_of = |of: Of| -> BTreeMap<String, EnvMean> {
+        methods
             .iter()
-            .flat_map(|(k, t)| {
-                let column: Vec<(&(String, String, u32), &EnvMean)> = cells
-                    .iter()
-                    .filter(|((_, ck, ct), _)| ck == k && ct == t)
-                    .collect();
-                let values: Vec<EnvMean> = column.iter().map(|(_, v)| **v).collect();
-                let flags = bold_in_column(&values, envs.len());
-                column
-                    .into_iter()
-                    .zip(flags)
-                    .map(|((key, _), b)| (key.clone(), b))
-                    .collect::<Vec<_>>()
+            .filter_map(|label| {
+                let pick = |g: &Group| g.label() == *label && g.max == 0;
+                env_mean_of(of, &pick).map(|c| (label.clone(), c))
             })
-            .collect();
-        for label in &methods {
-            let row: Vec<String> = settings
-                .iter()
-                .map(|(k, t)| match cells.get(&(label.clone(), k.clone(), *t)) {
-                    None => "—".into(),
-                    Some((m, s, n)) => {
-                        let text = if *n < envs.len() {
-                            let envs = if *n == 1 { "env" } else { "envs" };
-                            format!("{} ({n} {envs})", fmt_pm(*m, *s))
-                        } else {
-                            fmt_pm(*m, *s)
-                        };
-                        if bold[&(label.clone(), k.clone(), *t)] {
-                            format!("**{text}**")
-                        } else {
-                            text
-                        }
-                    }
-                })
-                .collect();
-            if row.iter().any(|c| c != "—") {
-                let _ = writeln!(md, "| {label} | {} |", row.join(" | "));
-            }
-        }
-        let _ = writeln!(md, "\n{}", bold_legend(cells.values(), envs.len()));
+            .collect()
+    };
+    let cells = cells_of(&percent);
+    table_form(
+        &mut md,
+        &format!(
+            "Table 1 form: percent of the baseline, averaged over the envs ({})",
+            envs.join(", ")
+        ),
+        &settings,
+        &methods,
+        &cells,
+        envs.len(),
+    );
+    // With `--random`: the same on the normalised score, and each method's retention.
+    let normalised_cells = random.as_ref().map(|_| cells_of(&normalised));
+    if let Some(nc) = &normalised_cells {
+        table_form(
+            &mut md,
+            &format!(
+                "Table 1 form, normalised: `(R − R_random) / (R_baseline − R_random)` in percent, averaged over the envs ({})",
+                envs.join(", ")
+            ),
+            &settings,
+            &methods,
+            nc,
+            envs.len(),
+        );
+        table_form(
+            &mut md,
+            &format!(
+                "Retention: each method's delayed score in percent of its own score without delay, averaged over the envs ({})",
+                envs.join(", ")
+            ),
+            &settings,
+            &methods,
+            &cells_of(&retention),
+            envs.len(),
+        );
     }
-
+    // The figures use the normalised score where there is one.
+    let (fig_cells, undelayed, fig_what) = match &normalised_cells {
+        Some(nc) => (nc, undelayed_of(&normalised), "normalised score"),
+        None => (&cells, undelayed_of(&percent), "percent of baseline"),
+    };
     // Per env and delay setting: the best method, and how it stands to the baseline.
     let mut best_rows = String::new();
     for env in &envs {
@@ -806,7 +973,7 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                         .iter()
                         .filter(|(k, _)| k == kind)
                         .filter_map(|(k, t)| {
-                            cells
+                            fig_cells
                                 .get(&(label.clone(), k.clone(), *t))
                                 .map(|(m, s, _)| (f64::from(*t), *m, s.unwrap_or(f64::NAN)))
                         }),
@@ -832,8 +999,14 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         crate::plot::curves(
             &series,
             &png,
-            &format!("{kind} delay: percent of {}", args.baseline),
-            ("delay T (steps)", "percent of baseline"),
+            &match &random {
+                Some(_) => format!(
+                    "{kind} delay: normalised score (0 random, 100 {})",
+                    args.baseline
+                ),
+                None => format!("{kind} delay: percent of {}", args.baseline),
+            },
+            ("delay T (steps)", fig_what),
         )
         .map_err(|reason| ReportError::Figure {
             path: png.clone(),
@@ -1063,6 +1236,36 @@ mod tests {
     use super::*;
 
     #[test]
+    fn random_returns_are_read_and_bad_files_named() {
+        let dir = std::env::temp_dir().join(format!("delayrl-random-{}", std::process::id()));
+        fs::create_dir_all(&dir).expect("dir");
+        let file = dir.join("random.csv");
+        fs::write(
+            &file,
+            "env,episodes,seed,return_mean,return_sem\nHopper-v4,100,0,18.5,0.3\nAnt-v4,100,0,-60.25,2.0\n",
+        )
+        .expect("csv");
+        let r = random_returns(&file).expect("read");
+        assert_eq!(r["Hopper-v4"], 18.5);
+        assert_eq!(r["Ant-v4"], -60.25);
+        for (text, said) in [
+            ("env,mean\nHopper-v4,1\n", "no `return_mean` column"),
+            (
+                "env,return_mean\nHopper-v4,x\n",
+                "line 2: return_mean `x` is not a number",
+            ),
+            ("env,return_mean\n", "no rows"),
+        ] {
+            fs::write(&file, text).expect("csv");
+            let e = random_returns(&file).expect_err(text).to_string();
+            assert!(e.contains("--random") && e.contains(said), "{text}: {e}");
+        }
+        let e = random_returns(&dir.join("none.csv")).expect_err("missing");
+        assert!(e.to_string().contains("none.csv"), "{e}");
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn mean_and_sem_of_seeds() {
         assert_eq!(mean_sem(&[2.0]), (2.0, None), "one seed has no S.E.M.");
         let (m, s) = mean_sem(&[1.0, 2.0, 3.0]);
@@ -1102,6 +1305,7 @@ mod tests {
             curve: curve.to_vec(),
             score: 0.0,
             budget: 40,
+            cpu: None,
         };
         // Two seeds; the second lacks step 30, so the mean curve skips it.
         let runs = [

@@ -13,6 +13,7 @@
 //!
 //! ```text
 //! config.toml                    the resolved configuration
+//! provenance.json                what made the run (crate::provenance)
 //! metrics.csv                    one row per evaluation
 //! events.out.tfevents.*          the same scalars for TensorBoard
 //! learning_curve.png             evaluation return over env steps

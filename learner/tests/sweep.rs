@@ -379,6 +379,54 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
         let bytes = fs::read(out.join(png)).expect(png);
         assert!(bytes.starts_with(b"\x89PNG"), "{png}");
     }
+    // With the random policy's return: the normalised score (the baseline 100 % of
+    // itself, the other method (R − R_random) / (R_b − R_random)) and retention (— here:
+    // no method runs without delay), and the normalised Table 1 form.
+    let random = dir.join("random.csv");
+    fs::write(&random, "env,return_mean\nInvertedPendulum-v4,5.0\n").expect("random");
+    let with = reported(&out, &["--random", random.to_str().expect("utf-8")]);
+    assert!(
+        with.contains("| env | delay | method | seeds | score | % of baseline | normalised | retention | baseline reached it at |"),
+        "{with}"
+    );
+    assert!(
+        with.contains("InvertedPendulum-v4 5.0"),
+        "R_random named: {with}"
+    );
+    assert!(with.contains("#### Table 1 form, normalised"), "{with}");
+    let base_row = with
+        .lines()
+        .find(|l| l.starts_with("| InvertedPendulum-v4 | fixed 2 | vanilla |"))
+        .expect("the baseline row");
+    let cells: Vec<&str> = base_row.split(" | ").collect();
+    assert!(
+        cells[6].starts_with("100.0 ±") && cells[7] == "—",
+        "{base_row}"
+    );
+    let csv = fs::read_to_string(out.join("report.csv")).expect("csv");
+    assert!(
+        csv.lines()
+            .next()
+            .is_some_and(|h| h.ends_with(",runs,normalised,normalised_sem,retention,retention_sem")),
+        "{csv}"
+    );
+    fs::write(&random, "env,return_mean\nHopper-v4,5.0\n").expect("random");
+    let e = report(
+        &out,
+        &[
+            "--baseline",
+            "method=vanilla,delay=2",
+            "--random",
+            random.to_str().expect("utf-8"),
+        ],
+    );
+    assert!(!e.status.success());
+    assert!(
+        String::from_utf8_lossy(&e.stderr).contains("no row for InvertedPendulum-v4"),
+        "{}",
+        String::from_utf8_lossy(&e.stderr)
+    );
+
     // Reported again, the section is replaced, not repeated.
     report_into(&out, &results);
     let md2 = fs::read_to_string(&results).expect("results");
