@@ -669,13 +669,13 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         Some(percent_of(m, s, b, sb, is_baseline(g)))
     };
     let random = args.random.as_deref().map(random_returns).transpose()?;
-    if let Some(r) = &random {
-        if let Some(env) = baseline.keys().find(|e| !r.contains_key(*e)) {
-            return Err(ReportError::Input(format!(
-                "--random {}: no row for {env}",
-                args.random.as_deref().unwrap_or(Path::new("")).display()
-            )));
-        }
+    if let Some(r) = &random
+        && let Some(env) = baseline.keys().find(|e| !r.contains_key(*e))
+    {
+        return Err(ReportError::Input(format!(
+            "--random {}: no row for {env}",
+            args.random.as_deref().unwrap_or(Path::new("")).display()
+        )));
     }
     // `(R − R_random) / (R_baseline − R_random)` in percent (R_random a constant: its
     // own S.E.M., from 100 episodes, is left out).

@@ -297,7 +297,7 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
     assert!(
         resumes[0]["at_step"]
             .as_u64()
-            .is_some_and(|s| s >= 250 && s < 2000),
+            .is_some_and(|s| (250..2000).contains(&s)),
         "{prov}"
     );
     assert_eq!(resumes[0]["commit"], prov["commit"], "{prov}");
