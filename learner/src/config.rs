@@ -537,8 +537,10 @@ mod tests {
         );
         let e = TrainConfig::from_toml("[run]\nlearner_threads = 0\n").expect_err("0");
         assert!(e.to_string().contains("learner_threads"), "{e}");
-        // Every run of the committed grids (their configs say `torch_threads = 1`)
-        // loads. (The older folders of docs/results predate the nested layout.)
+        // Every run of the committed grids loads: those that say `torch_threads = 1`
+        // (every run before the key's rename) as `learner_threads = 1`, later ones with
+        // their own `learner_threads`. (The older folders of docs/results predate the
+        // nested layout.)
         let results = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/results");
         let mut loaded = 0;
         for group in ["table1", "relu-control"] {
@@ -551,9 +553,17 @@ mod tests {
                 if let Ok(text) = std::fs::read_to_string(&path) {
                     let cfg = TrainConfig::from_toml(&text)
                         .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                    let written = text
+                        .lines()
+                        .find_map(|l| {
+                            l.strip_prefix("torch_threads = ")
+                                .or_else(|| l.strip_prefix("learner_threads = "))
+                        })
+                        .and_then(|v| v.trim().parse::<i32>().ok())
+                        .unwrap_or_else(|| panic!("{}: no thread count", path.display()));
                     assert_eq!(
                         cfg.run.learner_threads,
-                        ThreadsChoice::Fixed(1),
+                        ThreadsChoice::Fixed(written),
                         "{}",
                         path.display()
                     );
