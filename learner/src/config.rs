@@ -146,7 +146,12 @@ fn parse_value(text: &str) -> toml::Value {
     }
 }
 
-fn leaf_keys(prefix: &str, table: &toml::Table, out: &mut Vec<String>) {
+/// Every leaf of `table` (a value that is not a table) with its dotted key, in order.
+pub(crate) fn leaves<'a>(
+    prefix: &str,
+    table: &'a toml::Table,
+    out: &mut Vec<(String, &'a toml::Value)>,
+) {
     for (k, v) in table {
         let key = if prefix.is_empty() {
             k.clone()
@@ -154,8 +159,8 @@ fn leaf_keys(prefix: &str, table: &toml::Table, out: &mut Vec<String>) {
             format!("{prefix}.{k}")
         };
         match v {
-            toml::Value::Table(t) => leaf_keys(&key, t, out),
-            _ => out.push(key),
+            toml::Value::Table(t) => leaves(&key, t, out),
+            v => out.push((key, v)),
         }
     }
 }
@@ -239,7 +244,9 @@ impl TrainConfig {
     pub fn known_keys(&self) -> Vec<String> {
         let base = toml::Table::try_from(self).expect("invariant: the config serialises");
         let mut known = Vec::new();
-        leaf_keys("", &base, &mut known);
+        let mut leaf = Vec::new();
+        leaves("", &base, &mut leaf);
+        known.extend(leaf.into_iter().map(|(k, _)| k));
         known.extend(OPTIONAL_KEYS.iter().map(|k| k.to_string()));
         known.sort();
         known.dedup();

@@ -160,25 +160,12 @@ struct Group {
 /// `cfg` as dotted `key = value` pairs, but for what may differ between the seeds of one
 /// setting: `run.seed`, and the thread count (rounding only, never a run's identity).
 fn identity(cfg: &TrainConfig) -> BTreeMap<String, String> {
-    fn flatten(prefix: &str, t: &toml::Table, out: &mut BTreeMap<String, String>) {
-        for (k, v) in t {
-            let key = if prefix.is_empty() {
-                k.clone()
-            } else {
-                format!("{prefix}.{k}")
-            };
-            match v {
-                toml::Value::Table(inner) => flatten(&key, inner, out),
-                v => {
-                    out.insert(key, v.to_string());
-                }
-            }
-        }
-    }
     let table: toml::Table =
         toml::from_str(&cfg.to_toml()).expect("invariant: a config's TOML parses");
-    let mut out = BTreeMap::new();
-    flatten("", &table, &mut out);
+    let mut leaf = Vec::new();
+    crate::config::leaves("", &table, &mut leaf);
+    let mut out: BTreeMap<String, String> =
+        leaf.into_iter().map(|(k, v)| (k, v.to_string())).collect();
     out.remove("run.seed");
     out.remove("run.learner_threads");
     out
