@@ -199,15 +199,16 @@ impl PrecisionChoice {
 }
 
 /// True when this CPU computes bf16 matmuls fast enough for `precision = "auto"` to
-/// pick them: AMX-BF16 (measured: the update 2.5–3× faster than f32 on an Intel Xeon).
-/// AVX-512 BF16 alone is not enough: on an AMD EPYC with it, MKL's bf16 product made
-/// the update slower than f32 and did not gain from a second thread
-/// (`docs/benchmarks.md`, issue 34).
+/// pick them: AMX-BF16 (MKL's product; measured 2.5–3× faster than f32 on an Intel
+/// Xeon) or AVX-512 BF16 (delayrl's own product, `delayrl_nn::dpbf16`; measured 3.3× the
+/// f32 update on an AMD EPYC Zen 5, where MKL's bf16 product had been no faster than
+/// f32; `docs/benchmarks.md`, issue 34).
 pub fn cpu_has_bf16() -> bool {
-    std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
+    let amx = std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
         cpuinfo_field(&info, "flags")
             .is_some_and(|flags| flags.split_whitespace().any(|f| f == "amx_bf16"))
-    })
+    });
+    amx || delayrl_nn::dpbf16::available()
 }
 
 /// The value of the first `name : value` line of `/proc/cpuinfo`'s text.

@@ -7,6 +7,10 @@
 //! The symbols are looked up at run time ([`Blas::get`]); a libtorch without them (a
 //! build without MKL) simply has no fast CPU path and the agent trains through
 //! autograd instead. All matrices are row-major.
+//!
+//! bf16 products take MKL's where the CPU has AMX, and delayrl's own
+//! ([`crate::dpbf16`], `vdpbf16ps`) where it has AVX-512 BF16 without AMX: MKL's bf16
+//! product on such a CPU (an AMD EPYC) is no faster than its f32 one ([`Bf16Product`]).
 
 use std::sync::OnceLock;
 
@@ -54,6 +58,41 @@ pub struct Blas {
     sgemm: SgemmFn,
     gemm_bf16: GemmBf16Fn,
     set_local_threads: Option<SetThreadsFn>,
+    /// Whose bf16 product runs.
+    pub bf16: Bf16Product,
+}
+
+/// Which code computes the bf16 products.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Bf16Product {
+    /// MKL's `cblas_gemm_bf16bf16f32` (AMX on an Intel Xeon).
+    Mkl,
+    /// delayrl's AVX-512 BF16 product ([`crate::dpbf16`]).
+    Dpbf16,
+}
+
+impl Bf16Product {
+    /// The product for this CPU: [`Bf16Product::Dpbf16`] where it has AVX-512 BF16 but
+    /// no AMX, else MKL's. `DELAYRL_BF16_PRODUCT=mkl` (or `dpbf16`) overrides it, for
+    /// benchmarks that set the two side by side; `dpbf16` without the CPU feature is MKL.
+    pub fn for_this_cpu() -> Self {
+        let own = crate::dpbf16::available();
+        match std::env::var("DELAYRL_BF16_PRODUCT").as_deref() {
+            Ok("mkl") => Bf16Product::Mkl,
+            Ok("dpbf16") if own => Bf16Product::Dpbf16,
+            _ if own && !has_amx_bf16() => Bf16Product::Dpbf16,
+            _ => Bf16Product::Mkl,
+        }
+    }
+}
+
+/// True when `/proc/cpuinfo` lists `amx_bf16`.
+fn has_amx_bf16() -> bool {
+    std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
+        info.lines()
+            .find(|l| l.starts_with("flags"))
+            .is_some_and(|l| l.split_whitespace().any(|f| f == "amx_bf16"))
+    })
 }
 
 fn lookup(name: &std::ffi::CStr) -> Option<*mut libc::c_void> {
@@ -80,6 +119,7 @@ impl Blas {
                     gemm_bf16: std::mem::transmute::<*mut libc::c_void, GemmBf16Fn>(b),
                     set_local_threads: t
                         .map(|t| std::mem::transmute::<*mut libc::c_void, SetThreadsFn>(t)),
+                    bf16: Bf16Product::for_this_cpu(),
                 }
             })
         })
@@ -235,6 +275,9 @@ impl GemmElem for crate::kernels::Bf16 {
         if m == 0 || n == 0 {
             return;
         }
+        if blas.bf16 == Bf16Product::Dpbf16 {
+            return crate::dpbf16::gemm(m, n, k, a, b, beta, c, ldc);
+        }
         let t = |x: bool| if x { TRANS } else { NO_TRANS };
         // SAFETY: bounds checked above; `Bf16` is a transparent u16 (MKL_BF16).
         unsafe {
@@ -276,6 +319,7 @@ mod tests {
         a: &[T],
         b: &[T],
         beta: f32,
+        tol: f32,
     ) {
         let (ac, bc) = (if ta { m } else { k }, if tb { k } else { n });
         let at = |i: usize, l: usize| {
@@ -314,10 +358,11 @@ mod tests {
         );
         for i in 0..m {
             for j in 0..n {
-                let want: f32 = (0..k).map(|l| at(i, l) * bt(l, j)).sum::<f32>() + beta * 0.5;
+                let dot: f64 = (0..k).map(|l| at(i, l) as f64 * bt(l, j) as f64).sum();
+                let want = dot as f32 + beta * 0.5;
                 let got = c[i * n + j];
                 assert!(
-                    (got - want).abs() < 1e-5,
+                    (got - want).abs() < tol,
                     "{ta} {tb} beta {beta}: [{i}, {j}] {got} vs {want}"
                 );
             }
@@ -329,6 +374,10 @@ mod tests {
         let Some(blas) = Blas::get() else {
             panic!("this libtorch exports no MKL gemm: the CPU fast path is off (see blas.rs)");
         };
+        let mkl = Blas {
+            bf16: Bf16Product::Mkl,
+            ..blas
+        };
         let (m, n, k) = (7usize, 5usize, 3usize);
         let val = |i: usize| ((i as f32) * 0.37).sin();
         for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
@@ -336,11 +385,55 @@ mod tests {
             let (br, bc) = if tb { (n, k) } else { (k, n) };
             let a: Vec<f32> = (0..ar * (ac + 1)).map(val).collect();
             let b: Vec<f32> = (0..br * (bc + 1)).map(|i| val(i + 100)).collect();
-            check_against_naive(&blas, m, n, k, ta, tb, &a, &b, 0.0);
-            // bf16 inputs (rounded), f32 accumulation.
+            check_against_naive(&blas, m, n, k, ta, tb, &a, &b, 0.0, 1e-5);
+            // bf16 inputs (rounded), f32 accumulation: MKL's and (where the CPU has it)
+            // delayrl's own.
             let a16: Vec<Bf16> = a.iter().map(|v| Bf16::put(*v)).collect();
             let b16: Vec<Bf16> = b.iter().map(|v| Bf16::put(*v)).collect();
-            check_against_naive(&blas, m, n, k, ta, tb, &a16, &b16, 1.0);
+            check_against_naive(&mkl, m, n, k, ta, tb, &a16, &b16, 1.0, 1e-5);
+            check_against_naive(&blas, m, n, k, ta, tb, &a16, &b16, 1.0, 1e-5);
+        }
+    }
+
+    /// delayrl's AVX-512 BF16 product on the shapes it must get right: a row count
+    /// that is no multiple of the micro-kernel's 12, columns that are no multiple of 32,
+    /// odd inner sizes (a pair with one element), in-place and packed `a`, gathered and
+    /// interleaved `b`, more than one block of 256 pairs, beta 0 and 1.
+    #[test]
+    fn the_avx512_bf16_product_matches_a_naive_loop() {
+        if !crate::dpbf16::available() {
+            // Nothing to run on this CPU: the product is never chosen here (see
+            // `Bf16Product::for_this_cpu`), which the next assertion checks.
+            assert_ne!(Bf16Product::for_this_cpu(), Bf16Product::Dpbf16);
+            return;
+        }
+        let Some(blas) = Blas::get() else {
+            panic!("this libtorch exports no MKL gemm: the CPU fast path is off (see blas.rs)");
+        };
+        let own = Blas {
+            bf16: Bf16Product::Dpbf16,
+            ..blas
+        };
+        let val = |i: usize| ((i as f32) * 0.37).sin();
+        for (m, n, k) in [
+            (1, 1, 1),
+            (13, 33, 41),
+            (12, 32, 2),
+            (25, 70, 600),
+            (40, 64, 256),
+            (3, 300, 1025),
+        ] {
+            for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+                let (ar, ac) = if ta { (k, m) } else { (m, k) };
+                let (br, bc) = if tb { (n, k) } else { (k, n) };
+                let a: Vec<Bf16> = (0..ar * (ac + 1)).map(|i| Bf16::put(val(i))).collect();
+                let b: Vec<Bf16> = (0..br * (bc + 1))
+                    .map(|i| Bf16::put(val(i + 100)))
+                    .collect();
+                for beta in [0.0, 1.0] {
+                    check_against_naive(&own, m, n, k, ta, tb, &a, &b, beta, 2e-6 * k as f32);
+                }
+            }
         }
     }
 }

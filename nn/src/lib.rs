@@ -9,11 +9,13 @@
 //!   input selection ([`nets::Trunk`]) over a parameter set; [`nets::fast`] runs the
 //!   MLPs on raw CPU buffers.
 //! - [`kernels`], [`blas`]: the fused CPU loops (AVX-512 / AVX2 / baseline, chosen at
-//!   run time) and MKL's products, found in the loaded libtorch.
+//!   run time) and MKL's products, found in the loaded libtorch; [`dpbf16`]: the bf16
+//!   product on AVX-512 BF16 CPUs without AMX.
 //! - [`pool`]: the learner's own worker threads (a persistent fork–join pool) and the
 //!   fixed split of work over them.
 
 pub mod blas;
+pub mod dpbf16;
 pub mod kernels;
 pub mod method;
 pub mod nets;
