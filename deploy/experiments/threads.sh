@@ -6,6 +6,7 @@
 #   [SB3_STEPS=N] [DIST_STEPS=N] deploy/experiments/threads.sh [ROUNDS] [TRAIN_STEPS] [THREADS...]
 # DIST_STEPS=N also times the distributed `train` (the learner's own process and one
 # local actor process on the same cores) at each thread count, ROUNDS times alternating.
+# PRECISION=bf16 trains in bf16 (default f32; the update profile measures both).
 # Prints one line per measurement; docs/benchmarks.md records them with the machine.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
@@ -13,6 +14,7 @@ rounds=${1:-2}
 train=${2:-0}
 shift 2 || true
 threads=("$@")
+precision=${PRECISION:-f32}
 [ ${#threads[@]} -gt 0 ] || threads=(1 2)
 deploy/bootstrap.sh > /dev/null
 cargo build --release -q -p delayrl-learner --bin delayrl-learner --example update_profile
@@ -30,9 +32,9 @@ if [ "$train" -gt 0 ]; then
     dir=runs/threads-train-$t
     target/release/delayrl-learner train --in-process --no-progress --overwrite --run-dir "$dir" \
       --set env.id=HalfCheetah-v4 --set env.delay.max=4 --set agent.method=augmented-mlp \
-      --set agent.precision=f32 --set run.total_steps="$train" --set run.warmup_steps=1000 \
+      --set agent.precision="$precision" --set run.total_steps="$train" --set run.warmup_steps=1000 \
       --set run.eval_every="$train" --set run.eval_episodes=1 \
-      --set run.learner_threads="$t" | grep '^trained' | sed "s/^/train threads $t: /"
+      --set run.learner_threads="$t" | grep '^trained' | sed "s/^/train $precision threads $t: /"
   done
 fi
 if [ -n "${DIST_STEPS:-}" ]; then
@@ -41,7 +43,7 @@ if [ -n "${DIST_STEPS:-}" ]; then
       dir=runs/threads-dist-$t
       target/release/delayrl-learner train --actors 1 --no-progress --overwrite --run-dir "$dir" \
         --set env.id=HalfCheetah-v4 --set env.delay.max=4 --set agent.method=augmented-mlp \
-        --set agent.precision=f32 --set run.total_steps="$DIST_STEPS" --set run.warmup_steps=1000 \
+        --set agent.precision="$precision" --set run.total_steps="$DIST_STEPS" --set run.warmup_steps=1000 \
         --set run.eval_every="$DIST_STEPS" --set run.eval_episodes=1 \
         --set run.learner_threads="$t" | grep '^trained' | sed "s/^/round $r distributed 1 actor, threads $t: /"
     done
@@ -54,7 +56,7 @@ if [ -n "${SB3_STEPS:-}" ] && [ -x .venv-sb3/bin/python ]; then
   t=${threads[-1]}
   echo "sb3 threads $t: $(.venv-sb3/bin/python deploy/experiments/sb3_speed.py "$SB3_STEPS" 1000 "$t")"
   target/release/delayrl-learner train --in-process --no-progress --overwrite --run-dir runs/threads-sb3-pair \
-    --set env.id=HalfCheetah-v4 --set agent.method=vanilla --set agent.precision=f32 \
+    --set env.id=HalfCheetah-v4 --set agent.method=vanilla --set agent.precision="$precision" \
     --set run.total_steps="$((SB3_STEPS * 3))" --set run.warmup_steps=1000 \
     --set run.eval_every="$((SB3_STEPS * 3))" --set run.eval_episodes=1 \
     --set run.learner_threads="$t" | grep '^trained' | sed "s/^/delayrl vanilla threads $t: /"

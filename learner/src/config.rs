@@ -550,7 +550,7 @@ mod tests {
         // nested layout.)
         let results = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/results");
         let mut loaded = 0;
-        for group in ["table1", "relu-control"] {
+        for group in ["table1", "relu-control", "budget1m"] {
             for run in std::fs::read_dir(results.join(group))
                 .into_iter()
                 .flatten()

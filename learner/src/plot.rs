@@ -120,22 +120,24 @@ pub fn learning_curve(metrics: &Path, png: &Path, title: &str) -> Result<(), Str
 /// Draws several labelled curves `(step, mean, std)` into one PNG (a legend when
 /// labels are given).
 pub fn learning_curves(series: &[Series], png: &Path, title: &str) -> Result<(), String> {
-    curves(series, png, title, ("env steps", "return"))
+    curves(series, png, title, ("env steps", "return"), None)
 }
 
 /// Draws labelled curves `(x, mean, band)` into one PNG with these axis labels
 /// `(x, y)`; the band is ± the third value (a std or an S.E.M.). A band that is not a
 /// number (NaN: unknown, e.g. the S.E.M. of one seed) is no band, and its point is
-/// drawn hollow, unlike a known band of 0 (filled).
+/// drawn hollow, unlike a known band of 0 (filled). `mark`: an x drawn as a dashed
+/// vertical line (where a shorter grid stopped).
 pub fn curves(
     series: &[Series],
     png: &Path,
     title: &str,
     (x_desc, y_desc): (&str, &str),
+    mark: Option<f64>,
 ) -> Result<(), String> {
     font()?;
     let root = BitMapBackend::new(png, (800, 500)).into_drawing_area();
-    draw_curves(&root, series, title, (x_desc, y_desc))
+    draw_curves(&root, series, title, (x_desc, y_desc), mark)
         .map_err(|e| format!("drawing {}: {e}", png.display()))
 }
 
@@ -145,6 +147,7 @@ fn draw_curves<DB: DrawingBackend>(
     series: &[Series],
     title: &str,
     (x_desc, y_desc): (&str, &str),
+    mark: Option<f64>,
 ) -> Result<(), String> {
     // Points whose step or mean is not a number (NaN: no evaluation) are not drawn.
     let drawable = |r: &CurvePoint| r.0.is_finite() && r.1.is_finite();
@@ -189,6 +192,18 @@ fn draw_curves<DB: DrawingBackend>(
         .y_desc(y_desc)
         .draw()
         .map_err(|e| e.to_string())?;
+    if let Some(x) = mark.filter(|x| x.is_finite()) {
+        // Dashes of a fiftieth of the y range, as short segments.
+        let (y0, y1) = (lo - pad, hi + pad);
+        let dash = (y1 - y0) / 50.0;
+        let grey = RGBColor(110, 110, 110);
+        chart
+            .draw_series((0..25).map(|i| {
+                let a = y0 + 2.0 * i as f64 * dash;
+                PathElement::new(vec![(x, a), (x, (a + dash).min(y1))], grey.stroke_width(2))
+            }))
+            .map_err(|e| e.to_string())?;
+    }
     for (i, (label, rows)) in series.iter().enumerate() {
         let rows: Vec<CurvePoint> = rows.iter().copied().filter(drawable).collect();
         let color = Palette99::pick(i).to_rgba();
@@ -326,14 +341,37 @@ mod tests {
 
     /// `series` drawn into an RGB buffer.
     fn pixels(series: &[Series]) -> Vec<u8> {
+        pixels_marked(series, None)
+    }
+
+    fn pixels_marked(series: &[Series], mark: Option<f64>) -> Vec<u8> {
         font().expect("a font");
         let (w, h) = (400, 300);
         let mut buf = vec![0u8; (w * h * 3) as usize];
         {
             let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-            draw_curves(&root, series, "t", ("x", "y")).expect("drawn");
+            draw_curves(&root, series, "t", ("x", "y"), mark).expect("drawn");
         }
         buf
+    }
+
+    #[test]
+    fn a_marked_step_is_a_grey_dashed_line() {
+        let series = [("m".to_owned(), vec![(0.0, 10.0, 1.0), (100.0, 20.0, 1.0)])];
+        let grey = |buf: &[u8]| buf.chunks(3).filter(|p| *p == [110, 110, 110]).count();
+        assert_eq!(grey(&pixels_marked(&series, None)), 0, "no mark, no grey");
+        let marked = pixels_marked(&series, Some(50.0));
+        // A dashed vertical line: grey pixels in one narrow band of columns.
+        let cols: std::collections::BTreeSet<usize> = marked
+            .chunks(3)
+            .enumerate()
+            .filter(|(_, p)| *p == [110, 110, 110])
+            .map(|(i, _)| i % 400)
+            .collect();
+        assert!(grey(&marked) > 50, "the mark is drawn");
+        assert!(cols.len() <= 4, "one vertical line, not {cols:?}");
+        // A mark that is not a number is not drawn (and nothing fails).
+        assert_eq!(grey(&pixels_marked(&series, Some(f64::NAN))), 0);
     }
 
     #[test]

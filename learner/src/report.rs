@@ -56,6 +56,11 @@ pub struct ReportArgs {
     /// on the normalised score.
     #[arg(long, value_name = "FILE")]
     pub random: Option<PathBuf>,
+    /// Also score every setting at this env step (the same trailing window of
+    /// evaluations, the last ones at or before it) in its own column, and mark the step
+    /// in the learning-curve figures: a long run's score where a shorter grid stopped.
+    #[arg(long, value_name = "STEP")]
+    pub at: Option<u64>,
 }
 
 /// Reads `random-score`'s CSV: the random policy's mean return per env.
@@ -136,6 +141,8 @@ struct Run {
     /// `(step, eval_return)` of every evaluation.
     curve: Vec<(f64, f64)>,
     score: f64,
+    /// Its score at `--at` (`None`: not asked, or no evaluation by then).
+    score_at: Option<f64>,
     budget: u64,
     /// The CPU kind it ran on (every kind, in order, where it resumed on another), from
     /// its `provenance.json` or its sweep record; `None`: not recorded.
@@ -280,6 +287,12 @@ impl Group {
         mean_sem(&self.runs.iter().map(|r| r.score).collect::<Vec<_>>())
     }
 
+    /// The mean ± S.E.M. of the runs' scores at `--at`, where every run has one.
+    fn score_at(&self) -> Option<(f64, Option<f64>)> {
+        let at: Option<Vec<f64>> = self.runs.iter().map(|r| r.score_at).collect();
+        at.map(|v| mean_sem(&v))
+    }
+
     fn label(&self) -> String {
         if self.extra.is_empty() {
             self.method.clone()
@@ -334,6 +347,7 @@ fn groups(
     dir: &Path,
     last: usize,
     partial: bool,
+    at: Option<u64>,
 ) -> Result<(Vec<Group>, Vec<Unfinished>), ReportError> {
     let listing = dir.join("sweep.json");
     let text = fs::read_to_string(&listing).map_err(|e| {
@@ -383,8 +397,15 @@ fn groups(
                 r.name
             )));
         }
-        let tail = trailing_window(&rows, rows.len(), last);
-        let score = tail.iter().map(|(_, v)| *v).sum::<f64>() / tail.len() as f64;
+        let score_upto = |len: usize| {
+            let tail = trailing_window(&rows, len, last);
+            tail.iter().map(|(_, v)| *v).sum::<f64>() / tail.len() as f64
+        };
+        let score = score_upto(rows.len());
+        let score_at = at.and_then(|at| {
+            let upto = rows.iter().take_while(|(s, _)| *s <= at as f64).count();
+            (upto > 0).then(|| score_upto(upto))
+        });
         let key: Vec<String> = r
             .overrides
             .iter()
@@ -415,6 +436,7 @@ fn groups(
             seed: cfg.run.seed,
             curve: rows,
             score,
+            score_at,
             budget,
             cpu: cpu_of(&run_dir)?,
         };
@@ -609,7 +631,7 @@ fn table_form(
 
 /// Writes the report of the sweep in `args.dir`.
 pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
-    let (groups, unfinished) = groups(&args.dir, args.last, args.partial)?;
+    let (groups, unfinished) = groups(&args.dir, args.last, args.partial, args.at)?;
     if groups.is_empty() {
         return Err(ReportError::Input(format!(
             "{}: the sweep has no {}runs",
@@ -718,6 +740,13 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         args.baseline,
         args.last
     );
+    if let Some(at) = args.at {
+        let _ = writeln!(
+            md,
+            "Score at {at}: each run scored as above on its evaluations up to env step {at} (the last {} of them), mean ± S.E.M. over seeds; the figures mark that step with a dashed line.\n",
+            args.last
+        );
+    }
     if !unfinished.is_empty() {
         let finished: usize = groups.iter().map(|g| g.runs.len()).sum();
         let _ = writeln!(
@@ -752,11 +781,15 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
     } else {
         ("", "")
     };
+    let (at_head, at_rule) = match args.at {
+        Some(at) => (format!(" score at {at} |"), "---|"),
+        None => (String::new(), ""),
+    };
     let _ = writeln!(
         md,
-        "| env | delay | method | seeds | score | % of baseline |{extra_head} baseline reached it at |"
+        "| env | delay | method | seeds | score |{at_head} % of baseline |{extra_head} baseline reached it at |"
     );
-    let _ = writeln!(md, "|---|---|---|---|---|---|{extra_rule}---|");
+    let _ = writeln!(md, "|---|---|---|---|---|{at_rule}---|{extra_rule}---|");
     let pm = |v: Option<(f64, Option<f64>)>| v.map_or("—".into(), |(p, e)| fmt_pm(p, e));
     for g in &groups {
         let (m, s) = g.score();
@@ -767,9 +800,13 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
         } else {
             String::new()
         };
+        let at_cell = match args.at {
+            Some(_) => format!(" {} |", pm(g.score_at())),
+            None => String::new(),
+        };
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} |{extra_cells} {} |",
+            "| {} | {} | {} | {} | {} |{at_cell} {} |{extra_cells} {} |",
             g.env,
             g.delay(),
             g.label(),
@@ -994,6 +1031,7 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                 None => format!("{kind} delay: percent of {}", args.baseline),
             },
             ("delay T (steps)", fig_what),
+            None,
         )
         .map_err(|reason| ReportError::Figure {
             path: png.clone(),
@@ -1042,12 +1080,18 @@ pub fn report(args: &ReportArgs) -> Result<Reported, ReportError> {
                 format!("{kind} delay {max}")
             }
         );
-        crate::plot::curves(&series, &png, &title, ("env steps", "evaluation return")).map_err(
-            |reason| ReportError::Figure {
-                path: png.clone(),
-                reason,
-            },
-        )?;
+        let mark = args.at.map(|a| a as f64);
+        crate::plot::curves(
+            &series,
+            &png,
+            &title,
+            ("env steps", "evaluation return"),
+            mark,
+        )
+        .map_err(|reason| ReportError::Figure {
+            path: png.clone(),
+            reason,
+        })?;
         let _ = writeln!(
             figure_md,
             "![{env} {delay}]({})\n",

@@ -427,6 +427,41 @@ fn a_tiny_grid_runs_resumes_after_an_interruption_and_reports() {
         String::from_utf8_lossy(&e.stderr)
     );
 
+    // --at: each setting scored again on its evaluations up to that step, in its own
+    // column, and a figure with the step marked.
+    let at = reported(&out, &["--at", "1000"]);
+    assert!(
+        at.contains("| env | delay | method | seeds | score | score at 1000 | % of baseline |"),
+        "{at}"
+    );
+    let score_at_1000 = |run: &str| {
+        let upto: Vec<f64> = eval_returns(&out.join(run))
+            .iter()
+            .filter_map(|l| l.split_once(','))
+            .filter(|(s, _)| s.parse::<f64>().expect("a step") <= 1000.0)
+            .map(|(_, r)| r.parse::<f64>().expect("a return"))
+            .collect();
+        // Two evaluations by then (500, 1000): both in the window of 3.
+        assert_eq!(upto.len(), 2, "{run}");
+        upto.iter().sum::<f64>() / upto.len() as f64
+    };
+    let want = (score_at_1000(RUNS[0]) + score_at_1000(RUNS[2])) / 2.0;
+    let row = at
+        .lines()
+        .find(|l| l.starts_with("| InvertedPendulum-v4 | fixed 2 | vanilla |"))
+        .expect("the baseline row");
+    let cell: Vec<&str> = row.split(" | ").collect();
+    let shown: f64 = cell[5]
+        .split(" ± ")
+        .next()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("a score at 1000 in {row}"));
+    assert!((shown - want).abs() < 0.06, "{shown} against {want}: {row}");
+    assert!(
+        at.contains("Score at 1000: each run scored as above"),
+        "{at}"
+    );
+
     // Reported again, the section is replaced, not repeated.
     report_into(&out, &results);
     let md2 = fs::read_to_string(&results).expect("results");

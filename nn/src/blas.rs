@@ -336,7 +336,14 @@ mod tests {
                 b[l * (bc + 1) + j].get()
             }
         };
-        let mut c = vec![0.5f32; m * n];
+        // c with two spare columns per row (ldc > n) that must stay untouched; under
+        // beta 0, c's old values (NaN) must not be read.
+        let ldc = n + 2;
+        let old = if beta == 0.0 { f32::NAN } else { 0.5 };
+        let mut c = vec![old; m * ldc];
+        for i in 0..m {
+            c[i * ldc + n..(i + 1) * ldc].fill(7.0);
+        }
         T::gemm(
             blas,
             m,
@@ -354,18 +361,26 @@ mod tests {
             },
             beta,
             &mut c,
-            n,
+            ldc,
         );
         for i in 0..m {
             for j in 0..n {
                 let dot: f64 = (0..k).map(|l| at(i, l) as f64 * bt(l, j) as f64).sum();
-                let want = dot as f32 + beta * 0.5;
-                let got = c[i * n + j];
+                let want = if beta == 0.0 {
+                    dot as f32
+                } else {
+                    dot as f32 + beta * old
+                };
+                let got = c[i * ldc + j];
                 assert!(
                     (got - want).abs() < tol,
-                    "{ta} {tb} beta {beta}: [{i}, {j}] {got} vs {want}"
+                    "{m}×{n}×{k} {ta} {tb} beta {beta}: [{i}, {j}] {got} vs {want}"
                 );
             }
+            assert!(
+                c[i * ldc + n..(i + 1) * ldc].iter().all(|v| *v == 7.0),
+                "row {i}'s gap"
+            );
         }
     }
 
@@ -415,13 +430,17 @@ mod tests {
             ..blas
         };
         let val = |i: usize| ((i as f32) * 0.37).sin();
+        // n = 50: a last panel of 18 columns (both halves masked); k = 1023 and 1025:
+        // several blocks of 256 pairs ending on a half pair; k = 0: an empty sum.
         for (m, n, k) in [
             (1, 1, 1),
             (13, 33, 41),
             (12, 32, 2),
             (25, 70, 600),
             (40, 64, 256),
+            (7, 50, 1023),
             (3, 300, 1025),
+            (5, 9, 0),
         ] {
             for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
                 let (ar, ac) = if ta { (k, m) } else { (m, k) };
@@ -430,8 +449,14 @@ mod tests {
                 let b: Vec<Bf16> = (0..br * (bc + 1))
                     .map(|i| Bf16::put(val(i + 100)))
                     .collect();
-                for beta in [0.0, 1.0] {
-                    check_against_naive(&own, m, n, k, ta, tb, &a, &b, beta, 2e-6 * k as f32);
+                // Exactly the operands' spans: the last row without its padding column.
+                let (a, b) = (
+                    &a[..a.len().saturating_sub(1)],
+                    &b[..b.len().saturating_sub(1)],
+                );
+                for beta in [0.0, 1.0, 0.5] {
+                    let tol = 2e-6 * k.max(1) as f32;
+                    check_against_naive(&own, m, n, k, ta, tb, a, b, beta, tol);
                 }
             }
         }

@@ -16,6 +16,8 @@
 //!
 //! Every element of `c` is summed in the same order (pairs in order, blocks of [`KC`]
 //! pairs in order) whatever `m` is: splitting the rows over threads does not change a bit.
+//! `vdpbf16ps` treats subnormal inputs and results as zero (MKL's product does not), so
+//! values below 1.2e-38 are where the two differ beyond the order of the sums.
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
@@ -284,7 +286,12 @@ unsafe fn gemm_avx512(
                     unsafe { interleave(r0, r1, w, dst[p * NR * 2..].as_mut_ptr()) };
                 }
             } else {
-                // b stored n × k: a pair is one 32-bit word, gathered 16 columns at once.
+                // b stored n × k: a pair is one 32-bit word, gathered 16 columns at once
+                // (with 32-bit indices: every element's index must fit one).
+                assert!(
+                    (n - 1) * b.ld + k <= i32::MAX as usize,
+                    "invariant: b indexable by i32"
+                );
                 let whole = if half_last { kp - 1 } else { kp };
                 for c0 in (0..w).step_by(16) {
                     let cols = (w - c0).min(16);
