@@ -1335,6 +1335,7 @@ mod tests {
             seed: 0,
             curve: curve.to_vec(),
             score: 0.0,
+            score_at: None,
             budget: 40,
             cpu: None,
         };

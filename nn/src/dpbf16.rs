@@ -341,7 +341,7 @@ unsafe fn gemm_avx512(
             }
         }
         // a in place when row-major with whole pairs, else packed as [pair][row].
-        let (base, ars, aps) = if !a.trans && k % 2 == 0 {
+        let (base, ars, aps) = if !a.trans && k.is_multiple_of(2) {
             (ad[k0..].as_ptr() as *const u8, a.ld * 2, 4)
         } else {
             let mp = m.div_ceil(MR) * MR;
