@@ -356,22 +356,37 @@ mod tests {
     }
 
     #[test]
-    fn a_marked_step_is_a_grey_dashed_line() {
+    fn a_marked_step_is_a_dashed_vertical_line() {
         let series = [("m".to_owned(), vec![(0.0, 10.0, 1.0), (100.0, 20.0, 1.0)])];
-        let grey = |buf: &[u8]| buf.chunks(3).filter(|p| *p == [110, 110, 110]).count();
-        assert_eq!(grey(&pixels_marked(&series, None)), 0, "no mark, no grey");
+        let plain = pixels_marked(&series, None);
         let marked = pixels_marked(&series, Some(50.0));
-        // A dashed vertical line: grey pixels in one narrow band of columns.
-        let cols: std::collections::BTreeSet<usize> = marked
+        // What the mark adds: pixels in one narrow band of columns, and enough of them
+        // for a line across the plot.
+        let changed: Vec<usize> = plain
             .chunks(3)
+            .zip(marked.chunks(3))
             .enumerate()
-            .filter(|(_, p)| *p == [110, 110, 110])
-            .map(|(i, _)| i % 400)
+            .filter(|(_, (a, b))| a != b)
+            .map(|(i, _)| i)
             .collect();
-        assert!(grey(&marked) > 50, "the mark is drawn");
-        assert!(cols.len() <= 4, "one vertical line, not {cols:?}");
+        let cols: std::collections::BTreeSet<usize> = changed.iter().map(|i| i % 400).collect();
+        let rows: std::collections::BTreeSet<usize> = changed.iter().map(|i| i / 400).collect();
+        assert!(
+            changed.len() > 50,
+            "the mark is drawn: {} pixels",
+            changed.len()
+        );
+        assert!(cols.len() <= 4, "one vertical line, not columns {cols:?}");
+        // Dashed: it covers a good part of the plot's height, with gaps.
+        let (top, bottom) = (rows.first().copied(), rows.last().copied());
+        let span = bottom.zip(top).map_or(0, |(b, t)| b - t + 1);
+        assert!(
+            span > 150 && rows.len() < span,
+            "{} rows over {span}",
+            rows.len()
+        );
         // A mark that is not a number is not drawn (and nothing fails).
-        assert_eq!(grey(&pixels_marked(&series, Some(f64::NAN))), 0);
+        assert!(pixels_marked(&series, Some(f64::NAN)) == plain);
     }
 
     #[test]
