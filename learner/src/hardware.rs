@@ -204,11 +204,7 @@ impl PrecisionChoice {
 /// f32 update on an AMD EPYC Zen 5, where MKL's bf16 product had been no faster than
 /// f32; `docs/benchmarks.md`, issue 34).
 pub fn cpu_has_bf16() -> bool {
-    let amx = std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
-        cpuinfo_field(&info, "flags")
-            .is_some_and(|flags| flags.split_whitespace().any(|f| f == "amx_bf16"))
-    });
-    amx || delayrl_nn::dpbf16::available()
+    delayrl_nn::blas::has_amx_bf16() || delayrl_nn::dpbf16::available()
 }
 
 /// The value of the first `name : value` line of `/proc/cpuinfo`'s text.

@@ -86,8 +86,8 @@ impl Bf16Product {
     }
 }
 
-/// True when `/proc/cpuinfo` lists `amx_bf16`.
-fn has_amx_bf16() -> bool {
+/// True when `/proc/cpuinfo` lists `amx_bf16`: MKL's bf16 product runs on AMX.
+pub fn has_amx_bf16() -> bool {
     std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
         info.lines()
             .find(|l| l.starts_with("flags"))
